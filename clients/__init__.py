@@ -1,0 +1,1 @@
+"""Drone-side sensor publisher and AR-side pose client."""

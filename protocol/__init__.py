@@ -1,0 +1,1 @@
+"""Wire contract of vipose: keys, messages, codec, validation. numpy + msgpack only."""

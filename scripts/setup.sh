@@ -1,0 +1,74 @@
+#!/usr/bin/env bash
+# One-time (and idempotent) set-up on a fresh Debian/Ubuntu machine:
+#   1. system packages for headless EGL rendering (Mesa llvmpipe; no GPU, no display)
+#   2. a virtual environment in .venv
+#   3. torch==2.13.0 *before* the project (a bare torch requirement would pull a
+#      multi-GB CUDA build; 2.13.0 resolves to a CPU wheel here)
+#   4. the project, editable, with its extras (default: service,replay,dev)
+# Re-running is quick: each step is skipped when already done.
+# Environment: VIPOSE_EXTRAS (comma list), VIPOSE_VENV (path), PYTHON (interpreter).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+venv="${VIPOSE_VENV:-$root/.venv}"
+extras="${VIPOSE_EXTRAS:-service,replay,dev}"
+python="${PYTHON:-python3}"
+log() { printf '[setup] %s\n' "$*" >&2; }
+
+# 1. System packages (EGL + Mesa's software rasteriser).
+sys_pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libgl1 libglib2.0-0)
+missing=()
+if command -v dpkg-query >/dev/null 2>&1; then
+  for p in "${sys_pkgs[@]}"; do
+    # libglib2.0-0 was renamed libglib2.0-0t64 on newer releases; either will do.
+    if ! dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "ok installed" \
+       && ! dpkg-query -W -f='${Status}' "${p}t64" 2>/dev/null | grep -q "ok installed"; then
+      missing+=("$p")
+    fi
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    sudo=""
+    if [ "$(id -u)" -ne 0 ]; then
+      if command -v sudo >/dev/null 2>&1; then sudo="sudo"; else
+        log "missing system packages: ${missing[*]}; run as root or install sudo"; exit 1; fi
+    fi
+    log "installing system packages: ${missing[*]}"
+    $sudo apt-get update -qq
+    # libglib2.0-0 is a virtual name on t64 releases; apt resolves it.
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+  fi
+  if ! "$python" -c 'import venv, ensurepip' >/dev/null 2>&1; then
+    log "python venv support missing: installing python3-venv"
+    sudo=""; [ "$(id -u)" -ne 0 ] && sudo="sudo"
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq python3-venv >/dev/null
+  fi
+else
+  log "not a Debian-like system: install EGL + Mesa (libEGL, llvmpipe) yourself"
+fi
+
+# 2. Virtual environment.
+if [ ! -x "$venv/bin/python" ]; then
+  log "creating $venv"
+  "$python" -m venv "$venv"
+  "$venv/bin/python" -m pip install -q --upgrade pip
+fi
+pip=("$venv/bin/python" -m pip install -q --disable-pip-version-check)
+
+# 3. torch first, CPU build, only when the service extra is wanted.
+if [[ ",$extras," == *",service,"* ]]; then
+  if ! "$venv/bin/python" -c 'import torch' >/dev/null 2>&1; then
+    log "installing torch==2.13.0 (CPU)"
+    "${pip[@]}" "torch==2.13.0"
+  fi
+fi
+
+# 4. The project; re-installed only when pyproject.toml or the extras change.
+stamp="$venv/.vipose-install-stamp"
+want="$(sha256sum pyproject.toml | cut -d' ' -f1) $extras"
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  log "installing vipose[$extras] (editable)"
+  "${pip[@]}" -e ".[$extras]"
+  printf '%s' "$want" > "$stamp"
+fi
+log "ready: $venv"
