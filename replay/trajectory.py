@@ -202,9 +202,11 @@ def random_trajectory(
     profile: MotionProfile | str = "calm",
     T_bc: np.ndarray | None = None,
     distance: tuple[float, float] = (0.4, 1.2),
-    target_height: float = 0.05,
+    target_centre: tuple[float, float, float] = (0.0, 0.0, 0.05),
 ) -> Trajectory:
     """A random trajectory whose camera stays ``distance`` (m) from the target.
+
+    The look-at target wanders around ``target_centre`` (world, m).
 
     Horizontal distance ``rho`` and height ``h`` are drawn so that
     ``sqrt(rho^2 + h^2)`` stays inside ``distance`` for every t.
@@ -228,9 +230,11 @@ def random_trajectory(
             np.concatenate([s1.phase, s2.phase]),
         )
         for c, s1, s2 in (
-            (0.0, _sines(rng, 0, prof.target_amp, prof.freq_lo, prof.freq_hi), shake()),
-            (0.0, _sines(rng, 0, prof.target_amp, prof.freq_lo, prof.freq_hi), shake()),
-            (target_height, _sines(rng, 0, prof.target_amp / 2, prof.freq_lo, prof.freq_hi),
+            (target_centre[0], _sines(rng, 0, prof.target_amp, prof.freq_lo, prof.freq_hi),
+             shake()),
+            (target_centre[1], _sines(rng, 0, prof.target_amp, prof.freq_lo, prof.freq_hi),
+             shake()),
+            (target_centre[2], _sines(rng, 0, prof.target_amp / 2, prof.freq_lo, prof.freq_hi),
              shake()),
         )
     )

@@ -1,0 +1,114 @@
+"""``vipose-synth``: write a VIYCB-like synthetic recording (MCAP).
+
+Exit codes: 0 written, 2 bad arguments (unknown object, unreadable mesh), 1 failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from dataclasses import asdict
+
+from vipose.replay.layout import OCCLUSION_LEVELS
+from vipose.replay.trajectory import MOTION_PROFILES
+
+log = logging.getLogger("vipose.synth")
+
+EXAMPLES = """\
+examples:
+  vipose-synth --out scene.mcap                      # 10 s, the 5 built-in objects
+  vipose-synth --out hard.mcap --occlusion heavy --motion aggressive --seconds 30 --seed 7
+  vipose-synth --out mine.mcap --objects cracker_box ./my_part.ply --seconds 5
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
+
+    p = argparse.ArgumentParser(
+        prog="vipose-synth",
+        description="Synthesize a recording like the paper's VIYCB: objects close together on "
+        "a textured table, a hand-held camera + IMU rig moving around them; 640x480 JPEG "
+        "frames at 25 Hz, 200 Hz IMU with EuRoC-grade noise, ground-truth poses and visible "
+        "fractions, the meshes attached. Deterministic for a given --seed.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", required=True, help="output MCAP file")
+    p.add_argument("--objects", nargs="+", default=list(BUILTIN_OBJECTS),
+                   metavar="NAME_OR_MESH_PATH",
+                   help=f"built-in names ({', '.join(BUILTIN_OBJECTS)}) or mesh files "
+                   "(OBJ, PLY, GLB/GLTF, STL in metres); default: the five built-ins")
+    p.add_argument("--seconds", type=float, default=10.0, help="camera seconds (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--occlusion", choices=OCCLUSION_LEVELS, default="medium",
+                   help="how close the objects stand; heavy adds tall distractors (default medium)")
+    p.add_argument("--motion", choices=tuple(MOTION_PROFILES), default="calm",
+                   help="hand-held motion profile (default calm)")
+    p.add_argument("--rig", default="rig0", help="rig id in the keys (default rig0)")
+    p.add_argument("--prefix", default="vipose", help="key prefix (default vipose)")
+    p.add_argument("--json", metavar="OUT", help="write a JSON summary to OUT ('-' = stdout)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``vipose-synth``."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)  # "no OpenGL_accelerate" chatter
+    from tqdm import tqdm
+
+    from vipose.protocol.keys import validate_id, validate_prefix
+    from vipose.replay.synth import SynthConfig, resolve_objects, synthesize
+    from vipose.service.vision.meshes import MeshError
+
+    try:
+        validate_id(args.rig, "rig")
+        validate_prefix(args.prefix)
+        if args.seconds <= 0 or args.seconds > 3600:
+            raise ValueError("--seconds must be in (0, 3600]")
+        resolve_objects(args.objects)  # fail early, before any rendering
+    except (ValueError, MeshError) as e:
+        print(f"vipose-synth: error: {e}", file=sys.stderr)
+        return 2
+    cfg = SynthConfig(objects=tuple(args.objects), seconds=args.seconds, seed=args.seed,
+                      occlusion=args.occlusion, motion=args.motion, rig=args.rig,
+                      prefix=args.prefix)
+    t0 = time.perf_counter()
+    bar = tqdm(total=int(cfg.seconds * cfg.fps), unit="frame", desc="synthesizing",
+               disable=args.quiet, file=sys.stderr)
+
+    def progress(done: int, total: int) -> None:
+        bar.update(done - bar.n)
+
+    try:
+        summary = synthesize(cfg, args.out, progress)
+    except KeyboardInterrupt:
+        bar.close()
+        print("vipose-synth: interrupted; the output file is incomplete", file=sys.stderr)
+        return 130
+    bar.close()
+    wall = time.perf_counter() - t0
+    out = asdict(summary) | {"wall_s": round(wall, 3),
+                             "frames_per_s": round(summary.frames / wall, 2)}
+    log.info("wrote %s: %d frames, %d IMU samples, %s, in %.1f s (%.1f frames/s)", args.out,
+             summary.frames, summary.imu_samples, ", ".join(summary.objects), wall,
+             out["frames_per_s"])
+    for k, v in summary.mean_visible_fraction.items():
+        log.info("  %-18s mean visible %.2f, min %.2f", k, v, summary.min_visible_fraction[k])
+    if args.json:
+        text = json.dumps(out, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            with open(args.json, "w") as fh:
+                fh.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
