@@ -1,0 +1,133 @@
+"""Micro-benchmark of the renderer: ``vipose-bench-render``.
+
+Renders 1 and 5 built-in objects at 640x480 (a camera frame) and at the
+network's crop resolutions 240x320 and 120x160 (intrinsics scaled from the
+frame's), shaded (``render``) and unshaded (``render_masks``), with and without
+visibility masks, and prints the median and 90th percentile time per call.
+A benchmark, not a test: numbers depend on the machine (Mesa llvmpipe on CPU).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from .builtin_objects import BUILTIN_OBJECTS, builtin_model
+from .renderer import Renderer
+
+# VIPose's camera: 640x480; fx = fy = 600 is close to the YCB-Video cameras.
+FRAME_K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+SIZES = ((640, 480, "frame"), (320, 240, "crop"), (160, 120, "crop"))
+
+
+def scaled_intrinsics(K: np.ndarray, scale: float) -> np.ndarray:
+    """K for the same view resampled by ``scale`` (pixel centres at integers)."""
+    out = K.astype(np.float64).copy()
+    out[0, 0] *= scale
+    out[1, 1] *= scale
+    out[:2, 2] = (K[:2, 2] + 0.5) * scale - 0.5
+    return out
+
+
+def scene(n_objects: int) -> list[tuple[object, np.ndarray]]:
+    """Built-in objects in a row 0.6-0.8 m in front of the camera, turned to show
+    two faces each; with 5 they overlap a little, as on a table."""
+    objects = []
+    for i, name in enumerate(BUILTIN_OBJECTS[:n_objects]):
+        angle = 2.6 + 0.4 * i
+        c, s = np.cos(angle), np.sin(angle)
+        T = np.eye(4)
+        T[:3, :3] = [[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]]
+        x = 0.0 if n_objects == 1 else -0.24 + 0.12 * i
+        T[:3, 3] = (x, 0.02 * (i % 2), 0.6 + 0.05 * i)
+        objects.append((builtin_model(name), T))
+    return objects
+
+
+def time_calls(fn: Callable[[], object], repeats: int, warmup: int) -> np.ndarray:
+    for _ in range(warmup):
+        fn()
+    times = np.empty(repeats)
+    for i in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times[i] = time.perf_counter() - start
+    return times * 1e3
+
+
+def run(repeats: int, warmup: int) -> tuple[list[dict], dict]:
+    rows: list[dict] = []
+    with Renderer() as renderer:
+        info = renderer.gl_info()
+        for width, height, kind in SIZES:
+            K = scaled_intrinsics(FRAME_K, width / 640)
+            for n in (1, 5):
+                objects = scene(n)
+                for mode in ("render", "render_masks"):
+                    for visibility in (False, True):
+                        call = getattr(renderer, mode)
+
+                        def fn(call=call, objects=objects, K=K, w=width, h=height,
+                               v=visibility) -> object:
+                            return call(objects, K, w, h, visibility=v)
+
+                        ms = time_calls(fn, repeats, warmup)
+                        rows.append({
+                            "size": f"{width}x{height}", "kind": kind, "objects": n,
+                            "mode": mode, "visibility": visibility,
+                            "median_ms": float(np.median(ms)),
+                            "p90_ms": float(np.percentile(ms, 90)),
+                            "repeats": repeats,
+                        })
+    meta = {
+        "gl": info, "python": sys.version.split()[0], "machine": platform.machine(),
+        "cpus": os.cpu_count(), "faces": {m.name: m.n_faces for m, _ in scene(5)},
+    }
+    return rows, meta
+
+
+def format_table(rows: Sequence[dict]) -> str:
+    header = f"{'size':>8} {'kind':>5} {'obj':>3} {'mode':>12} {'vis':>3} " \
+             f"{'median ms':>9} {'p90 ms':>7} {'calls/s':>7}"
+    lines = [header, "-" * len(header)]
+    for r in rows:
+        lines.append(
+            f"{r['size']:>8} {r['kind']:>5} {r['objects']:>3} {r['mode']:>12} "
+            f"{'yes' if r['visibility'] else 'no':>3} {r['median_ms']:9.2f} {r['p90_ms']:7.2f} "
+            f"{1000.0 / r['median_ms']:7.0f}"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="vipose-bench-render",
+        description="Time the renderer on built-in objects: frame and crop sizes, "
+        "1 and 5 objects, shaded or masks only, with and without visibility.",
+    )
+    parser.add_argument("--repeats", type=int, default=50, help="timed calls per row")
+    parser.add_argument("--warmup", type=int, default=5, help="untimed calls per row first")
+    parser.add_argument("--json", metavar="OUT", help="also write the results as JSON here")
+    args = parser.parse_args(argv)
+    if args.repeats < 1 or args.warmup < 0:
+        parser.error("--repeats must be >= 1 and --warmup >= 0")
+    rows, meta = run(args.repeats, args.warmup)
+    gl = meta["gl"]
+    print(f"renderer: {gl['renderer']} ({gl['version']}), {meta['cpus']} CPUs; "
+          f"faces per object: {meta['faces']}")
+    print(format_table(rows))
+    if args.json:
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

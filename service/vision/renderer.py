@@ -1,0 +1,661 @@
+"""Offscreen rendering of object models at given poses: RGB, depth, per-object masks.
+
+Headless on EGL (Mesa llvmpipe without a GPU, no display needed). One
+:class:`Renderer` owns one GL context and draws any image size into it; the
+tracker renders straight into a crop window at network resolution by passing
+the crop's intrinsics, the scene synthesizer renders whole frames.
+
+Conventions (the project's, see DESIGN.md):
+
+* Poses are ``T_co`` (object -> OpenCV camera: x right, y down, z forward),
+  4x4 float64, metres. pyrender's camera is OpenGL (y up, z backward); the only
+  conversion is :func:`_to_pyrender` (poses and intrinsics).
+* ``K`` is the 3x3 OpenCV intrinsic matrix with pixel centres at integer
+  coordinates: a point projecting to ``(u, v)`` is drawn at column ``round(u)``,
+  row ``round(v)``. OpenGL puts pixel centres at +0.5, so pyrender's
+  IntrinsicsCamera taken verbatim draws everything half a pixel up and left of
+  where OpenCV projects it (measured: -0.50 px in u and v); ``_to_pyrender``
+  shifts the principal point by +0.5 px to undo it.
+
+Threads: a GL context can be current in one thread at a time. A Renderer makes
+its context current for each call and releases it afterwards, and a lock
+serialises calls, so it may be created in one thread and used in another; for
+parallel rendering use one Renderer per thread (GPU buffers are per context, so
+each renderer uploads its own copy of each mesh).
+
+Implementation notes (pyrender 0.1.45; timings on 2 CPU cores, Mesa llvmpipe):
+
+* pyrender's offscreen framebuffer is 4x multisampled, which about halves the
+  speed on llvmpipe. ``_GLRenderer`` draws into single-sample framebuffers (no
+  anti-aliasing: mask edges are exact) with a 32-bit float depth buffer, and
+  reads back only what a pass needs, straight from the framebuffer drawn into.
+* One framebuffer per image size is kept (LRU, ``size_cache``), so alternating
+  frames and crops does not reallocate; on llvmpipe that saves at most ~1 ms
+  per size switch (allocation is cheap there), more on drivers that stall.
+* Meshes are uploaded once per ``render_key`` and stay in the persistent scene,
+  hidden when unused (pyrender frees the buffers of any mesh that leaves the
+  scene); visible ones are drawn nearest first so the depth test culls early.
+* Masks: with one object the mask is where depth was written (no extra pass);
+  with several, one flat-colour (SEG) pass labels the front-most object per
+  pixel (~1 ms at 640x480). Unoccluded masks for ``visibility`` come from one
+  more flat pass with depth testing off and the colour logic op OR, each object
+  writing its own bit, so all objects' silhouettes (24 per pass) arrive at once:
+  5 objects at 640x480 cost ~2-3 ms that way against ~5 ms for one pass each.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import threading  # noqa: E402
+from collections import OrderedDict  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+
+import numpy as np  # noqa: E402
+import pyrender  # noqa: E402
+from OpenGL import EGL, GL  # noqa: E402
+from pyrender.constants import RenderFlags  # noqa: E402
+
+from .meshes import ObjectModel, render_arrays  # noqa: E402
+
+__all__ = ["Light", "RenderResult", "Renderer", "RenderError"]
+
+# Up to 255 objects per scene: labels are read back as one byte per pixel.
+MAX_OBJECTS = 255
+# Objects per union (unoccluded-mask) pass: one bit each in 8-bit R, G and B.
+_UNION_BITS = 24
+
+
+class RenderError(RuntimeError):
+    """Rendering failed or was asked for something it cannot do."""
+
+
+@dataclass(frozen=True)
+class Light:
+    """Scene lighting: one directional light plus uniform ambient light.
+
+    Attributes:
+        intensity: directional light intensity (pyrender units; the default with
+            ``ambient`` renders a surface facing the camera close to its albedo).
+        direction: direction the light travels, in the camera frame (OpenCV axes);
+            (0, 0, 1) shines from the camera along its optical axis.
+        colour: RGB of the directional light, each in [0, 1].
+        ambient: ambient light intensity, the same for R, G and B.
+    """
+
+    intensity: float = 2.0
+    direction: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    colour: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    ambient: float = 0.3
+
+
+@dataclass
+class RenderResult:
+    """What :meth:`Renderer.render` draws. Images are row-major, (height, width).
+
+    Attributes:
+        rgb: uint8 (H, W, 3) RGB, black background; None from ``render_masks``.
+        depth: float32 (H, W) z in the camera frame, metres; 0 where nothing is.
+        labels: uint8 (H, W): 0 background, i + 1 where object i is front-most.
+        masks: per object, bool (H, W): its visible (not occluded) pixels.
+        full_masks: with ``visibility``: per object, bool (H, W), the object alone.
+        visible_fraction: with ``visibility``: per object, visible pixels over
+            unoccluded pixels; 0.0 for an object that covers no pixel.
+    """
+
+    rgb: np.ndarray | None
+    depth: np.ndarray
+    labels: np.ndarray
+    masks: list[np.ndarray]
+    full_masks: list[np.ndarray] | None = None
+    visible_fraction: list[float] | None = None
+
+
+# --------------------------------------------------------------------------- conventions
+
+# OpenCV camera axes -> OpenGL camera axes: flip y and z.
+_CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def _to_pyrender(
+    K: np.ndarray, poses: Sequence[np.ndarray]
+) -> tuple[tuple[float, float, float, float], list[np.ndarray]]:
+    """The one place where OpenCV conventions become pyrender's.
+
+    The pyrender camera sits at the world origin with identity pose, so a pose in
+    its world is a pose in the OpenGL camera frame: ``T_gl = diag(1,-1,-1,1) T_cv``.
+    The principal point moves by +0.5 px because OpenGL samples pixel (i, j) at
+    window coordinate (i + 0.5, j + 0.5) where OpenCV puts it at (i, j).
+
+    Returns:
+        (fx, fy, cx, cy) for pyrender's IntrinsicsCamera, and the converted poses.
+    """
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    return (fx, fy, cx + 0.5, cy + 0.5), [_CV_TO_GL @ pose for pose in poses]
+
+
+def _light_pose(direction: Sequence[float]) -> np.ndarray:
+    """Pose (camera frame, OpenCV) of a pyrender directional light travelling along
+    ``direction``. pyrender lights shine along their local -z axis."""
+    d = np.asarray(direction, dtype=np.float64)
+    norm = np.linalg.norm(d)
+    if not np.isfinite(norm) or norm == 0:
+        raise RenderError(f"light direction must be a non-zero finite vector, got {direction}")
+    z = -d / norm
+    helper = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x)
+    pose = np.eye(4)
+    pose[:3, 0], pose[:3, 1], pose[:3, 2] = x, np.cross(z, x), z
+    return pose
+
+
+# --------------------------------------------------------------------------- GL back end
+
+
+class _GLRenderer(pyrender.Renderer):
+    """pyrender's Renderer with single-sample framebuffers (one per size) and lean reads.
+
+    ``read`` selects what the next forward pass returns (see ``_read_main_framebuffer``).
+    Overrides pyrender 0.1.45's private framebuffer methods; pyrender calls them only
+    for OFFSCREEN renders, which is all this module does.
+    """
+
+    def __init__(self, width: int, height: int, max_sizes: int = 4) -> None:
+        super().__init__(width, height)
+        self._fbos: OrderedDict[tuple[int, int], tuple[int, int, int]] = OrderedDict()
+        self._max_sizes = max_sizes
+        self.read: tuple[str, ...] = ("rgb", "depth")
+        # Union pass: no depth test and colour logic op OR, so that with SEG colours
+        # 1 << k every pixel collects the bits of all objects that cover it.
+        self.union = False
+
+    def _configure_forward_pass_viewport(self, flags) -> None:
+        super()._configure_forward_pass_viewport(flags)
+        if self.union:
+            GL.glDisable(GL.GL_DEPTH_TEST)
+            GL.glEnable(GL.GL_COLOR_LOGIC_OP)
+            GL.glLogicOp(GL.GL_OR)
+
+    def _sorted_mesh_nodes(self, scene):
+        """Visible mesh nodes, nearest first.
+
+        Cached but unused meshes stay in the scene, hidden, so that their GPU
+        buffers live on; skip them here rather than sort them every pass. All
+        materials are opaque, so front-to-back order (which lets the depth test
+        drop hidden fragments before shading) is correct, unlike pyrender's
+        back-to-front order for blending.
+        """
+        nodes = [node for node in scene.mesh_nodes if node.mesh.is_visible]
+        return sorted(nodes, key=lambda node: float(np.linalg.norm(node.matrix[:3, 3])))
+
+    def _configure_main_framebuffer(self) -> None:
+        size = (self.viewport_width, self.viewport_height)
+        fbo = self._fbos.get(size)
+        if fbo is None:
+            while len(self._fbos) >= self._max_sizes:
+                _delete_fbo(self._fbos.popitem(last=False)[1])
+            fbo = self._fbos[size] = _create_fbo(*size)
+        self._fbos.move_to_end(size)
+        # pyrender draws into *_ms and reads *_main: with no multisampling they are one.
+        self._main_fb = self._main_fb_ms = fbo[0]
+        self._main_cb = self._main_cb_ms = fbo[1]
+        self._main_db = self._main_db_ms = fbo[2]
+        self._main_fb_dims = size
+
+    def _delete_main_framebuffer(self) -> None:
+        for fbo in self._fbos.values():
+            _delete_fbo(fbo)
+        self._fbos.clear()
+        self._main_fb = self._main_fb_ms = None
+        self._main_cb = self._main_cb_ms = None
+        self._main_db = self._main_db_ms = None
+        self._main_fb_dims = (None, None)
+
+    def _read_main_framebuffer(self, scene, flags) -> dict[str, np.ndarray]:
+        """Read back only what ``self.read`` names: "rgb" (H, W, 3 uint8), "red"
+        (H, W uint8, the SEG label channel), "depth" (H, W raw window depth in
+        [0, 1], float32). Rows come top-first (GL's are bottom-first)."""
+        if self.union:
+            GL.glDisable(GL.GL_COLOR_LOGIC_OP)
+        width, height = self._main_fb_dims
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+        out: dict[str, np.ndarray] = {}
+        formats = {
+            "rgb": (GL.GL_RGB, GL.GL_UNSIGNED_BYTE, np.uint8, (height, width, 3)),
+            "red": (GL.GL_RED, GL.GL_UNSIGNED_BYTE, np.uint8, (height, width)),
+            "depth": (GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT, np.float32, (height, width)),
+        }
+        for name in self.read:
+            gl_format, gl_type, dtype, shape = formats[name]
+            buffer = GL.glReadPixels(0, 0, width, height, gl_format, gl_type)
+            out[name] = np.frombuffer(buffer, dtype=dtype).reshape(shape)[::-1]
+        return out
+
+
+def _create_fbo(width: int, height: int) -> tuple[int, int, int]:
+    colour, depth = GL.glGenRenderbuffers(2)
+    GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, colour)
+    GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_RGBA8, width, height)
+    GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, depth)
+    GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, GL.GL_DEPTH_COMPONENT32F, width, height)
+    fb = GL.glGenFramebuffers(1)
+    GL.glBindFramebuffer(GL.GL_DRAW_FRAMEBUFFER, fb)
+    GL.glFramebufferRenderbuffer(
+        GL.GL_DRAW_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, GL.GL_RENDERBUFFER, colour
+    )
+    GL.glFramebufferRenderbuffer(
+        GL.GL_DRAW_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, GL.GL_RENDERBUFFER, depth
+    )
+    status = GL.glCheckFramebufferStatus(GL.GL_DRAW_FRAMEBUFFER)
+    if status != GL.GL_FRAMEBUFFER_COMPLETE:
+        raise RenderError(f"could not create a {width}x{height} framebuffer (status {status})")
+    return int(fb), int(colour), int(depth)
+
+
+def _delete_fbo(fbo: tuple[int, int, int]) -> None:
+    GL.glDeleteFramebuffers(1, [fbo[0]])
+    GL.glDeleteRenderbuffers(2, [fbo[1], fbo[2]])
+
+
+class _Context:
+    """An EGL context with its renderer (what pyrender's OffscreenRenderer wraps).
+
+    pyrender's EGLPlatform is used to pick the device and create the context, but
+    not to release or delete it: its ``make_uncurrent`` does nothing (the context
+    would stay bound to the thread that last rendered, and another thread's
+    ``eglMakeCurrent`` then fails with EGL_BAD_ACCESS), and its ``delete_context``
+    calls ``eglTerminate`` on the display, which is shared by every context of
+    the process, so closing one renderer would break all others (EGL_BAD_DISPLAY).
+    """
+
+    def __init__(self, width: int, height: int, size_cache: int = 4) -> None:
+        from pyrender.platforms import egl
+
+        device = egl.get_device_by_index(int(os.environ.get("EGL_DEVICE_ID", "0")))
+        platform = egl.EGLPlatform(width, height, device=device)
+        platform.init_context()
+        self._display, self._context = platform._egl_display, platform._egl_context
+        # Disarm it: its __del__ would call delete_context, i.e. eglTerminate.
+        platform._egl_display = platform._egl_context = None
+        self.acquire()
+        try:
+            self.gl = _GLRenderer(width, height, max_sizes=size_cache)
+        finally:
+            self.release()
+
+    def acquire(self) -> None:
+        if not EGL.eglMakeCurrent(self._display, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE,
+                                  self._context):
+            raise RenderError("eglMakeCurrent failed: is this renderer in use in another thread?")
+
+    def release(self) -> None:
+        EGL.eglMakeCurrent(self._display, EGL.EGL_NO_SURFACE, EGL.EGL_NO_SURFACE,
+                           EGL.EGL_NO_CONTEXT)
+
+    def delete(self) -> None:
+        self.acquire()
+        try:
+            self.gl.delete()
+        finally:
+            self.release()
+            EGL.eglDestroyContext(self._display, self._context)
+
+
+# --------------------------------------------------------------------------- renderer
+
+
+@dataclass
+class _CachedMesh:
+    mesh: pyrender.Mesh
+    nodes: list[pyrender.Node]  # nodes[0] stays in the scene while cached
+
+
+class Renderer:
+    """Renders object models into images of any size with OpenCV intrinsics.
+
+    Args:
+        znear, zfar: clipping distances, metres (depth resolution is best near
+            ``znear``; 0.01 m gives sub-millimetre depth steps out to several m).
+        mesh_cache_size: most object meshes kept uploaded (LRU by render key).
+        size_cache: most image sizes whose framebuffers are kept.
+
+    The GL context is created on first use. Use as a context manager, or call
+    :meth:`close`, to free it deterministically.
+    """
+
+    def __init__(
+        self,
+        *,
+        znear: float = 0.01,
+        zfar: float = 20.0,
+        mesh_cache_size: int = 64,
+        size_cache: int = 4,
+    ) -> None:
+        if not 0 < znear < zfar:
+            raise RenderError(f"need 0 < znear < zfar, got znear={znear}, zfar={zfar}")
+        self.znear, self.zfar = float(znear), float(zfar)
+        if mesh_cache_size < 1 or size_cache < 1:
+            raise RenderError("mesh_cache_size and size_cache must be >= 1")
+        self._cache_size = int(mesh_cache_size)
+        self._size_cache = int(size_cache)
+        self._ctx: _Context | None = None
+        self._lock = threading.Lock()
+        self._closed = False
+        self._meshes: OrderedDict[str, _CachedMesh] = OrderedDict()
+        self.uploads = 0  # meshes uploaded so far (cache misses), for tests and stats
+        self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0] * 3)
+        self._camera = pyrender.IntrinsicsCamera(
+            fx=1.0, fy=1.0, cx=0.0, cy=0.0, znear=self.znear, zfar=self.zfar
+        )
+        self._scene.add(self._camera, pose=np.eye(4))
+        self._light = pyrender.DirectionalLight(color=np.ones(3), intensity=1.0)
+        self._light_node = self._scene.add(self._light, pose=np.eye(4))
+
+    # ------------------------------------------------------------------ public API
+
+    def render(
+        self,
+        objects: Sequence[tuple[ObjectModel, np.ndarray]],
+        K: np.ndarray,
+        width: int,
+        height: int,
+        *,
+        light: Light | None = None,
+        visibility: bool = False,
+    ) -> RenderResult:
+        """Render the objects (model, ``T_co``) with shading: RGB, depth, masks.
+
+        Args:
+            objects: (model, T_co) pairs; the same model may appear several times.
+            K: (3, 3) OpenCV intrinsics of the output image, pixels.
+            width, height: output size, pixels.
+            light: lighting; default ``Light()`` (light from the camera + ambient).
+            visibility: also render each object alone for ``full_masks`` and
+                ``visible_fraction`` (one extra flat pass per object).
+        """
+        return self._run(objects, K, width, height, light or Light(), True, visibility)
+
+    def render_masks(
+        self,
+        objects: Sequence[tuple[ObjectModel, np.ndarray]],
+        K: np.ndarray,
+        width: int,
+        height: int,
+        *,
+        visibility: bool = False,
+    ) -> RenderResult:
+        """Like :meth:`render` without shading (``rgb`` is None): depth, labels, masks,
+        and with ``visibility`` the unoccluded masks and visible fractions."""
+        return self._run(objects, K, width, height, None, False, visibility)
+
+    def close(self) -> None:
+        """Free the GL context and every uploaded mesh. Idempotent."""
+        with self._lock:
+            self._closed = True
+            if self._ctx is not None:
+                ctx, self._ctx = self._ctx, None
+                ctx.delete()
+            self._meshes.clear()
+
+    def __enter__(self) -> Renderer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def gl_info(self) -> dict[str, str]:
+        """GL vendor, renderer and version strings (e.g. Mesa llvmpipe without a GPU)."""
+        with self._lock:
+            if self._closed:
+                raise RenderError("renderer is closed")
+            if self._ctx is None:
+                self._ctx = _Context(1, 1, self._size_cache)
+            self._ctx.acquire()
+            try:
+                return {
+                    key: GL.glGetString(name).decode(errors="replace")
+                    for key, name in (("vendor", GL.GL_VENDOR), ("renderer", GL.GL_RENDERER),
+                                      ("version", GL.GL_VERSION))
+                }
+            finally:
+                self._ctx.release()
+
+    @property
+    def cached_meshes(self) -> int:
+        """Number of meshes currently uploaded."""
+        return len(self._meshes)
+
+    # ------------------------------------------------------------------ passes
+
+    def _run(
+        self,
+        objects: Sequence[tuple[ObjectModel, np.ndarray]],
+        K: np.ndarray,
+        width: int,
+        height: int,
+        light: Light | None,
+        shaded: bool,
+        visibility: bool,
+    ) -> RenderResult:
+        K, poses, width, height = _check_inputs(objects, K, width, height)
+        with self._lock:
+            if self._closed:
+                raise RenderError("renderer is closed")
+            if self._ctx is None:
+                self._ctx = _Context(width, height, self._size_cache)
+            ctx = self._ctx
+            ctx.acquire()
+            try:
+                nodes = self._prepare_scene([m for m, _ in objects], K, poses, width, height)
+                if light is not None:
+                    self._set_light(light)
+                return self._passes(ctx.gl, nodes, shaded, visibility)
+            finally:
+                self._release_extra_nodes()
+                ctx.release()
+
+    def _passes(
+        self, gl: _GLRenderer, nodes: list[pyrender.Node], shaded: bool, visibility: bool
+    ) -> RenderResult:
+        rgb = None
+        if shaded:
+            gl.read = ("rgb", "depth")
+            out = gl.render(self._scene, RenderFlags.OFFSCREEN)
+            rgb, raw_depth = out["rgb"], out["depth"]
+        if len(nodes) <= 1 and shaded:
+            # One object: its mask is where anything was drawn; no extra pass.
+            labels = (raw_depth < 1.0).astype(np.uint8)
+        else:
+            gl.read = ("red", "depth") if not shaded else ("red",)
+            seg = {node: (i + 1, 0, 0) for i, node in enumerate(nodes)}
+            out = gl.render(self._scene, RenderFlags.OFFSCREEN | RenderFlags.SEG, seg)
+            labels = out["red"]
+            if not shaded:
+                raw_depth = out["depth"]
+        masks = [labels == i + 1 for i in range(len(nodes))]
+        result = RenderResult(
+            rgb=np.ascontiguousarray(rgb) if rgb is not None else None,
+            depth=self._linear_depth(raw_depth),
+            labels=np.ascontiguousarray(labels),
+            masks=masks,
+        )
+        if visibility:
+            result.full_masks = self._full_masks(gl, nodes, masks)
+            result.visible_fraction = [
+                _fraction(np.count_nonzero(m), np.count_nonzero(f))
+                for m, f in zip(masks, result.full_masks, strict=True)
+            ]
+        return result
+
+    def _full_masks(
+        self,
+        gl: _GLRenderer,
+        nodes: list[pyrender.Node],
+        masks: list[np.ndarray],
+    ) -> list[np.ndarray]:
+        """Each object's unoccluded silhouette, 24 objects per pass (8 bits x RGB).
+
+        One pass per object would cost ~1.5 ms each at 640x480; OR-ing one bit per
+        object into the colour buffer with depth testing off gives them all at once.
+        """
+        if len(nodes) == 1:
+            return [masks[0].copy()]  # nothing can occlude a lone object
+        full: list[np.ndarray] = []
+        gl.union = True
+        try:
+            for start in range(0, len(nodes), _UNION_BITS):
+                group = nodes[start : start + _UNION_BITS]
+                seg = {}
+                for k, node in enumerate(group):
+                    colour = [0, 0, 0]
+                    colour[k // 8] = 1 << (k % 8)
+                    seg[node] = colour
+                # Up to 8 objects fit in the red channel: read one byte per pixel.
+                gl.read = ("red",) if len(group) <= 8 else ("rgb",)
+                out = gl.render(self._scene, RenderFlags.OFFSCREEN | RenderFlags.SEG, seg)
+                channels = [out["red"]] if "red" in out else [
+                    np.ascontiguousarray(out["rgb"][..., c]) for c in range(3)
+                ]
+                full.extend(
+                    (channels[k // 8] & np.uint8(1 << (k % 8))) != 0 for k in range(len(group))
+                )
+        finally:
+            gl.union = False
+        return full
+
+    def _linear_depth(self, raw: np.ndarray) -> np.ndarray:
+        """Window depth in [0, 1] -> camera z in metres (0 where nothing was drawn)."""
+        n, f = self.znear, self.zfar
+        # Inverse of OpenGL's perspective depth, z = 2nf / (f + n - (2d - 1)(f - n)),
+        # simplified; float32 throughout (float64 would double the cost).
+        z = np.float32(n * f) / (np.float32(f) - raw * np.float32(f - n))
+        z[raw >= 1.0] = 0.0
+        return z
+
+    # ------------------------------------------------------------------ scene state
+
+    def _prepare_scene(
+        self,
+        models: list[ObjectModel],
+        K: np.ndarray,
+        poses: list[np.ndarray],
+        width: int,
+        height: int,
+    ) -> list[pyrender.Node]:
+        intrinsics, gl_poses = _to_pyrender(K, poses)
+        cam = self._camera
+        cam.fx, cam.fy, cam.cx, cam.cy = intrinsics
+        gl = self._ctx.gl
+        gl.viewport_width, gl.viewport_height = width, height
+        used: dict[str, int] = {}
+        nodes = []
+        for model, gl_pose in zip(models, gl_poses, strict=True):
+            entry = self._entry(model)
+            k = used.get(model.render_key, 0)
+            used[model.render_key] = k + 1
+            if k == len(entry.nodes):
+                # The same model twice in one scene: another node, same GPU buffers.
+                entry.nodes.append(self._scene.add(entry.mesh, pose=gl_pose))
+            node = entry.nodes[k]
+            self._scene.set_pose(node, gl_pose)
+            nodes.append(node)
+        for key, entry in self._meshes.items():
+            entry.mesh.is_visible = key in used
+        return nodes
+
+    def _entry(self, model: ObjectModel) -> _CachedMesh:
+        entry = self._meshes.get(model.render_key)
+        if entry is not None:
+            self._meshes.move_to_end(model.render_key)
+            return entry
+        mesh = _pyrender_mesh(model)
+        entry = _CachedMesh(mesh, [self._scene.add(mesh)])
+        self._meshes[model.render_key] = entry
+        self.uploads += 1
+        while len(self._meshes) > self._cache_size:
+            # A mesh no node refers to is freed on the GPU at the next render.
+            _, old = self._meshes.popitem(last=False)
+            for node in old.nodes:
+                self._scene.remove_node(node)
+        return entry
+
+    def _release_extra_nodes(self) -> None:
+        for entry in self._meshes.values():
+            while len(entry.nodes) > 1:
+                self._scene.remove_node(entry.nodes.pop())
+
+    def _set_light(self, light: Light) -> None:
+        _, (pose,) = _to_pyrender(np.eye(3), [_light_pose(light.direction)])
+        self._scene.set_pose(self._light_node, pose)
+        self._light.intensity = float(light.intensity)
+        self._light.color = np.asarray(light.colour, dtype=np.float64)
+        self._scene.ambient_light = np.full(3, float(light.ambient))
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _pyrender_mesh(model: ObjectModel) -> pyrender.Mesh:
+    """GPU-side mesh of the model's render mesh: opaque, matte, sharp creases kept."""
+    arrays = render_arrays(model.render_mesh)
+    colours = None
+    if arrays.colours is not None:
+        # pyrender decodes texels from sRGB but multiplies vertex colours in as if
+        # linear; decode them here so that both kinds of colour look alike.
+        colours = np.ones((len(arrays.colours), 4), dtype=np.float32)
+        colours[:, :3] = _srgb_to_linear(arrays.colours[:, :3] / 255.0)
+    material = pyrender.MetallicRoughnessMaterial(
+        # pyrender marks trimesh materials BLEND (transparent), which turns on
+        # blending and back-to-front sorting for nothing: these objects are opaque.
+        alphaMode="OPAQUE",
+        baseColorFactor=arrays.colour_factor,
+        baseColorTexture=arrays.texture,
+        metallicFactor=0.0,
+        roughnessFactor=0.9,
+    )
+    primitive = pyrender.Primitive(
+        positions=arrays.positions,
+        normals=arrays.normals,
+        texcoord_0=arrays.uv,
+        color_0=colours,
+        material=material,
+    )
+    return pyrender.Mesh(primitives=[primitive])
+
+
+def _fraction(visible: int, unoccluded: int) -> float:
+    return float(visible) / float(unoccluded) if unoccluded else 0.0
+
+
+def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _check_inputs(
+    objects: Sequence[tuple[ObjectModel, np.ndarray]],
+    K: np.ndarray,
+    width: int,
+    height: int,
+) -> tuple[np.ndarray, list[np.ndarray], int, int]:
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise RenderError(f"K must be a finite 3x3 matrix with fx, fy > 0, got {K!r}")
+    if int(width) != width or int(height) != height or width < 1 or height < 1:
+        raise RenderError(f"width and height must be positive integers, got {width}x{height}")
+    if len(objects) > MAX_OBJECTS:
+        raise RenderError(f"at most {MAX_OBJECTS} objects per render, got {len(objects)}")
+    poses = []
+    for i, item in enumerate(objects):
+        model, pose = item
+        if not isinstance(model, ObjectModel):
+            raise RenderError(f"objects[{i}][0] is not an ObjectModel: {type(model).__name__}")
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+            raise RenderError(f"objects[{i}] pose must be a finite 4x4 matrix")
+        poses.append(pose)
+    return K, poses, int(width), int(height)

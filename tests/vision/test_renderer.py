@@ -1,0 +1,293 @@
+"""Offscreen renderer: pixel conventions, depth, masks, occlusion, caching, memory."""
+
+from __future__ import annotations
+
+import resource
+import threading
+from collections.abc import Iterator
+
+import cv2
+import numpy as np
+import pytest
+import trimesh
+
+from vipose.service.vision.meshes import ObjectModel, model_from_trimesh
+from vipose.service.vision.renderer import Light, Renderer, RenderError
+
+pytestmark = pytest.mark.render
+
+W, H = 640, 480
+K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+
+
+def _model(mesh: trimesh.Trimesh, key: str, rgb=None) -> ObjectModel:
+    if rgb is not None:
+        mesh.visual.vertex_colors = (*rgb, 255)
+    return model_from_trimesh(mesh, name=key, content_hash=key.encode().hex().ljust(64, "0"))
+
+
+def _pose(t=(0.0, 0.0, 0.5), rotvec=(0.0, 0.0, 0.0)) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rotvec, dtype=np.float64))[0]
+    T[:3, 3] = t
+    return T
+
+
+def _project(points: np.ndarray, T: np.ndarray, K: np.ndarray = K) -> np.ndarray:
+    cam = points @ T[:3, :3].T + T[:3, 3]
+    uv = cam @ K.T
+    return uv[:, :2] / uv[:, 2:]
+
+
+@pytest.fixture(scope="module")
+def renderer() -> Iterator[Renderer]:
+    with Renderer() as r:
+        yield r
+
+
+@pytest.fixture(scope="module")
+def box() -> ObjectModel:
+    return _model(trimesh.creation.box((0.1, 0.08, 0.06)), "box", rgb=(200, 200, 200))
+
+
+@pytest.fixture(scope="module")
+def red_sphere() -> ObjectModel:
+    return _model(trimesh.creation.icosphere(3, radius=0.04), "red", rgb=(210, 20, 20))
+
+
+# ---------------------------------------------------------------------------- geometry
+
+
+@pytest.mark.parametrize("shape", ["box", "sphere"])
+def test_mask_matches_projected_convex_hull(renderer: Renderer, shape: str) -> None:
+    mesh = (trimesh.creation.box((0.1, 0.08, 0.06)) if shape == "box"
+            else trimesh.creation.icosphere(3, radius=0.05))
+    model = _model(mesh, f"hull-{shape}")
+    T = _pose((0.03, -0.02, 0.45), (0.4, -0.7, 0.2))
+    mask = renderer.render([(model, T)], K, W, H).masks[0]
+    uv = _project(np.asarray(model.render_mesh.vertices), T)
+    hull = cv2.convexHull(np.round(uv * 16).astype(np.int32))
+    expected = np.zeros((H, W), np.uint8)
+    # shift=4: sub-pixel vertices; pixel centres are at integer coordinates in both.
+    cv2.fillConvexPoly(expected, hull, 1, lineType=cv2.LINE_8, shift=4)
+    expected = expected.astype(bool)
+    iou = (mask & expected).sum() / (mask | expected).sum()
+    assert iou > 0.97, iou
+
+
+def test_depth_of_face_on_box(renderer: Renderer, box: ObjectModel) -> None:
+    d = 0.6
+    result = renderer.render([(box, _pose((0.0, 0.0, d)))], K, W, H)
+    # The box is 0.06 m deep along z: its front face is at d - 0.03.
+    assert abs(result.depth[240, 320] - (d - 0.03)) < 1e-3
+    assert result.depth.dtype == np.float32
+    assert result.depth[0, 0] == 0.0
+    assert np.all(result.depth[result.masks[0]] > 0)
+
+
+def test_subpixel_convention_square_with_quarter_pixel_edges(renderer: Renderer) -> None:
+    """A square whose projected edges sit at .25 / .75: with the OpenCV convention
+    (pixel centres at integers) it covers columns 101..119 and rows 201..219, so its
+    mask centroid is its projected centre. Half a pixel off would add a column."""
+    side_px, centre = 19.5, (110.0, 210.0)
+    z, f = 1.0, 600.0
+    square = _model(trimesh.creation.box((side_px * z / f, side_px * z / f, 1e-3)), "square")
+    T = _pose(((centre[0] - 319.5) * z / f, (centre[1] - 239.5) * z / f, z))
+    mask = renderer.render_masks([(square, T)], K, W, H).masks[0]
+    rows, cols = np.nonzero(mask)
+    assert (cols.min(), cols.max(), rows.min(), rows.max()) == (101, 119, 201, 219)
+    assert abs(cols.mean() - centre[0]) < 0.25 and abs(rows.mean() - centre[1]) < 0.25
+
+
+def test_subpixel_convention_random_positions(renderer: Renderer) -> None:
+    square = _model(trimesh.creation.box((0.02, 0.02, 1e-3)), "square-2")
+    rng = np.random.default_rng(3)
+    errors = []
+    for _ in range(30):
+        u, v = rng.uniform(60, 580), rng.uniform(60, 420)
+        T = _pose(((u - 319.5) / 600.0, (v - 239.5) / 600.0, 1.0))
+        rows, cols = np.nonzero(renderer.render_masks([(square, T)], K, W, H).masks[0])
+        errors.append((cols.mean() - u, rows.mean() - v))
+    errors = np.asarray(errors)
+    # Each 12 px square is quantised (|error| < 0.5); on average there is no bias.
+    assert np.abs(errors).max() < 0.5
+    assert np.abs(errors.mean(axis=0)).max() < 0.1, errors.mean(axis=0)
+
+
+def test_render_into_crop_equals_crop_of_full_render(renderer: Renderer, box: ObjectModel) -> None:
+    T = _pose((0.02, 0.01, 0.5), (0.3, 0.5, 0.1))
+    full = renderer.render([(box, T)], K, W, H)
+    x0, y0, w, h = 250, 170, 160, 120
+    K_crop = K.copy()
+    K_crop[0, 2] -= x0
+    K_crop[1, 2] -= y0
+    crop = renderer.render([(box, T)], K_crop, w, h)
+    window = full.masks[0][y0:y0 + h, x0:x0 + w]
+    assert (crop.masks[0] != window).sum() <= 2
+    assert np.abs(crop.depth - full.depth[y0:y0 + h, x0:x0 + w]).max() < 1e-4
+
+
+def test_half_resolution_intrinsics(renderer: Renderer, box: ObjectModel) -> None:
+    T = _pose((0.0, 0.0, 0.5), (0.2, 0.3, 0.0))
+    full = renderer.render([(box, T)], K, W, H).masks[0].sum()
+    K_half = K.copy()
+    K_half[:2] *= 0.5
+    K_half[:2, 2] = (K[:2, 2] + 0.5) * 0.5 - 0.5  # pixel-centre-aware rescale
+    half = renderer.render([(box, T)], K_half, W // 2, H // 2).masks[0].sum()
+    assert half * 4 == pytest.approx(full, rel=0.03)
+
+
+# ---------------------------------------------------------------------------- colour
+
+
+def test_background_black_and_red_mesh_red(renderer: Renderer, red_sphere: ObjectModel) -> None:
+    result = renderer.render([(red_sphere, _pose())], K, W, H)
+    rgb, mask = result.rgb, result.masks[0]
+    assert rgb.dtype == np.uint8 and rgb.shape == (H, W, 3)
+    assert rgb.flags.writeable and result.depth.flags.writeable  # callers own them
+    assert np.all(rgb[~mask] == 0)
+    r, g, b = rgb[240, 320].astype(int)
+    assert r > 150 and g < 60 and b < 60
+    # A face-on surface renders close to its own colour by default.
+    assert abs(r - 210) < 30
+
+
+def test_light_changes_shading(renderer: Renderer, box: ObjectModel) -> None:
+    T = _pose((0.0, 0.0, 0.5))
+    base = renderer.render([(box, T)], K, W, H).rgb[240, 320].astype(int)
+    dim = renderer.render([(box, T)], K, W, H, light=Light(intensity=0.5)).rgb[240, 320]
+    side = renderer.render(
+        [(box, T)], K, W, H, light=Light(direction=(1.0, 0.0, 0.05), ambient=0.1)
+    ).rgb[240, 320]
+    tinted = renderer.render([(box, T)], K, W, H, light=Light(colour=(1.0, 0.2, 0.2))).rgb
+    assert dim.astype(int).sum() < base.sum() - 60
+    assert side.astype(int).sum() < base.sum() - 60  # grazing light on the front face
+    assert tinted[240, 320, 0] > tinted[240, 320, 1] + 40
+
+
+# ---------------------------------------------------------------------------- masks
+
+
+def test_object_behind_another_is_hidden(renderer: Renderer, box: ObjectModel) -> None:
+    small = _model(trimesh.creation.box((0.04, 0.04, 0.04)), "small", rgb=(20, 200, 20))
+    front, behind = _pose((0.0, 0.0, 0.4)), _pose((0.02, 0.0, 0.7))
+    alone = renderer.render([(small, behind)], K, W, H, visibility=True)
+    assert alone.visible_fraction == [1.0]
+    both = renderer.render([(box, front), (small, behind)], K, W, H, visibility=True)
+    assert both.masks[1].sum() == 0  # wholly behind the box
+    assert both.visible_fraction[1] == 0.0
+    np.testing.assert_array_equal(both.full_masks[1], alone.masks[0])
+    assert both.visible_fraction[0] == 1.0
+    # Shift it half out from behind the box's edge: part shows.
+    partly = _pose((0.092, 0.0, 0.7))  # its centre projects onto the box edge
+    half = renderer.render([(box, front), (small, partly)], K, W, H, visibility=True)
+    solo = renderer.render([(small, partly)], K, W, H).masks[0]
+    assert 0.2 < half.visible_fraction[1] < 0.8
+    assert half.visible_fraction[1] == pytest.approx(half.masks[1].sum() / solo.sum())
+    np.testing.assert_array_equal(half.full_masks[1], solo)
+    assert not (half.masks[0] & half.masks[1]).any()
+    np.testing.assert_array_equal(half.labels == 2, half.masks[1])
+
+
+def test_out_of_view_object_has_zero_visibility(renderer: Renderer, box: ObjectModel) -> None:
+    result = renderer.render(
+        [(box, _pose((5.0, 0.0, 0.5))), (box, _pose((0.0, 0.0, -1.0)))], K, W, H,
+        visibility=True,
+    )
+    assert result.visible_fraction == [0.0, 0.0]
+    assert not result.masks[0].any() and not result.full_masks[1].any()
+
+
+def test_same_model_twice_and_masks_only_path(renderer: Renderer, box: ObjectModel) -> None:
+    objects = [(box, _pose((-0.08, 0.0, 0.5))), (box, _pose((0.08, 0.0, 0.5)))]
+    shaded = renderer.render(objects, K, W, H, visibility=True)
+    fast = renderer.render_masks(objects, K, W, H, visibility=True)
+    assert fast.rgb is None
+    for a, b in zip(shaded.masks, fast.masks, strict=True):
+        assert a.sum() > 1000
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_allclose(shaded.depth, fast.depth, atol=1e-5)
+    assert fast.visible_fraction == [1.0, 1.0]
+    assert not (shaded.masks[0] & shaded.masks[1]).any()
+
+
+def test_many_objects_visibility_beyond_one_union_pass(renderer: Renderer) -> None:
+    cube = _model(trimesh.creation.box((0.02, 0.02, 0.02)), "cube", rgb=(100, 100, 250))
+    poses = [_pose((-0.3 + 0.02 * i, 0.0, 1.0 + 0.01 * i)) for i in range(30)]
+    result = renderer.render_masks([(cube, T) for T in poses], K, W, H, visibility=True)
+    for i, T in enumerate(poses):
+        solo = renderer.render_masks([(cube, T)], K, W, H).masks[0]
+        np.testing.assert_array_equal(result.full_masks[i], solo)
+
+
+def test_empty_scene(renderer: Renderer) -> None:
+    result = renderer.render([], K, 64, 48, visibility=True)
+    assert result.masks == [] and result.visible_fraction == []
+    assert not result.rgb.any() and not result.depth.any()
+
+
+# ---------------------------------------------------------------------------- lifecycle
+
+
+def test_mesh_cache_is_bounded_lru() -> None:
+    models = [_model(trimesh.creation.box((0.05, 0.05, 0.05)), f"lru{i}") for i in range(3)]
+    with Renderer(mesh_cache_size=2) as r:
+        for m in models:
+            r.render_masks([(m, _pose())], K, 64, 48)
+        assert r.cached_meshes == 2 and r.uploads == 3
+        r.render_masks([(models[2], _pose())], K, 64, 48)
+        assert r.uploads == 3  # still cached: no re-upload
+        r.render_masks([(models[0], _pose())], K, 64, 48)
+        assert r.uploads == 4  # evicted earlier, uploaded again
+
+
+def test_memory_flat_over_200_renders(renderer: Renderer, box: ObjectModel) -> None:
+    objects = [(box, _pose((0.0, 0.0, 0.5), (0.1, 0.2, 0.0)))]
+    for _ in range(30):  # warm up: shader compilation, framebuffers, allocator pools
+        renderer.render(objects, K, W, H, visibility=True)
+        renderer.render(objects, K, 320, 240)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    for i in range(200):
+        renderer.render(objects if i % 2 else objects * 2, K, W, H, visibility=bool(i % 3))
+    grown_mib = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    assert grown_mib < 8, grown_mib
+
+
+def test_render_from_another_thread(box: ObjectModel) -> None:
+    with Renderer() as r:
+        main = r.render_masks([(box, _pose())], K, 64, 48).masks[0]
+        out: list = []
+        worker = threading.Thread(
+            target=lambda: out.append(r.render_masks([(box, _pose())], K, 64, 48).masks[0])
+        )
+        worker.start()
+        worker.join(timeout=30)
+        np.testing.assert_array_equal(out[0], main)
+
+
+def test_closed_renderer_and_bad_inputs(box: ObjectModel) -> None:
+    r = Renderer()
+    with pytest.raises(RenderError, match="K"):
+        r.render([(box, _pose())], np.eye(2), 64, 48)
+    with pytest.raises(RenderError, match="pose"):
+        r.render([(box, np.full((4, 4), np.nan))], K, 64, 48)
+    with pytest.raises(RenderError, match="width"):
+        r.render([(box, _pose())], K, 0, 48)
+    r.render([(box, _pose())], K, 64, 48)
+    r.close()
+    r.close()  # idempotent
+    with pytest.raises(RenderError, match="closed"):
+        r.render([(box, _pose())], K, 64, 48)
+
+
+def test_closing_one_renderer_keeps_others_working(renderer: Renderer, box: ObjectModel) -> None:
+    import gc
+
+    before = renderer.render_masks([(box, _pose())], K, 64, 48).masks[0]
+    other = Renderer()
+    other.render_masks([(box, _pose())], K, 64, 48)
+    other.close()
+    del other
+    gc.collect()  # EGL's display is shared: tearing one context down must not end it
+    np.testing.assert_array_equal(renderer.render_masks([(box, _pose())], K, 64, 48).masks[0],
+                                  before)
