@@ -1,0 +1,213 @@
+"""The VIPose tracking step, shared by the service, the evaluator and the benchmarks.
+
+For each new frame I_t and each tracked object (pose xi_{t-1}):
+
+1. box = the paper's enlarged box of xi_{t-1} (lambda = 1.4, image aspect);
+2. crop I_t with it, resampled to the network size (e.g. 120 x 160);
+3. render the object at xi_{t-1} straight into the same window at the same size
+   (the crop's intrinsics: no full-size render, no second crop), black background;
+4. one batched network pass over every object of the frame (with the IMU window
+   ending at the frame's stamp, or without it for the visual-only model);
+5. xi_t = Delta (x) xi_{t-1} (:func:`geometry.apply_relative`);
+6. the paper's loss criterion: the mean predicted motion over the last
+   ``loss_window`` frames above 10 deg or 1 cm -> the object is *lost* and stops
+   updating until it is initialised again.
+
+Rendering the previous *estimate* (not the previous frame) is the method's
+point: drift does not compound through mismatched observations.
+
+The network is any ``predict(img_t, img_r, imu) -> (B, 6)`` callable (see
+:mod:`.refiner`), so baselines and tests plug in here too.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+
+from .camera import CropBox, Intrinsics, crop_image, crop_intrinsics, enlarged_box
+from .geometry import apply_relative, mean_motion
+from .meshes import ObjectModel
+from .renderer import Light, Renderer
+
+__all__ = ["Predictor", "StepTimings", "Track", "TrackStatus", "Tracker", "TrackerConfig"]
+
+#: img_t (B,H,W,3) uint8 RGB, img_r (B,H,W,3) uint8, imu (B,6,K) float32 or None
+#: -> (B, 6) float64 relative poses [t (m), w (rad)].
+Predictor = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], np.ndarray]
+
+
+class TrackStatus(str, Enum):
+    """Per-object state (the wire's ``status`` strings)."""
+
+    UNINITIALISED = "uninitialised"
+    TRACKING = "tracking"
+    LOST = "lost"
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tracking parameters (the paper's unless noted)."""
+
+    net_hw: tuple[int, int] = (120, 160)  # network input (height, width), pixels
+    lam: float = 1.4
+    loss_window: int = 10  # frames
+    rot_limit: float = float(np.deg2rad(10.0))  # rad
+    trans_limit: float = 0.01  # m
+    light: Light = field(default_factory=Light)
+
+
+@dataclass
+class Track:
+    """One object's tracking state. ``T_co`` is object -> camera, metres."""
+
+    id: str
+    model: ObjectModel
+    T_co: np.ndarray
+    stamp_ns: int
+    status: TrackStatus = TrackStatus.TRACKING
+    deltas: deque = field(default_factory=lambda: deque(maxlen=10))
+    confidence: float = 1.0
+    frames: int = 0
+    last_delta: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    lost_reason: str = ""
+
+
+@dataclass
+class StepTimings:
+    """Seconds spent in each stage of one :meth:`Tracker.step`."""
+
+    crop_s: float = 0.0
+    render_s: float = 0.0
+    network_s: float = 0.0
+    update_s: float = 0.0
+
+    def total(self) -> float:
+        """Sum of the stages."""
+        return self.crop_s + self.render_s + self.network_s + self.update_s
+
+
+class Tracker:
+    """Tracks the objects of one camera. Not thread-safe: one tracker per worker
+    thread, which also owns ``renderer`` (its GL context is thread-bound)."""
+
+    def __init__(self, predict: Predictor, renderer: Renderer, intr: Intrinsics,
+                 config: TrackerConfig | None = None) -> None:
+        self.predict = predict
+        self.renderer = renderer
+        self.intr = intr
+        self.config = config or TrackerConfig()
+        self.tracks: dict[str, Track] = {}
+
+    def init(self, obj_id: str, model: ObjectModel, T_co: np.ndarray, stamp_ns: int) -> Track:
+        """Start (or restart) tracking ``obj_id`` from pose ``T_co`` at ``stamp_ns``."""
+        T = np.asarray(T_co, dtype=np.float64).copy()
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise ValueError("initial pose must be a finite 4x4 matrix")
+        tr = Track(obj_id, model, T, int(stamp_ns),
+                   deltas=deque(maxlen=self.config.loss_window))
+        self.tracks[obj_id] = tr
+        return tr
+
+    def remove(self, obj_id: str) -> None:
+        """Stop tracking ``obj_id`` (no error if unknown)."""
+        self.tracks.pop(obj_id, None)
+
+    def crops(self, image: np.ndarray, tracks: Iterable[Track], image_scale: float = 1.0
+              ) -> tuple[list[Track], np.ndarray, np.ndarray, list[CropBox], StepTimings]:
+        """Crop the frame and render each track's previous pose into the same window.
+
+        ``image`` may be decoded at ``1 / image_scale`` of the camera resolution
+        (JPEG reduced decoding); boxes are in full-resolution pixels.
+        Returns the tracks that could be cropped (the others are marked lost),
+        img_t and img_r batches (B, H, W, 3) uint8, the boxes, and timings.
+        """
+        h, w = self.config.net_hw
+        tm = StepTimings()
+        ok: list[Track] = []
+        boxes: list[CropBox] = []
+        img_t: list[np.ndarray] = []
+        img_r: list[np.ndarray] = []
+        for tr in tracks:
+            t0 = time.perf_counter()
+            try:
+                box = enlarged_box(self.intr, tr.T_co, tr.model.bbox_corners, tr.model.centre,
+                                   self.config.lam)
+            except ValueError as e:
+                self._lose(tr, f"no crop box: {e}")
+                continue
+            sbox = box if image_scale == 1.0 else _scale_box(box, image_scale)
+            img_t.append(crop_image(image, sbox, w, h))
+            t1 = time.perf_counter()
+            ci = crop_intrinsics(self.intr, box, w, h)
+            res = self.renderer.render([(tr.model, tr.T_co)], ci.K, w, h,
+                                       light=self.config.light)
+            img_r.append(res.rgb)
+            t2 = time.perf_counter()
+            tm.crop_s += t1 - t0
+            tm.render_s += t2 - t1
+            ok.append(tr)
+            boxes.append(box)
+        if not ok:
+            empty = np.zeros((0, h, w, 3), np.uint8)
+            return ok, empty, empty, boxes, tm
+        return ok, np.stack(img_t), np.stack(img_r), boxes, tm
+
+    def step(self, image: np.ndarray, stamp_ns: int, imu: np.ndarray | None = None,
+             objects: Iterable[str] | None = None, image_scale: float = 1.0
+             ) -> StepTimings:
+        """Track every (or the named) *tracking* object into the frame ``image``.
+
+        ``imu`` is the (6, K) gravity-aligned IMU window ending at ``stamp_ns``
+        (shared by all objects of the rig), or None for the visual-only model.
+        """
+        ids = list(self.tracks) if objects is None else list(objects)
+        active = [self.tracks[i] for i in ids
+                  if i in self.tracks and self.tracks[i].status is TrackStatus.TRACKING]
+        ok, img_t, img_r, _, tm = self.crops(image, active, image_scale)
+        if not ok:
+            return tm
+        t0 = time.perf_counter()
+        imu_b = None if imu is None else np.repeat(np.asarray(imu, np.float32)[None], len(ok), 0)
+        deltas = np.asarray(self.predict(img_t, img_r, imu_b), dtype=np.float64)
+        t1 = time.perf_counter()
+        for tr, d in zip(ok, deltas, strict=True):
+            self._update(tr, d, stamp_ns)
+        tm.network_s = t1 - t0
+        tm.update_s = time.perf_counter() - t1
+        return tm
+
+    def _update(self, tr: Track, delta: np.ndarray, stamp_ns: int) -> None:
+        if not np.all(np.isfinite(delta)):
+            self._lose(tr, "network produced a non-finite pose")
+            return
+        tr.T_co = apply_relative(tr.T_co, delta)
+        tr.stamp_ns = int(stamp_ns)
+        tr.frames += 1
+        tr.last_delta = delta
+        tr.deltas.append(delta)
+        rot, trans = mean_motion(np.array(tr.deltas))
+        cfg = self.config
+        ratio = max(rot / cfg.rot_limit, trans / cfg.trans_limit)
+        tr.confidence = float(np.clip(1.0 - ratio, 0.0, 1.0))
+        if ratio > 1.0:
+            self._lose(tr, f"mean motion over {len(tr.deltas)} frames "
+                           f"{np.degrees(rot):.1f} deg / {trans * 100:.1f} cm exceeds "
+                           f"{np.degrees(cfg.rot_limit):.0f} deg / {cfg.trans_limit * 100:.0f} cm")
+
+    @staticmethod
+    def _lose(tr: Track, reason: str) -> None:
+        tr.status = TrackStatus.LOST
+        tr.confidence = 0.0
+        tr.lost_reason = reason
+
+
+def _scale_box(box: CropBox, image_scale: float) -> CropBox:
+    """The same window in an image decoded at 1/image_scale resolution."""
+    s = 1.0 / image_scale
+    return CropBox((box.u + 0.5) * s - 0.5, (box.v + 0.5) * s - 0.5, box.w * s, box.h * s)
