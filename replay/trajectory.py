@@ -73,12 +73,13 @@ class MotionProfile:
 
 
 MOTION_PROFILES: dict[str, MotionProfile] = {
-    # A person walking slowly around a table with the rig.
-    "calm": MotionProfile("calm", 0.25, 0.3, 0.08, 0.06, 0.03, 0.05, 0.05, 0.35, 0.002, 2.0),
-    # Quick swings, fast approaches, shaky hands: angular rates of 1-3 rad/s and
-    # accelerations of several m/s^2.
+    # A person walking slowly around a table with the rig: ~0.1-0.2 rad/s.
+    "calm": MotionProfile("calm", 0.12, 0.15, 0.06, 0.04, 0.02, 0.03, 0.04, 0.25, 0.001, 2.0),
+    # Quicker swings and approaches, shaky hands: ~0.3-0.5 rad/s typical, peaks
+    # above 1 rad/s and a few m/s^2. At 25 Hz this is where the paper's loss
+    # criterion (1 cm / 10 deg mean predicted motion per frame) starts to bite.
     "aggressive": MotionProfile(
-        "aggressive", 0.6, 0.6, 0.15, 0.12, 0.05, 0.2, 0.15, 0.9, 0.004, 4.0
+        "aggressive", 0.3, 0.35, 0.12, 0.08, 0.04, 0.1, 0.1, 0.5, 0.002, 3.0
     ),
 }
 
