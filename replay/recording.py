@@ -113,6 +113,24 @@ class RecordingWriter:
         self._w.add_message(ch, int(log_time_ns), bytes(data),
                             int(log_time_ns if publish_time_ns is None else publish_time_ns), seq)
 
+    def register_foreign_channel(self, topic: str, schema_name: str, schema_encoding: str,
+                                 schema_data: bytes, message_encoding: str,
+                                 metadata: dict[str, str] | None = None) -> int:
+        """Add a non-vipose channel (e.g. a Foxglove JSON view); returns its channel id.
+
+        Its channel has no ``vipose_type``: :class:`RecordingReader` gives its messages
+        the type name ``""`` and the replayer skips them."""
+        sid = self._w.register_schema(schema_name, schema_encoding, bytes(schema_data))
+        return self._w.register_channel(topic, message_encoding, sid, dict(metadata or {}))
+
+    def write_foreign(self, channel_id: int, log_time_ns: int, data: bytes,
+                      publish_time_ns: int | None = None) -> None:
+        """Add one message on a channel from :meth:`register_foreign_channel`."""
+        seq = self._seq.get(channel_id, 0)
+        self._seq[channel_id] = seq + 1
+        self._w.add_message(channel_id, int(log_time_ns), bytes(data),
+                            int(log_time_ns if publish_time_ns is None else publish_time_ns), seq)
+
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """A metadata record; values that are not strings are stored as JSON."""
         self._w.add_metadata(name, {k: _as_str(v) for k, v in data.items()})

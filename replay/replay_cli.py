@@ -1,0 +1,257 @@
+"""``vipose-replay``: publish a recording (vipose MCAP or ROS 2 bag) into Zenoh.
+
+Exit codes: 0 done, 1 runtime failure (Zenoh, I/O), 2 usage error or a file
+that cannot be replayed, 130 interrupted (Ctrl-C / SIGTERM; the session is
+closed cleanly and the partial summary printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import signal
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from vipose.protocol import ProtocolError
+from vipose.protocol.session_options import add_zenoh_arguments, make_zenoh_config
+
+from .recording import RecordingError
+from .replayer import (
+    ROS2_KINDS,
+    Replayer,
+    ReplaySummary,
+    key_filter,
+    open_source,
+    parse_assignments,
+)
+
+__all__ = ["build_parser", "main"]
+
+log = logging.getLogger("vipose.replay")
+
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+_EXAMPLES = """\
+examples:
+  # replay in real time to a service on this machine (peer on loopback)
+  vipose-replay scene.mcap --connect tcp/127.0.0.1:7447
+
+  # twice as fast, forever, initialising the tracker from ground truth
+  vipose-replay scene.mcap --speed 2 --loop --init-from-gt --connect tcp/127.0.0.1:7447
+
+  # 10 s starting 5 s in, IMU and images only, rig renamed, JSON summary on stdout
+  vipose-replay scene.mcap --start 5 --duration 10 --keys 'vipose/*/imu' \\
+      --keys 'vipose/*/camera/**' --rig-map rig0=drone1 --json - --quiet
+
+  # a ROS 2 bag (EuRoC-style topics) as rig "euroc"
+  vipose-replay bag.mcap --rig euroc --topic-map /cam0/image_raw=image \\
+      --topic-map /imu0=imu --topic-map /cam0/camera_info=info
+
+timing: messages are published at their recorded spacing divided by --speed;
+--loop shifts stamps by the replayed span plus one frame period per pass, so
+they keep increasing. QoS: images CongestionControl.DROP (may drop when the
+link is congested); IMU, camera info and ground truth BLOCK + reliable; IMU has
+the highest priority.
+"""
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
+
+
+def _speed(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if math.isnan(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"expected >= 0 (0 or inf: as fast as possible), "
+                                         f"got {text!r}")
+    return value
+
+
+def _nonnegative_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``vipose-replay``."""
+    p = argparse.ArgumentParser(
+        prog="vipose-replay",
+        description="Publish a recording into Zenoh with its recorded timing: a vipose MCAP "
+        "recording (byte for byte) or a ROS 2 MCAP bag (sensor_msgs Image, CompressedImage, "
+        "Imu, CameraInfo converted to vipose messages).",
+        epilog=_EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("file", metavar="FILE.mcap", help="recording to replay")
+    g = p.add_argument_group("timing")
+    g.add_argument("--speed", type=_speed, default=1.0, metavar="X",
+                   help="speed factor (default 1 = real time; 0 or inf = as fast as possible)")
+    g.add_argument("--loop", action="store_true",
+                   help="start over at the end, shifting stamps forward (runs until Ctrl-C "
+                   "or --duration)")
+    g.add_argument("--start", type=_nonnegative_float, default=0.0, metavar="S",
+                   help="start S seconds into the recording (default 0)")
+    g.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+                   help="stop after S seconds of recording time")
+    g.add_argument("--max-messages", type=_positive_int, default=None, metavar="N",
+                   help="stop after publishing N messages")
+    g.add_argument("--wait-subscribers", type=_nonnegative_float, default=2.0, metavar="S",
+                   help="wait up to S seconds for a subscriber before publishing (default 2; "
+                   "0: do not wait)")
+    g = p.add_argument_group("selection")
+    g.add_argument("--keys", action="append", default=None, metavar="GLOB",
+                   help="replay only keys matching this Zenoh key expression, e.g. "
+                   "'vipose/*/imu' (repeatable; matched before --rig-map)")
+    g.add_argument("--rig-map", action="append", default=[], metavar="OLD=NEW",
+                   help="publish rig OLD as NEW (repeatable)")
+    g = p.add_argument_group("initialisation")
+    g.add_argument("--init-from-gt", action="store_true",
+                   help="before each rig's first frame, send an init query per object with "
+                   "its ground-truth pose and mesh (needs a running vipose-service)")
+    g.add_argument("--init-timeout", type=_positive_float, default=5.0, metavar="S",
+                   help="seconds to wait for each init reply (default 5)")
+    g = p.add_argument_group("ROS 2 bags")
+    g.add_argument("--topic-map", action="append", default=[], metavar="TOPIC=KIND",
+                   help=f"map a topic to a kind ({', '.join(ROS2_KINDS)}); kinds left out "
+                   "are auto-mapped when exactly one topic has a matching type (repeatable)")
+    g.add_argument("--rig", default="rig0", help="rig id to publish a ROS 2 bag as "
+                   "(default rig0)")
+    g.add_argument("--ros-images", choices=("jpeg", "raw"), default="jpeg",
+                   help="raw sensor_msgs/Image frames are sent as JPEG (default) or raw")
+    g.add_argument("--imu-batch", type=_positive_int, default=4, metavar="N",
+                   help="IMU samples per ImuBatch (default 4)")
+    g = p.add_argument_group("output")
+    g.add_argument("--json", metavar="OUT", default=None,
+                   help="write the summary as JSON to OUT ('-' for stdout)")
+    g.add_argument("--quiet", "-q", action="store_true",
+                   help="no progress bar, warnings and errors only")
+    add_zenoh_arguments(p)
+    return p
+
+
+def _setup_logging(quiet: bool) -> None:
+    logging.basicConfig(level=logging.WARNING if quiet else logging.INFO, stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+def _progress(total: int | None, quiet: bool) -> Any:
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="msg", file=sys.stderr, dynamic_ncols=True,
+                disable=quiet or not sys.stderr.isatty())
+
+
+def _write_json(summary: ReplaySummary, target: str | None) -> None:
+    if target is None:
+        return
+    text = json.dumps(summary.to_dict(), indent=2)
+    if target == "-":
+        print(text)
+    else:
+        Path(target).write_text(text + "\n", encoding="utf-8")
+
+
+def _report(summary: ReplaySummary, args: argparse.Namespace) -> None:
+    if args.json != "-":
+        print(summary.format())
+    _write_json(summary, args.json)
+
+
+def _open(args: argparse.Namespace) -> Any:
+    topic_map = parse_assignments(args.topic_map, "--topic-map")
+    return open_source(args.file, prefix=args.prefix, rig=args.rig, topic_map=topic_map,
+                       image_encoding=args.ros_images, imu_batch=args.imu_batch)
+
+
+def _replay(args: argparse.Namespace, source: Any) -> int:
+    import zenoh
+
+    try:
+        session = zenoh.open(make_zenoh_config(args, zenoh.Config))
+    except Exception as e:  # zenoh raises ZError for bad configs and endpoints
+        log.error("cannot open the Zenoh session: %s", e)
+        return EXIT_FAILURE
+    bounded = args.loop or args.start or args.duration or args.max_messages or args.keys
+    bar = _progress(None if bounded else source.message_count(), args.quiet)
+    try:
+        replayer = Replayer(
+            session, source, speed=args.speed, loop=args.loop, start=args.start,
+            duration=args.duration, max_messages=args.max_messages, keys=args.keys,
+            rig_map=args.rig_map_dict, prefix=args.prefix,
+            init_from_gt=args.init_from_gt, init_timeout=args.init_timeout,
+            wait_subscribers=args.wait_subscribers, on_publish=lambda _k, _n: bar.update(1))
+        previous = {sig: signal.signal(sig, lambda *_: replayer.stop())
+                    for sig in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            summary = replayer.run()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+    finally:
+        bar.close()
+        session.close()
+    _report(summary, args)
+    if summary.interrupted:
+        log.warning("interrupted")
+        return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``vipose-replay``; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _setup_logging(args.quiet)
+    try:
+        for k in args.keys or ():
+            key_filter(k, "--keys")
+        args.rig_map_dict = parse_assignments(args.rig_map, "--rig-map")
+        source = _open(args)
+    except (RecordingError, ValueError, OSError) as e:
+        print(f"vipose-replay: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        return _replay(args, source)
+    except (ValueError, ProtocolError) as e:  # bad option values found late (key filter...)
+        print(f"vipose-replay: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    except Exception as e:
+        log.exception("replay failed: %s", e)
+        return EXIT_FAILURE
+    finally:
+        source.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())
