@@ -1,9 +1,11 @@
 """Training pairs from recordings: stage 1's recorded 1/8 and all of stage 2.
 
-Training-side module: unlike the rest of the service it reads MCAP recordings,
-through :mod:`vipose.replay.recording` (the only service module that imports
-``vipose.replay``; the tracking service never imports this module). Needs the
-``replay`` extra (mcap) besides ``service``.
+Works on in-memory :class:`~.sequence.Sequence` objects (load them from MCAP
+recordings with :func:`vipose.replay.sequences.load_sequences`), so the vision
+core reads no files and does not depend on the recordings package at import
+time. As a training-side convenience, recording paths are accepted too: they are
+loaded with :func:`vipose.replay.sequences.load_sequences`, imported only then
+(needs the ``replay`` extra, mcap).
 
 For each object and each frame ``t > 0`` of a recording where the ground truth
 says the object was visible at ``t - 1`` (visible fraction > ``min_visible``)
@@ -25,8 +27,8 @@ would see if its previous estimate were the ground truth ``xi_{t-1}``:
   after the frame; using them would train on a few ms of the future);
 * the ground truth's visible fraction at t.
 
-Meshes come from the recording's attachments ``objects/<obj>.glb``; the same
-mesh in several recordings (same bytes) is one model.
+Meshes come with the sequences (a recording's attachments); the same mesh in
+several sequences (same content hash) is one model.
 
 Memory vs speed: frames stay in memory as the recorded JPEG bytes (~50-75 kB
 each at 640x480 q90: ~50 MB for a 30 s, 750-frame recording) and are decoded at
@@ -39,7 +41,6 @@ would throw away the detail of small crops (an object 1 m away fills ~60 px).
 
 from __future__ import annotations
 
-import hashlib
 import logging
 from collections import OrderedDict
 from collections.abc import Iterator, Sequence
@@ -49,22 +50,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vipose.protocol.keys import (
-    DEFAULT_PREFIX,
-    KeyKind,
-    camera_image_key,
-    camera_info_key,
-    imu_key,
-    parse_key,
-)
-from vipose.replay.recording import RecordingReader
-
 from .camera import CropBox, Intrinsics, crop_image, crop_intrinsics, enlarged_box
 from .geometry import apply_relative, relative_label, sample_relative
-from .imu_window import DEFAULT_K, ImuBuffer, imu_window
-from .meshes import ObjectModel, load_mesh
+from .imu_window import DEFAULT_K, gravity_aligned, imu_window
+from .meshes import ObjectModel
 from .pairs import REFERENCE_LIGHT, Pair, augment, stack_pairs
 from .renderer import Renderer
+from .sequence import Sequence as RecordedSequence
 
 __all__ = ["RecordedPairs"]
 
@@ -73,17 +65,17 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class _Sequence:
-    """One rig of one recording, loaded.
+    """One rig of one recording, as the pair builder indexes it.
 
     Attributes:
-        name: ``<file name>:<rig>`` for messages.
+        name: the sequence's name, for messages.
         intr: the rig's camera intrinsics.
         frame_stamps: (F,) int64 ns, increasing.
         frames: per frame (encoding, data, width, height) as recorded.
         imu_stamps: (N,) int64 ns; imu6: (N, 6) float32 gravity-aligned samples.
         objects: object ids; model_index: their indices into RecordedPairs.models.
         T: per object (F, 4, 4) float64 ``T_co`` (NaN where no ground truth).
-        vis: per object (F,) float64 visible fraction (NaN where no ground truth).
+        vis: per object (F,) float64 visible fraction (0 or NaN where no ground truth).
     """
 
     name: str
@@ -98,11 +90,30 @@ class _Sequence:
     vis: list[np.ndarray]
 
 
+def _as_sequences(sources: Sequence[str | Path | RecordedSequence]) -> list[RecordedSequence]:
+    """In-memory sequences as given; recording paths loaded (every rig of each)."""
+    paths = [p for p in sources if not isinstance(p, RecordedSequence)]
+    loaded: dict[int, list[RecordedSequence]] = {}
+    if paths:
+        # Training side only: the service's vision core must not need the recordings
+        # package, so it is imported here, when a path is actually given.
+        from vipose.replay.sequences import load_sequences
+
+        loaded = {id(p): load_sequences([p]) for p in paths}
+    out: list[RecordedSequence] = []
+    for p in sources:
+        out.extend([p] if isinstance(p, RecordedSequence) else loaded[id(p)])
+    return out
+
+
 class RecordedPairs:
     """Pairs (with IMU windows) from vipose MCAP recordings (module docstring).
 
     Args:
-        paths: recordings made by ``vipose-synth`` or ``vipose-record``.
+        paths: recordings made by ``vipose-synth`` or ``vipose-record`` (every
+            rig of each is used), or sequences already in memory
+            (:class:`~.sequence.Sequence`, from
+            :func:`vipose.replay.sequences.load_sequences`), or a mix.
         out_hw: network input (height, width), pixels.
         K: IMU window length (samples at ``imu_rate_hz``).
         perturb: probability of perturbing ``xi_{t-1}`` (0: labels are the
@@ -117,12 +128,11 @@ class RecordedPairs:
         imu_rate_hz, max_gap_s: IMU window grid rate and the longest gap
             interpolated (see :func:`~.imu_window.imu_window`).
         frame_cache: decoded full-resolution frames kept (LRU).
-        prefix: the recordings' key prefix.
     """
 
     def __init__(
         self,
-        paths: Sequence[str | Path],
+        paths: Sequence[str | Path | RecordedSequence],
         out_hw: tuple[int, int] = (120, 160),
         K: int = DEFAULT_K,
         perturb: float = 0.5,
@@ -137,7 +147,6 @@ class RecordedPairs:
         imu_rate_hz: float = 200.0,
         max_gap_s: float = 0.05,
         frame_cache: int = 16,
-        prefix: str = DEFAULT_PREFIX,
     ) -> None:
         self.out_h, self.out_w = int(out_hw[0]), int(out_hw[1])
         self.K = int(K)
@@ -147,7 +156,6 @@ class RecordedPairs:
         self.perturb_rot, self.perturb_trans = float(perturb_rot), float(perturb_trans)
         self.augment = bool(augment)
         self.imu_rate_hz, self.max_gap_s = float(imu_rate_hz), float(max_gap_s)
-        self.prefix = prefix
         self._want = set(objects) if objects is not None else None
         self._own_renderer = renderer is None
         self.renderer = renderer if renderer is not None else Renderer()
@@ -155,11 +163,13 @@ class RecordedPairs:
         self.object_names: list[str] = []  # per model: the object id it was first seen as
         self._by_hash: dict[str, int] = {}
         self.sequences: list[_Sequence] = []
-        for p in paths:
-            self.sequences.extend(self._load(Path(p)))
+        for loaded in _as_sequences(paths):
+            seq = self._from_sequence(loaded)
+            if seq is not None:
+                self.sequences.append(seq)
         self.index = self._build_index()
         if len(self.index) == 0:
-            raise ValueError(f"no usable pairs in {[str(p) for p in paths]} "
+            raise ValueError(f"no usable pairs in {[getattr(p, 'name', str(p)) for p in paths]} "
                              f"(objects={objects}, min_visible={min_visible})")
         self._rng = np.random.default_rng(seed)
         self._frame_cache: OrderedDict[tuple[int, int], np.ndarray] = OrderedDict()
@@ -167,112 +177,29 @@ class RecordedPairs:
 
     # ------------------------------------------------------------------ loading
 
-    def _model(self, glb: bytes, obj: str) -> int:
-        digest = hashlib.sha256(glb).hexdigest()
-        mi = self._by_hash.get(digest)
+    def _model(self, model: ObjectModel, obj: str) -> int:
+        mi = self._by_hash.get(model.content_hash)
         if mi is None:
             mi = len(self.models)
-            self.models.append(load_mesh(glb, file_type="glb", name=obj))
+            self.models.append(model)
             self.object_names.append(obj)
-            self._by_hash[digest] = mi
+            self._by_hash[model.content_hash] = mi
         return mi
 
-    def _load(self, path: Path) -> list[_Sequence]:
-        """Every rig of one recording, read in one pass over its messages."""
-        out = []
-        with RecordingReader(path, prefix=self.prefix) as reader:
-            attachments = reader.attachments()
-            rigs = reader.rigs()
-            gt_keys: dict[str, list[tuple[str, str]]] = {r: [] for r in rigs}
-            for key in reader.keys:
-                try:
-                    pk = parse_key(key, prefix=self.prefix)
-                except ValueError:
-                    continue
-                if pk.kind == KeyKind.GT and (self._want is None or pk.obj in self._want):
-                    gt_keys[pk.rig].append((pk.obj, key))
-            for rig in rigs:
-                seq = self._load_rig(reader, path, rig, sorted(gt_keys[rig]), attachments)
-                if seq is not None:
-                    out.append(seq)
-        return out
-
-    def _load_rig(
-        self,
-        reader: RecordingReader,
-        path: Path,
-        rig: str,
-        gt_keys: list[tuple[str, str]],
-        attachments: dict[str, bytes],
-    ) -> _Sequence | None:
-        name = f"{path.name}:{rig}"
-        objs = []
-        for obj, key in gt_keys:
-            glb = attachments.get(f"objects/{obj}.glb")
-            if glb is None:
-                log.warning("%s: object %r has ground truth but no mesh attachment; skipped",
-                            name, obj)
-                continue
-            objs.append((obj, key, self._model(glb, obj)))
+    def _from_sequence(self, seq: RecordedSequence) -> _Sequence | None:
+        objs = [o for o in sorted(seq.models)
+                if o in seq.gt and (self._want is None or o in self._want)]
         if not objs:
             return None
-        k_img, k_info, k_imu = (camera_image_key(rig, prefix=self.prefix),
-                                camera_info_key(rig, prefix=self.prefix),
-                                imu_key(rig, prefix=self.prefix))
-        by_key = {key: i for i, (_, key, _) in enumerate(objs)}
-        frames, stamps, info = [], [], None
-        imu_batches = []
-        gts: list[dict[int, tuple[np.ndarray, float]]] = [{} for _ in objs]
-        for m in reader.messages([k_img, k_info, k_imu, *by_key]):
-            if m.key == k_img:
-                img = m.decode()
-                frames.append((img.encoding, img.data, img.width, img.height))
-                stamps.append(img.stamp_ns)
-            elif m.key == k_imu:
-                imu_batches.append(m.decode())
-            elif m.key == k_info:
-                info = info or m.decode()
-            else:
-                g = m.decode()
-                gts[by_key[m.key]][g.stamp_ns] = (g.matrix(), float(g.visible_fraction))
-        if info is None or not frames:
-            log.warning("%s: no camera info or no frames; skipped", name)
-            return None
-        order = np.argsort(np.asarray(stamps, np.int64), kind="stable")
-        frame_stamps = np.asarray(stamps, np.int64)[order]
-        frames = [frames[i] for i in order]
-        # One buffer over the whole recording sorts, de-duplicates and rotates the
-        # IMU samples exactly as the service's per-rig buffer does.
-        n_imu = sum(len(b) for b in imu_batches)
-        span_s = (1e-9 * float(max(int(b.stamp_ns.max()) for b in imu_batches)
-                               - min(int(b.stamp_ns.min()) for b in imu_batches))
-                  if imu_batches else 0.0)
-        buf = ImuBuffer(capacity_s=span_s + 1.0, rate_hz=self.imu_rate_hz,
-                        max_gap_s=self.max_gap_s, max_samples=n_imu + 1)
-        for b in imu_batches:
-            buf.add_batch(b)
-        if not len(buf):
-            log.warning("%s: no IMU samples; windows will be all zeros", name)
-        T, vis = [], []
-        for gt in gts:
-            Ts = np.full((len(frames), 4, 4), np.nan)
-            vs = np.full(len(frames), np.nan)
-            for fi, st in enumerate(frame_stamps):
-                hit = gt.get(int(st))
-                if hit is not None:
-                    Ts[fi], vs[fi] = hit
-            T.append(Ts)
-            vis.append(vs)
-        # A mapping with D as a list: from_camera_info tests D for truth, which an
-        # empty numpy array refuses.
-        intr = Intrinsics.from_camera_info({"width": info.width, "height": info.height,
-                                            "K": info.K, "D": [float(d) for d in info.D],
-                                            "distortion_model": info.distortion_model})
-        return _Sequence(name=name, intr=intr,
-                         frame_stamps=frame_stamps, frames=frames,
-                         imu_stamps=np.array(buf.stamps_ns), imu6=np.array(buf.samples),
-                         objects=[o for o, _, _ in objs], model_index=[mi for _, _, mi in objs],
-                         T=T, vis=vis)
+        intr = seq.intr
+        frames = [(seq.frame_encoding, data, intr.width, intr.height) for data in seq.frames]
+        imu6 = gravity_aligned(seq.imu_accel, seq.imu_gyro, seq.imu_orientation)
+        if not len(imu6):
+            log.warning("%s: no IMU samples; windows will be all zeros", seq.name)
+        return _Sequence(name=seq.name, intr=intr, frame_stamps=seq.frame_stamps, frames=frames,
+                         imu_stamps=np.asarray(seq.imu_stamps, np.int64), imu6=imu6,
+                         objects=objs, model_index=[self._model(seq.models[o], o) for o in objs],
+                         T=[seq.gt[o] for o in objs], vis=[seq.visible[o] for o in objs])
 
     def _build_index(self) -> np.ndarray:
         """(P, 3) int64 rows (sequence, object, frame t), sequence / frame / object order."""

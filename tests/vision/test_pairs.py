@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from vipose.replay.recording import RecordingReader
+from vipose.replay.sequences import load_sequences
 from vipose.replay.synth import SynthConfig, synthesize
 from vipose.service.vision.builtin_objects import builtin_model
 from vipose.service.vision.camera import CropBox, crop_image, crop_intrinsics, project_points
@@ -173,7 +174,8 @@ def recorded_gt(tiny_recording):
 
 def test_recorded_pairs_are_the_ground_truth_motion(tiny_recording, recorded_gt, renderer):
     stamps, gt, imu_st, imu_six = recorded_gt
-    rp = RecordedPairs([tiny_recording], out_hw=HW, perturb=0.0, seed=1, renderer=renderer)
+    rp = RecordedPairs(load_sequences([tiny_recording]), out_hw=HW, perturb=0.0, seed=1,
+                       renderer=renderer)
     assert [m.name for m in rp.models] == ["sugar_box", "tomato_soup_can"]
     pairs = list(rp.iter_sequential())
     assert len(pairs) == len(rp) > 0
@@ -211,8 +213,8 @@ def test_recorded_pairs_are_the_ground_truth_motion(tiny_recording, recorded_gt,
 def test_recorded_pairs_crop_the_real_frame(tiny_recording, renderer):
     import cv2
 
-    rp = RecordedPairs([tiny_recording], out_hw=HW, perturb=0.0, renderer=renderer,
-                       objects=["sugar_box"])
+    rp = RecordedPairs(load_sequences([tiny_recording]), out_hw=HW, perturb=0.0,
+                       renderer=renderer, objects=["sugar_box"])
     assert [m.name for m in rp.models] == ["sugar_box"]
     p = next(rp.iter_sequential())
     with RecordingReader(tiny_recording) as r:
@@ -224,7 +226,8 @@ def test_recorded_pairs_crop_the_real_frame(tiny_recording, renderer):
 
 
 def test_recorded_pairs_perturbed_and_sampled(tiny_recording, renderer):
-    rp = RecordedPairs([tiny_recording], out_hw=HW, perturb=1.0, seed=3, renderer=renderer)
+    rp = RecordedPairs(load_sequences([tiny_recording]), out_hw=HW, perturb=1.0, seed=3,
+                       renderer=renderer)
     b = rp.sample_batch(6)
     assert b["imu"].shape == (6, 6, 200) and b["imu"].dtype == np.float32
     assert b["label"].shape == (6, 6) and b["img_t"].shape == (6, *HW, 3)
@@ -234,8 +237,8 @@ def test_recorded_pairs_perturbed_and_sampled(tiny_recording, renderer):
     # perturbation moves T_prev off the ground truth by about 2 deg / 5 mm per axis,
     # and the label follows the perturbed pose
     truth = {(p.stamp_ns, p.model_index): p.T_prev for p in
-             RecordedPairs([tiny_recording], out_hw=HW, perturb=0.0, renderer=renderer)
-             .iter_sequential()}
+             RecordedPairs(load_sequences([tiny_recording]), out_hw=HW, perturb=0.0,
+                           renderer=renderer).iter_sequential()}
     offs = []
     for p in rp.iter_sequential():
         np.testing.assert_allclose(p.label, relative_label(p.T_prev, p.T_cur), atol=1e-6)
@@ -243,3 +246,16 @@ def test_recorded_pairs_perturbed_and_sampled(tiny_recording, renderer):
     rot, trans = np.array(offs).T
     assert np.all(trans > 0) and 0.002 < np.median(trans) < 0.02
     assert np.deg2rad(0.5) < np.median(rot) < np.deg2rad(8)
+
+
+def test_recorded_pairs_from_paths_match_loaded_sequences(tiny_recording, renderer):
+    a = RecordedPairs([tiny_recording], out_hw=HW, perturb=0.5, seed=2, renderer=renderer)
+    b = RecordedPairs(load_sequences([tiny_recording]), out_hw=HW, perturb=0.5, seed=2,
+                      renderer=renderer)
+    assert len(a) == len(b) > 0
+    assert [m.content_hash for m in a.models] == [m.content_hash for m in b.models]
+    for pa, pb in zip(a.iter_sequential(), b.iter_sequential(), strict=True):
+        assert pa.stamp_ns == pb.stamp_ns and pa.model_index == pb.model_index
+        np.testing.assert_array_equal(pa.label, pb.label)
+        np.testing.assert_array_equal(pa.imu, pb.imu)
+        np.testing.assert_array_equal(pa.img_t, pb.img_t)
