@@ -84,7 +84,8 @@ class Intrinsics:
         get = info.get if isinstance(info, Mapping) else lambda k, d=None: getattr(info, k, d)
         K = np.asarray(get("K"), dtype=np.float64).reshape(3, 3)
         base = cls.from_K(K, int(get("width")), int(get("height")))
-        D = tuple(float(x) for x in (get("D", ()) or ()))
+        D_raw = get("D", None)  # may be a numpy array: no truth-value test
+        D = () if D_raw is None else tuple(float(x) for x in np.asarray(D_raw).reshape(-1))
         return cls(base.width, base.height, base.fx, base.fy, base.cx, base.cy,
                    str(get("distortion_model", "plumb_bob") or "plumb_bob"), D)
 

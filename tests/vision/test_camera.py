@@ -29,6 +29,10 @@ def test_intrinsics_from_camera_info_and_validation():
     assert (i.fx, i.fy, i.cx, i.cy, i.width, i.height) == (600, 610, 320, 240, 640, 480)
     assert i.D[0] == 0.1
     np.testing.assert_array_equal(i.K, np.array(info["K"], dtype=float).reshape(3, 3))
+    # numpy arrays (as decoded CameraInfo messages carry) work too, empty D included
+    j = Intrinsics.from_camera_info({"width": 640, "height": 480, "K": np.array(info["K"]),
+                                     "D": np.zeros(0)})
+    assert j.D == () and j.fx == 600
     with pytest.raises(ValueError):
         Intrinsics(640, 480, -1.0, 600.0, 320, 240)
     with pytest.raises(ValueError):
