@@ -1,0 +1,253 @@
+"""Network micro-benchmark: parameters, forward and training-step times.
+
+For each preset (paper, lite): parameter counts per submodule; forward time at
+each ``--batch`` size, visual-only (``imu=None``, stage 1 / baseline) and fused
+(visual + inertial), each also on the :func:`fold_batchnorm` inference
+copy (``_bnfold``); one SGD training step (fused, ``--train-batch``); the
+correlation layer alone, fast form vs the reference loop. On CUDA too when a
+device is present (``--device auto``).
+
+Times are medians (with the 10th percentile) of ``--reps`` runs after
+``--warmup`` runs, under ``torch.inference_mode()`` for forwards. The 1-minute
+load average is recorded before and after: on a shared 2-core machine other
+jobs can slow 2-thread torch down by 10x or more (OpenMP threads spin-waiting
+on each other), so a run under load is not a measurement of the network.
+
+Usage: ``vipose-bench-network [--json OUT] [--threads 2] [--batch 1 5]``
+(or ``python -m vipose.service.vision.bench_network``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+from vipose.service.vision.network import (
+    NetConfig,
+    VIPoseNet,
+    correlation,
+    correlation_reference,
+    count_parameters,
+    fold_batchnorm,
+    lite_config,
+    paper_config,
+    pose_loss,
+)
+
+_PRESETS: dict[str, Callable[[], NetConfig]] = {"paper": paper_config, "lite": lite_config}
+
+
+def _sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def time_call(
+    fn: Callable[[], object], device: torch.device, reps: int, warmup: int
+) -> dict[str, float]:
+    """Median, 10th percentile and min of ``fn``'s wall time, in milliseconds."""
+    for _ in range(warmup):
+        fn()
+    _sync(device)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        _sync(device)
+        ts.append((time.perf_counter() - t0) * 1e3)
+    ts.sort()
+    return {
+        "median_ms": round(statistics.median(ts), 3),
+        "p10_ms": round(ts[len(ts) // 10], 3),
+        "min_ms": round(ts[0], 3),
+        "reps": reps,
+    }
+
+
+def _inputs(cfg: NetConfig, b: int, device: torch.device) -> tuple[torch.Tensor, ...]:
+    gen = torch.Generator().manual_seed(b)
+    img_t = torch.randint(0, 256, (b, 3, cfg.in_h, cfg.in_w), generator=gen).float()
+    img_r = torch.randint(0, 256, (b, 3, cfg.in_h, cfg.in_w), generator=gen).float()
+    imu = torch.randn(b, 6, cfg.imu_len, generator=gen)
+    imu[:, 2] += 9.81
+    target = torch.randn(b, 6, generator=gen) * torch.tensor([0.02] * 3 + [0.17] * 3)
+    return tuple(x.to(device) for x in (img_t, img_r, imu, target))
+
+
+def bench_preset(
+    name: str,
+    device: torch.device,
+    batches: Sequence[int],
+    reps: int,
+    warmup: int,
+    train_batch: int,
+    train_reps: int,
+) -> dict[str, Any]:
+    """Everything measured for one preset on one device."""
+    cfg = _PRESETS[name]()
+    torch.manual_seed(0)
+    model = VIPoseNet(cfg).to(device).eval()
+    out: dict[str, Any] = {
+        "preset": name,
+        "device": str(device),
+        "input_hw": [cfg.in_h, cfg.in_w],
+        "corr_channels": cfg.corr_channels,
+        "params": {
+            "total": count_parameters(model),
+            **{
+                n: count_parameters(getattr(model, n))
+                for n in ("visual", "inertial", "head_visual", "head_fused")
+            },
+        },
+        "forward": {},
+    }
+    folded = fold_batchnorm(model)
+    for b in batches:
+        img_t, img_r, imu, _ = _inputs(cfg, b, device)
+        with torch.inference_mode():
+            for mode, arg in (("visual", None), ("fused", imu)):
+                r = time_call(lambda a=arg, x=img_t, y=img_r: model(x, y, a), device, reps, warmup)
+                r["per_pair_ms"] = round(r["median_ms"] / b, 3)
+                out["forward"][f"{mode}_b{b}"] = r
+                r = time_call(lambda a=arg, x=img_t, y=img_r: folded(x, y, a), device, reps, warmup)
+                r["per_pair_ms"] = round(r["median_ms"] / b, 3)
+                out["forward"][f"{mode}_b{b}_bnfold"] = r
+            out["forward"][f"inertial_b{b}"] = time_call(
+                lambda u=imu: model.inertial(u), device, reps, warmup
+            )
+    if train_reps > 0:
+        model.train()
+        img_t, img_r, imu, target = _inputs(cfg, train_batch, device)
+        opt = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9)
+
+        def step() -> None:
+            loss, _ = pose_loss(model(img_t, img_r, imu), target, cfg)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+
+        r = time_call(step, device, train_reps, min(2, warmup))
+        r["batch"] = train_batch
+        out["train_step_fused"] = r
+    h, w = cfg.conv3_hw
+    c = cfg.visual_widths[2]
+    f1 = torch.randn(1, c, h, w, device=device)
+    f2 = torch.randn(1, c, h, w, device=device)
+    with torch.inference_mode():
+        out["correlation_b1"] = {
+            "shape": [c, h, w],
+            "fast": time_call(
+                lambda: correlation(f1, f2, cfg.max_disp, cfg.stride), device, reps, warmup
+            ),
+            "reference_loop": time_call(
+                lambda: correlation_reference(f1, f2, cfg.max_disp, cfg.stride),
+                device,
+                max(3, reps // 4),
+                1,
+            ),
+        }
+    return out
+
+
+def _print_result(r: dict[str, Any]) -> None:
+    p = r["params"]
+    print(
+        f"\n== {r['preset']} on {r['device']}: input {r['input_hw'][0]}x{r['input_hw'][1]}, "
+        f"correlation {r['corr_channels']} ch"
+    )
+    print(
+        f"params total {p['total']:,} = visual {p['visual']:,} + inertial {p['inertial']:,}"
+        f" + head_visual {p['head_visual']:,} + head_fused {p['head_fused']:,}"
+    )
+    print(f"{'forward':<20}{'median ms':>11}{'p10 ms':>9}{'per pair':>10}")
+    for k, v in r["forward"].items():
+        per = f"{v['per_pair_ms']:>10.2f}" if "per_pair_ms" in v else ""
+        print(f"{k:<20}{v['median_ms']:>11.2f}{v['p10_ms']:>9.2f}{per}")
+    if "train_step_fused" in r:
+        t = r["train_step_fused"]
+        print(
+            f"train step (fused, SGD, batch {t['batch']}): median {t['median_ms']:.1f} ms, "
+            f"p10 {t['p10_ms']:.1f} ms"
+        )
+    c = r["correlation_b1"]
+    print(
+        f"correlation {c['shape']}: fast {c['fast']['median_ms']:.2f} ms, reference loop "
+        f"{c['reference_loop']['median_ms']:.2f} ms"
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="vipose-bench-network", description=__doc__.split("\n")[0])
+    ap.add_argument("--json", metavar="OUT", help="write the results as JSON to OUT")
+    ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 5], help="forward batch sizes")
+    ap.add_argument("--presets", nargs="+", default=["paper", "lite"], choices=sorted(_PRESETS))
+    ap.add_argument("--reps", type=int, default=20, help="timed forward runs (default 20)")
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--train-batch", type=int, default=8)
+    ap.add_argument("--train-reps", type=int, default=5, help="timed training steps; 0 = skip")
+    ap.add_argument(
+        "--device",
+        choices=("auto", "cpu", "cuda"),
+        default="auto",
+        help="auto: CPU, and CUDA too when available",
+    )
+    args = ap.parse_args(argv)
+    if args.threads < 1 or min(args.batch) < 1 or args.reps < 1:
+        ap.error("--threads, --batch and --reps must be positive")
+    torch.set_num_threads(args.threads)
+    devices = []
+    if args.device in ("auto", "cpu"):
+        devices.append(torch.device("cpu"))
+    if args.device == "cuda" or (args.device == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            ap.error("--device cuda: no CUDA device")
+        devices.append(torch.device("cuda"))
+    env = {
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "cpu_count": os.cpu_count(),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "python": sys.version.split()[0],
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "loadavg_before": round(os.getloadavg()[0], 2),
+    }
+    print(
+        f"torch {env['torch']}, {env['threads']} threads, {env['cpu_count']} CPUs, "
+        f"load {env['loadavg_before']}" + (f", CUDA {env['cuda']}" if env["cuda"] else "")
+    )
+    if env["loadavg_before"] > 0.5:
+        print(
+            "warning: the machine is busy (1-min load average "
+            f"{env['loadavg_before']}); CPU times below may be inflated several-fold"
+        )
+    results = []
+    for dev in devices:
+        for name in args.presets:
+            r = bench_preset(
+                name, dev, args.batch, args.reps, args.warmup, args.train_batch, args.train_reps
+            )
+            _print_result(r)
+            results.append(r)
+    env["loadavg_after"] = round(os.getloadavg()[0], 2)
+    print(f"\nload average after: {env['loadavg_after']}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"env": env, "results": results}, f, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
