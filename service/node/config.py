@@ -1,0 +1,523 @@
+"""Configuration of ``vipose-service``: dataclasses, defaults, TOML loading, validation.
+
+One TOML file (:data:`DEFAULT_CONFIG_TOML` is the documented default, printed by
+``vipose-service config``); every key is optional. Relative paths in a file are
+resolved against that file's directory. Unknown keys are errors (a typo must not
+silently leave a default in force). Command-line options override the file
+(see :mod:`.cli`). The reference, with every default, is ``docs/service.md``.
+
+Units: bytes, seconds, Hz, samples, faces, as the key names say.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import re
+import socket
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10: the same parser as a package
+    import tomli as tomllib  # type: ignore[no-redef]
+
+from vipose.protocol.errors import ProtocolError
+from vipose.protocol.keys import DEFAULT_PREFIX, is_valid_id, validate_prefix
+from vipose.protocol.session_options import MODES
+
+__all__ = [
+    "DEFAULT_CONFIG_TOML",
+    "ConfigError",
+    "LimitsConfig",
+    "ModelsConfig",
+    "ServiceConfig",
+    "ThreadsConfig",
+    "TrackingConfig",
+    "ZenohConfig",
+    "default_instance",
+    "load_config",
+    "parse_config",
+    "shipped_model_path",
+]
+
+ALL = "*"
+_LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
+_LOG_FORMATS = ("text", "json")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used; the message names the key and the fix."""
+
+
+def shipped_model_path() -> Path:
+    """The default network: ``service/weights/lite.pt`` inside the vipose.service package."""
+    import vipose.service as pkg  # the package only, not the vision core (no torch)
+
+    return Path(pkg.__file__).resolve().parent / "weights" / "lite.pt"
+
+
+def default_instance() -> str:
+    """A key-safe instance id from the host name (stable across restarts, so the
+    default state directory is found again): non-id characters become ``-``."""
+    name = re.sub(r"[^A-Za-z0-9_-]", "-", socket.gethostname() or "vipose")[:64].strip("-")
+    return name or "vipose"
+
+
+def _default_state_root() -> Path:
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "vipose"
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """The Zenoh session, passed through to zenoh.
+
+    Attributes:
+        config_file: a zenoh config file (JSON5/JSON/YAML), the base; None: zenoh's
+            defaults.
+        settings: every other key of the ``[zenoh]`` table, nested as in zenoh's own
+            config (``mode``, ``connect.endpoints``, ``listen.endpoints``,
+            ``scouting.multicast.enabled``, ``transport.link.tls.*``,
+            ``access_control.*``, ...), inserted over the file leaf by leaf.
+    """
+
+    config_file: str | None = None
+    settings: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def mode(self) -> str | None:
+        """``settings["mode"]`` if set."""
+        mode = self.settings.get("mode")
+        return mode if isinstance(mode, str) else None
+
+
+@dataclass(frozen=True)
+class ModelsConfig:
+    """Tracking networks.
+
+    Attributes:
+        default: checkpoint used when an init names no model; None: the shipped
+            :func:`shipped_model_path`.
+        named: model id (``InitRequest.model``) -> checkpoint path.
+        use_imu: feed the IMU window (fused head); False: the visual head only.
+        fold_batchnorm: fold BatchNorm into convolutions for inference (~15 % faster,
+            same outputs).
+    """
+
+    default: str | None = None
+    named: dict[str, str] = field(default_factory=dict)
+    use_imu: bool = True
+    fold_batchnorm: bool = True
+
+    @property
+    def default_path(self) -> str:
+        """The default checkpoint's path (the shipped one when not configured)."""
+        return self.default or str(shipped_model_path())
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Bounds on what clients may make the service hold or compute.
+
+    Attributes:
+        max_payload_bytes: any one received payload (frames, init requests), bytes.
+        max_mesh_bytes: mesh file bytes in an init request or the catalogue.
+        max_mesh_faces: faces of a mesh (the render mesh is simplified further).
+        max_objects_per_rig: objects one rig may have registered on this instance.
+        max_rigs: rigs this instance tracks at once (more are dropped and counted).
+        max_predict_s: furthest ``?at=`` from an object's last pose, seconds.
+        mesh_cache_size: loaded meshes kept in memory (LRU by content hash).
+        query_queue: pending queries per queue (control: init/reset; read:
+            pose/objects/stats) before new ones are dropped and counted.
+    """
+
+    max_payload_bytes: int = 64 * 1024 * 1024
+    max_mesh_bytes: int = 32 * 1024 * 1024
+    max_mesh_faces: int = 500_000
+    max_objects_per_rig: int = 16
+    max_rigs: int = 16
+    max_predict_s: float = 0.5
+    mesh_cache_size: int = 32
+    query_queue: int = 64
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """Per-rig tracking.
+
+    Attributes:
+        imu_window: K, samples in the network's IMU window (the paper's 200).
+        imu_rate_hz: rate of the window's grid, Hz.
+        imu_capacity_s: seconds of IMU kept per rig (>= imu_window / imu_rate_hz).
+        imu_max_gap_s: longest gap bridged by interpolation, seconds.
+        face_budget: faces of the render mesh of each object.
+        stale_after_s: a tracking object with no new frame for this long reports
+            status ``stale`` in queries, seconds.
+        rig_idle_s: a rig with no frame for this long gets its worker thread (and
+            GL context) released; it restarts on the next frame. Seconds.
+        clock_reset_s: a frame this much older than the rig's last one is taken
+            as a restarted sensor clock (accepted) rather than out of order, s.
+    """
+
+    imu_window: int = 200
+    imu_rate_hz: float = 200.0
+    imu_capacity_s: float = 2.0
+    imu_max_gap_s: float = 0.05
+    face_budget: int = 4000
+    stale_after_s: float = 1.0
+    rig_idle_s: float = 60.0
+    clock_reset_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class ThreadsConfig:
+    """Threads.
+
+    Attributes:
+        torch: torch intra-op threads (``torch.set_num_threads``); 0 leaves
+            torch's default. Shared by every rig worker.
+        opencv: OpenCV threads (``cv2.setNumThreads``); 0 leaves OpenCV's default.
+    """
+
+    torch: int = 2
+    opencv: int = 1
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """The whole configuration (see ``docs/service.md``).
+
+    Attributes:
+        instance: this instance's id (liveliness token, stats key, default state
+            directory); None: :func:`default_instance`.
+        prefix: key prefix.
+        rigs: rig ids this instance owns, or ``["*"]`` for every rig.
+        objects: object ids this instance owns (allow-list); empty: every object.
+        state_dir: where registered objects, meshes and last poses are kept; None:
+            ``$XDG_STATE_HOME/vipose/<instance>`` (``~/.local/state/...``).
+        persist: False keeps no state at all.
+        catalogue_dir: directory of ``<name>.glb|.ply|.obj|.stl`` meshes that init
+            requests may name (beside the built-in objects); None: built-ins only.
+        stats_interval_s: period of the stats publication, seconds (0: never).
+        persist_interval_s: period of saving last poses, seconds.
+        log_level, log_format: logging (text or one JSON object per line).
+    """
+
+    instance: str | None = None
+    prefix: str = DEFAULT_PREFIX
+    rigs: tuple[str, ...] = (ALL,)
+    objects: tuple[str, ...] = ()
+    state_dir: str | None = None
+    persist: bool = True
+    catalogue_dir: str | None = None
+    stats_interval_s: float = 5.0
+    persist_interval_s: float = 2.0
+    log_level: str = "INFO"
+    log_format: str = "text"
+    zenoh: ZenohConfig = field(default_factory=ZenohConfig)
+    models: ModelsConfig = field(default_factory=ModelsConfig)
+    limits: LimitsConfig = field(default_factory=LimitsConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    threads: ThreadsConfig = field(default_factory=ThreadsConfig)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    @property
+    def instance_id(self) -> str:
+        """``instance`` or the host-name default."""
+        return self.instance or default_instance()
+
+    @property
+    def all_rigs(self) -> bool:
+        """True when this instance owns every rig (``rigs = ["*"]``)."""
+        return ALL in self.rigs
+
+    @property
+    def state_path(self) -> Path | None:
+        """The state directory, or None when persistence is off."""
+        if not self.persist:
+            return None
+        if self.state_dir:
+            return Path(self.state_dir).expanduser()
+        return _default_state_root() / self.instance_id
+
+    def owns_rig(self, rig: str) -> bool:
+        """Whether ``rig`` is this instance's."""
+        return self.all_rigs or rig in self.rigs
+
+    def owns_object(self, obj: str) -> bool:
+        """Whether object ``obj`` is this instance's (on a rig it owns)."""
+        return not self.objects or obj in self.objects
+
+    def replace(self, **changes: Any) -> ServiceConfig:
+        """A copy with top-level fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _positive(section: str, obj: Any, names: tuple[str, ...], allow_zero: bool = False) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        bad = isinstance(value, bool) or not isinstance(value, (int, float))
+        if bad or not (value >= 0 if allow_zero else value > 0):
+            want = ">= 0" if allow_zero else "> 0"
+            raise ConfigError(f"{section}.{name}: expected a number {want}, got {value!r}")
+
+
+def _validate(cfg: ServiceConfig) -> None:
+    if cfg.instance is not None and not is_valid_id(cfg.instance):
+        raise ConfigError(f"instance: expected an id matching [A-Za-z0-9_-]{{1,64}}, "
+                          f"got {cfg.instance!r}")
+    try:
+        validate_prefix(cfg.prefix)
+    except ProtocolError as e:
+        raise ConfigError(f"prefix: {e.reason}") from None
+    if not cfg.rigs:
+        raise ConfigError('rigs: expected ["*"] or a list of rig ids, got []')
+    for rig in cfg.rigs:
+        if rig != ALL and not is_valid_id(rig):
+            raise ConfigError(f"rigs: {rig!r} is not a rig id ([A-Za-z0-9_-]{{1,64}}) or '*'")
+    if ALL in cfg.rigs and len(cfg.rigs) > 1:
+        raise ConfigError('rigs: "*" already means every rig; list rig ids or "*" alone')
+    for obj in cfg.objects:
+        if not is_valid_id(obj):
+            raise ConfigError(f"objects: {obj!r} is not an object id ([A-Za-z0-9_-]{{1,64}})")
+    if cfg.log_level not in _LOG_LEVELS:
+        raise ConfigError(f"log_level: expected one of {_LOG_LEVELS}, got {cfg.log_level!r}")
+    if cfg.log_format not in _LOG_FORMATS:
+        raise ConfigError(f"log_format: expected one of {_LOG_FORMATS}, got {cfg.log_format!r}")
+    _positive("service", cfg, ("stats_interval_s",), allow_zero=True)
+    _positive("service", cfg, ("persist_interval_s",))
+    mode = cfg.zenoh.mode
+    if "mode" in cfg.zenoh.settings and mode not in MODES:
+        raise ConfigError(f"zenoh.mode: expected one of {MODES}, "
+                          f"got {cfg.zenoh.settings['mode']!r}")
+    for mid in cfg.models.named:
+        if not is_valid_id(mid):
+            raise ConfigError(f"models.named: {mid!r} is not a model id ([A-Za-z0-9_-]{{1,64}})")
+    lim = cfg.limits
+    _positive("limits", lim, ("max_payload_bytes", "max_mesh_bytes", "max_mesh_faces",
+                              "max_objects_per_rig", "max_rigs", "max_predict_s",
+                              "mesh_cache_size", "query_queue"))
+    if lim.max_mesh_bytes > lim.max_payload_bytes:
+        raise ConfigError(f"limits.max_mesh_bytes ({lim.max_mesh_bytes}) exceeds "
+                          f"limits.max_payload_bytes ({lim.max_payload_bytes}): an init "
+                          "carrying such a mesh could never be received")
+    tr = cfg.tracking
+    _positive("tracking", tr, ("imu_window", "imu_rate_hz", "imu_capacity_s", "imu_max_gap_s",
+                               "face_budget", "stale_after_s", "rig_idle_s", "clock_reset_s"))
+    if tr.imu_capacity_s * tr.imu_rate_hz < tr.imu_window:
+        raise ConfigError(
+            f"tracking.imu_capacity_s: {tr.imu_capacity_s} s at {tr.imu_rate_hz} Hz holds fewer "
+            f"than imu_window={tr.imu_window} samples; raise it to at least "
+            f"{tr.imu_window / tr.imu_rate_hz:g} s")
+    if tr.face_budget < 4:
+        raise ConfigError(f"tracking.face_budget: expected >= 4, got {tr.face_budget}")
+    _positive("threads", cfg.threads, ("torch", "opencv"), allow_zero=True)
+
+
+# --------------------------------------------------------------------------- loading
+
+_SECTIONS: dict[str, type] = {
+    "models": ModelsConfig,
+    "limits": LimitsConfig,
+    "tracking": TrackingConfig,
+    "threads": ThreadsConfig,
+}
+_TOP_PATHS = ("state_dir", "catalogue_dir")
+_TYPES: dict[type, tuple[type, ...]] = {int: (int,), float: (int, float), bool: (bool,),
+                                        str: (str,)}
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(section: str, name: str, value: Any, hint: Any) -> Any:
+    """Check a TOML value against the dataclass field's type (int, float, bool, str,
+    str | None, tuple[str, ...], dict[str, str])."""
+    where = f"{section}.{name}" if section else name
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        # X | None: TOML has no null, so the value is an X; "" also means None
+        inner = next(a for a in args if a is not type(None))
+        if value == "":
+            return None
+        return _coerce(section, name, value, inner)
+    if origin is tuple:
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise ConfigError(f"{where}: expected a list of strings, got {value!r}")
+        return tuple(value)
+    if origin is dict:
+        if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
+            raise ConfigError(f"{where}: expected a table of strings, got {value!r}")
+        return dict(value)
+    ok = _TYPES.get(hint)
+    if ok is None:
+        raise ConfigError(f"{where}: unsupported type {hint}")  # a bug, not the user's
+    if isinstance(value, bool) and hint is not bool or not isinstance(value, ok):
+        raise ConfigError(f"{where}: expected {hint.__name__}, got {value!r}")
+    return float(value) if hint is float else value
+
+
+def _resolve_path(value: str | None, base: Path | None) -> str | None:
+    if value is None or base is None:
+        return value
+    p = Path(value).expanduser()
+    return str(p if p.is_absolute() else (base / p))
+
+
+def _section(cls: type, section: str, table: Any, base: Path | None) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{section}: expected a table, got {table!r}")
+    hints = _field_types(cls)
+    unknown = sorted(set(table) - set(hints))
+    if unknown:
+        raise ConfigError(f"{section}: unknown key(s) {unknown}; valid keys: {sorted(hints)}")
+    values = {k: _coerce(section, k, v, hints[k]) for k, v in table.items()}
+    if cls is ModelsConfig:
+        if "default" in values:
+            values["default"] = _resolve_path(values["default"], base)
+        if "named" in values:
+            values["named"] = {k: _resolve_path(v, base) for k, v in values["named"].items()}
+    return cls(**values)
+
+
+def parse_config(data: Mapping[str, Any], base_dir: str | Path | None = None) -> ServiceConfig:
+    """A :class:`ServiceConfig` from a parsed TOML document (a dict).
+
+    ``base_dir``: directory that relative paths are resolved against (the config
+    file's); None leaves them as given. Raises :class:`ConfigError`.
+    """
+    base = Path(base_dir) if base_dir is not None else None
+    data = dict(data)
+    hints = _field_types(ServiceConfig)
+    values: dict[str, Any] = {}
+    zen = data.pop("zenoh", {})
+    if not isinstance(zen, dict):
+        raise ConfigError(f"zenoh: expected a table, got {zen!r}")
+    zen = dict(zen)
+    zfile = zen.pop("config_file", None)
+    if zfile is not None and not isinstance(zfile, str):
+        raise ConfigError(f"zenoh.config_file: expected a path string, got {zfile!r}")
+    values["zenoh"] = ZenohConfig(_resolve_path(zfile or None, base), zen)
+    for name, cls in _SECTIONS.items():
+        if name in data:
+            values[name] = _section(cls, name, data.pop(name), base)
+    top = {k for k in hints if k not in _SECTIONS and k != "zenoh"}
+    unknown = sorted(set(data) - top)
+    if unknown:
+        raise ConfigError(f"unknown key(s) {unknown}; valid top-level keys: {sorted(top)} "
+                          f"and tables {sorted([*_SECTIONS, 'zenoh'])}")
+    for k, v in data.items():
+        values[k] = _coerce("", k, v, hints[k])
+        if k in _TOP_PATHS:
+            values[k] = _resolve_path(values[k], base)
+    try:
+        return ServiceConfig(**values)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:
+        raise ConfigError(str(e)) from None
+
+
+def load_config(path: str | Path | None) -> ServiceConfig:
+    """Read a TOML config file (None: the defaults). Raises :class:`ConfigError`
+    for an unreadable file, bad TOML or bad values."""
+    if path is None:
+        return ServiceConfig()
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError(f"cannot read config file {p}: {e.strerror or e}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}") from None
+    try:
+        return parse_config(data, base_dir=p.resolve().parent)
+    except ConfigError as e:
+        raise ConfigError(f"{p}: {e}") from None
+
+
+DEFAULT_CONFIG_TOML = '''\
+# vipose-service configuration (TOML). Every key is optional; the values below
+# are the defaults. Relative paths are relative to this file's directory.
+# Command-line options (--listen, --connect, --mode, --zenoh-config, --prefix,
+# --instance, --state-dir, --rig, --model) override this file.
+
+# This instance's id: liveliness token <prefix>/@service/<instance>, stats key,
+# default state directory. "" = the host name with non-id characters as "-".
+instance = ""
+prefix = "vipose"
+# Rigs this instance owns: ["*"] (every rig) or ids, e.g. ["drone1", "drone2"].
+rigs = ["*"]
+# Objects this instance owns (allow-list); [] = every object.
+objects = []
+# Registered objects, their meshes and last poses; restored at the next start.
+# "" = $XDG_STATE_HOME/vipose/<instance> (default ~/.local/state/vipose/<instance>).
+state_dir = ""
+persist = true
+# Meshes that init requests may name: <dir>/<name>.glb|.ply|.obj|.stl, beside the
+# built-in objects. "" = built-ins only.
+catalogue_dir = ""
+stats_interval_s = 5.0     # publish <prefix>/@service/<instance>/stats (0: never)
+persist_interval_s = 2.0   # save last poses this often (inits and resets: at once)
+log_level = "INFO"         # DEBUG, INFO, WARNING, ERROR
+log_format = "text"        # text, or json (one object per line)
+
+[zenoh]
+# Passed through to zenoh: any key of zenoh's own config, nested as there, e.g.
+#   connect.endpoints = ["tcp/192.168.1.10:7447"]  # routers/peers; retried while down
+#   listen.endpoints = ["tcp/0.0.0.0:7447"]
+#   scouting.multicast.enabled = false
+#   transport.link.tls.root_ca_certificate = "/etc/vipose/ca.pem"
+#   access_control.enabled = true
+# config_file = "zenoh.json5"  # a zenoh config file as the base
+# mode = "peer"                # peer (embedded, no router needed), client or router;
+#                              # unset: the config_file's mode, else peer
+
+[models]
+default = ""               # "" = the shipped weights: <vipose.service>/weights/lite.pt
+use_imu = true             # fused visual-inertial head; false = visual only
+fold_batchnorm = true      # fold BatchNorm for inference (same outputs, faster)
+
+[models.named]             # ids an InitRequest.model may name -> checkpoint path
+# lite = "/opt/vipose/lite.pt"
+
+[limits]
+max_payload_bytes = 67108864   # any received payload (64 MiB)
+max_mesh_bytes = 33554432      # mesh file in an init request or the catalogue (32 MiB)
+max_mesh_faces = 500000
+max_objects_per_rig = 16
+max_rigs = 16
+max_predict_s = 0.5            # furthest pose?at= from the object's last pose
+mesh_cache_size = 32           # meshes kept loaded (LRU by content hash)
+query_queue = 64               # pending queries per queue before new ones are dropped
+
+[tracking]
+imu_window = 200           # K samples per IMU window (the paper's 1 s at 200 Hz)
+imu_rate_hz = 200.0
+imu_capacity_s = 2.0       # IMU kept per rig (>= imu_window / imu_rate_hz)
+imu_max_gap_s = 0.05       # longest gap interpolated across
+face_budget = 4000         # faces of each object's render mesh
+stale_after_s = 1.0        # no frame for this long: status "stale"
+rig_idle_s = 60.0          # no frame for this long: worker + GL context released
+clock_reset_s = 5.0        # a frame this much older = the sensor clock restarted
+
+[threads]
+torch = 2                  # torch.set_num_threads; 0 = torch's default
+opencv = 1                 # cv2.setNumThreads; 0 = OpenCV's default
+'''
+"""The default configuration, commented: what ``vipose-service config`` prints."""

@@ -1,0 +1,72 @@
+"""Logging set-up (text or one JSON object per line) and rate-limited warnings.
+
+Messages say what happened and what to do; a flood of identical problems (a
+publisher sending bad frames at 30 Hz) is logged once per interval per key with
+the number suppressed since, so the log stays readable and cheap.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import threading
+import time
+
+__all__ = ["JsonFormatter", "RateLimitedLog", "setup_logging"]
+
+_TEXT_FORMAT = "%(asctime)s %(levelname)s %(name)s: %(message)s"
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per record: ts (wall, s), level, logger, msg, and exc if any."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        doc = {"ts": round(record.created, 6), "level": record.levelname,
+               "logger": record.name, "msg": record.getMessage(),
+               "thread": record.threadName}
+        if record.exc_info:
+            doc["exc"] = self.formatException(record.exc_info)
+        return json.dumps(doc)
+
+
+def setup_logging(level: str = "INFO", fmt: str = "text") -> None:
+    """Configure the root logger on stderr (idempotent: replaces its handlers)."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter() if fmt == "json" else logging.Formatter(_TEXT_FORMAT))
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    root.addHandler(handler)
+    root.setLevel(level)
+
+
+class RateLimitedLog:
+    """Log a message at most once per ``interval_s`` per key. Thread-safe."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 10.0) -> None:
+        self.logger = logger
+        self.interval_s = interval_s
+        self._last: dict[str, tuple[float, int]] = {}
+        self._lock = threading.Lock()
+
+    def log(self, level: int, key: str, msg: str, *args: object) -> None:
+        """Log ``msg % args`` unless ``key`` was logged less than interval_s ago."""
+        now = time.monotonic()
+        with self._lock:
+            last, suppressed = self._last.get(key, (-1e18, 0))
+            if now - last < self.interval_s:
+                self._last[key] = (last, suppressed + 1)
+                return
+            self._last[key] = (now, 0)
+        if suppressed:
+            msg += f" [{suppressed} more like this in the last {self.interval_s:g} s]"
+        self.logger.log(level, msg, *args)
+
+    def warning(self, key: str, msg: str, *args: object) -> None:
+        """:meth:`log` at WARNING."""
+        self.log(logging.WARNING, key, msg, *args)
+
+    def error(self, key: str, msg: str, *args: object) -> None:
+        """:meth:`log` at ERROR."""
+        self.log(logging.ERROR, key, msg, *args)

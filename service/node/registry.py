@@ -1,0 +1,176 @@
+"""The rigs this instance tracks and their registered objects; restore / persist them.
+
+Rigs are created on their first message (image, camera info or IMU), on an init
+for a rig listed in ``rigs``, or when restored; at most ``limits.max_rigs``. A rig
+counts as *known* (an init for it is accepted) once it has been heard from, was
+restored, or is listed explicitly in ``rigs``: an init for a mistyped rig id is
+refused instead of silently waiting forever.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .catalogue import LoadedMesh, MeshCatalogue
+from .config import ServiceConfig
+from .logs import RateLimitedLog
+from .model_cache import ModelCache, ModelError
+from .rig_state import ObjectEntry, RigState
+from .state_store import ObjectRecord, StateStore
+from .stats import Stats
+
+__all__ = ["Registry"]
+
+log = logging.getLogger(__name__)
+_rl = RateLimitedLog(log)
+
+
+class Registry:
+    """Rig states by id. Thread-safe (its own lock for the rig table; each rig's
+    lock for its contents)."""
+
+    def __init__(self, config: ServiceConfig, stats: Stats) -> None:
+        self.config = config
+        self.stats = stats
+        self._rigs: dict[str, RigState] = {}
+        self._lock = threading.Lock()
+        self._generations = itertools.count(1)
+
+    def next_generation(self) -> int:
+        """A number never used before (object (re)initialisations)."""
+        return next(self._generations)  # atomic under the GIL
+
+    def get(self, rig: str) -> RigState | None:
+        """The rig's state, if it exists."""
+        with self._lock:
+            return self._rigs.get(rig)
+
+    def get_or_create(self, rig: str) -> RigState | None:
+        """The rig's state, created if new; None when ``limits.max_rigs`` is reached."""
+        with self._lock:
+            state = self._rigs.get(rig)
+            if state is not None:
+                return state
+            limit = self.config.limits.max_rigs
+            if len(self._rigs) >= limit:
+                full = True
+            else:
+                full = False
+                state = self._rigs[rig] = RigState(rig, self.config.tracking)
+        if full:
+            _rl.warning(f"rigs-full-{rig}", "rig %s ignored: this instance already tracks "
+                        "limits.max_rigs=%d rigs; raise the limit or give the rig to another "
+                        "instance (rigs = [...])", rig, limit)
+            return None
+        log.info("rig %s: new rig", rig)
+        return state
+
+    def rigs(self) -> list[RigState]:
+        """Every rig state (a snapshot of the table)."""
+        with self._lock:
+            return list(self._rigs.values())
+
+    def known(self, rig: str) -> bool:
+        """Heard from, restored, or configured by name (see the module docstring)."""
+        if rig in self.config.rigs:
+            return True
+        state = self.get(rig)
+        if state is None:
+            return False
+        with state.lock:
+            return state.heard or bool(state.objects)
+
+    def n_objects(self) -> int:
+        """Objects registered over every rig."""
+        total = 0
+        for state in self.rigs():
+            with state.lock:
+                total += len(state.objects)
+        return total
+
+    # ------------------------------------------------------------------ persistence
+
+    def records(self) -> list[ObjectRecord]:
+        """Every object as a state record (poses as of now)."""
+        out = []
+        for state in self.rigs():
+            with state.lock:
+                entries = list(state.objects.values())
+                out += [_record(e) for e in entries]
+        return out
+
+    def restore(self, records: list[ObjectRecord], catalogue: MeshCatalogue,
+                models: ModelCache, store: StateStore,
+                mesh_loaded: Callable[[LoadedMesh], None] | None = None
+                ) -> tuple[int, list[ObjectRecord]]:
+        """Register the owned, loadable records as restored (status stale).
+
+        Returns (objects restored, records kept aside): records of rigs or objects
+        this instance does not own, or whose mesh or model cannot be loaded now,
+        are kept as they are and written back with every save, so that a
+        configuration change or a missing file does not erase them.
+        """
+        restored = 0
+        kept: list[ObjectRecord] = []
+        for rec in records:
+            if not (self.config.owns_rig(rec.rig) and self.config.owns_object(rec.object)):
+                kept.append(rec)
+                continue
+            try:
+                mesh = _load_record_mesh(rec, catalogue, store)
+                net = models.get(models.resolve(rec.model))
+            except (ValueError, ModelError) as e:
+                log.error("restoring %s/%s failed: %s. The record is kept; re-send its init "
+                          "request or fix the file and restart", rec.rig, rec.object, e)
+                kept.append(rec)
+                continue
+            state = self.get_or_create(rec.rig)
+            if state is None:
+                kept.append(rec)
+                continue
+            T = np.asarray(rec.T_co, dtype=np.float64)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                log.error("restoring %s/%s: stored pose is not a finite 4x4 matrix; skipped",
+                          rec.rig, rec.object)
+                kept.append(rec)
+                continue
+            entry = ObjectEntry(rig=rec.rig, obj=rec.object, mesh=mesh, model_id=rec.model,
+                                net=net, T_co=T, stamp_ns=int(rec.stamp_ns), state=rec.status,
+                                confidence=float(rec.confidence), frame_id=rec.frame_id,
+                                generation=self.next_generation(), restored=True,
+                                updated=time.monotonic())
+            with state.lock:
+                state.objects[rec.object] = entry
+            restored += 1
+        return restored, kept
+
+
+def _record(e: ObjectEntry) -> ObjectRecord:
+    m = e.mesh
+    mesh = ({"catalogue": m.catalogue, "scale": m.scale} if m.catalogue is not None
+            else {"sha256": m.sha256, "file_type": m.file_type, "scale": m.scale})
+    return ObjectRecord(rig=e.rig, object=e.obj, mesh=mesh, model=e.model_id,
+                        T_co=np.asarray(e.T_co, dtype=np.float64).tolist(),
+                        stamp_ns=int(e.stamp_ns), status=e.state,
+                        confidence=float(e.confidence), frame_id=e.frame_id)
+
+
+def _load_record_mesh(rec: ObjectRecord, catalogue: MeshCatalogue,
+                      store: StateStore) -> LoadedMesh:
+    m = rec.mesh
+    scale = float(m.get("scale", 1.0))
+    try:
+        if "catalogue" in m:
+            return catalogue.lookup(str(m["catalogue"]), scale)
+        data = store.read_mesh(str(m["sha256"]), str(m["file_type"]))
+        return catalogue.load_bytes(data, str(m["file_type"]), scale, name=rec.object)
+    except ValueError:
+        raise
+    except Exception as e:  # a mesh that loaded once should load again; say so if not
+        raise ValueError(f"mesh does not load: {type(e).__name__}: {e}") from None

@@ -1,0 +1,229 @@
+"""What the service knows about one rig: latest frame slot, IMU, intrinsics, objects.
+
+Shared by the Zenoh callbacks (which only store into it), the rig's worker
+thread (which tracks) and the query threads (which read it). Everything here is
+guarded by ``RigState.lock`` except :class:`FrameSlot`, which has its own
+condition variable; every critical section is short (no decoding, no network,
+no rendering under the lock).
+
+Frames: a :class:`FrameSlot` holds at most one frame. A new frame replaces an
+unconsumed one (the replaced frame is counted as a stale drop by the caller), so
+a slow step never builds a queue: the worker always gets the newest frame.
+
+IMU: an :class:`~vipose.service.vision.imu_window.ImuBuffer` (gravity-aligned,
+the network's input) plus a :class:`GyroRing` of the raw body-frame gyro, for
+``pose?at=`` prediction (:func:`~vipose.service.vision.imu_propagation.integrate_gyro`
+wants body rates; keeping them raw avoids converting world-frame rates back with
+the filter's orientation, and costs 32 bytes a sample).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from vipose.protocol.messages import CameraImage, CameraInfo
+from vipose.service.vision.camera import Intrinsics
+from vipose.service.vision.imu_window import ImuBuffer
+
+from .catalogue import LoadedMesh
+from .config import TrackingConfig
+from .model_cache import LoadedNet
+
+__all__ = ["Frame", "FrameSlot", "GyroRing", "ObjectEntry", "RigState"]
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A received camera frame, validated, not yet decoded.
+
+    Attributes:
+        msg: the decoded ``CameraImage`` message (image bytes still encoded).
+        received: ``time.perf_counter()`` when the callback got it, seconds.
+    """
+
+    msg: CameraImage
+    received: float
+
+
+class FrameSlot:
+    """Latest-frame-wins hand-off from a Zenoh callback to a worker thread."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition(threading.Lock())
+        self._frame: Frame | None = None
+        self._closed = False
+        self._poked = False
+
+    def put(self, frame: Frame) -> bool:
+        """Store ``frame``; True if it replaced one the worker had not taken (a drop).
+        Never blocks beyond a short lock."""
+        with self._cond:
+            replaced = self._frame is not None
+            self._frame = frame
+            self._cond.notify()
+        return replaced
+
+    def take(self, timeout: float) -> Frame | None:
+        """The frame, waiting up to ``timeout`` seconds; None if none came (or closed)."""
+        with self._cond:
+            if self._frame is None and not self._closed and not self._poked:
+                self._cond.wait(timeout)
+            frame, self._frame = self._frame, None
+            return frame
+
+    def poke(self) -> None:
+        """Wake the worker without a frame (objects registered: time to warm up)."""
+        with self._cond:
+            self._poked = True
+            self._cond.notify()
+
+    def take_poke(self) -> bool:
+        """True once after each :meth:`poke`."""
+        with self._cond:
+            poked, self._poked = self._poked, False
+            return poked
+
+    def pending(self) -> bool:
+        """Whether a frame is waiting."""
+        with self._cond:
+            return self._frame is not None
+
+    def close(self) -> None:
+        """Wake a waiting worker for good (service stop)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    def reopen(self) -> None:
+        """Undo :meth:`close` (a worker restarted on the same rig)."""
+        with self._cond:
+            self._closed = False
+
+
+class GyroRing:
+    """Raw body-frame gyro samples, sorted by stamp, bounded in time and count.
+
+    Duplicated stamps keep the first copy (as :class:`ImuBuffer` does).
+    """
+
+    def __init__(self, capacity_s: float, max_samples: int) -> None:
+        self.capacity_ns = int(capacity_s * 1e9)
+        self.max_samples = int(max_samples)
+        self._st = np.zeros(0, np.int64)
+        self._g = np.zeros((0, 3), np.float64)
+
+    def add(self, stamps_ns: np.ndarray, gyro: np.ndarray) -> None:
+        """Insert (N,) int64 stamps with (N, 3) rad/s body-frame rates (finite rows only)."""
+        st = np.asarray(stamps_ns, np.int64).reshape(-1)
+        g = np.asarray(gyro, np.float64).reshape(-1, 3)
+        ok = np.isfinite(g).all(axis=1)
+        st, g = st[ok], g[ok]
+        if not len(st):
+            return
+        st = np.concatenate([self._st, st])
+        g = np.concatenate([self._g, g])
+        if len(st) > 1 and not bool((st[1:] > st[:-1]).all()):
+            order = np.argsort(st, kind="stable")
+            st, g = st[order], g[order]
+            keep = np.ones(len(st), bool)
+            keep[1:] = np.diff(st) != 0
+            st, g = st[keep], g[keep]
+        start = int(np.searchsorted(st, int(st[-1]) - self.capacity_ns, side="left"))
+        start = max(start, len(st) - self.max_samples)
+        self._st, self._g = st[start:], g[start:]
+
+    def between(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the samples spanning [min, max] of the two stamps, plus one on each
+        side (so interpolation at the ends uses real neighbours)."""
+        lo, hi = min(t0_ns, t1_ns), max(t0_ns, t1_ns)
+        i = max(int(np.searchsorted(self._st, lo, side="left")) - 1, 0)
+        j = min(int(np.searchsorted(self._st, hi, side="right")) + 1, len(self._st))
+        return self._st[i:j].copy(), self._g[i:j].copy()
+
+    def __len__(self) -> int:
+        return len(self._st)
+
+
+@dataclass
+class ObjectEntry:
+    """One object registered on a rig (guarded by its rig's lock).
+
+    Attributes:
+        rig, obj: ids.
+        mesh: the mesh and where it came from.
+        model_id: the init request's model id (None: the default network).
+        net: the network tracking it.
+        T_co: latest pose, 4x4 float64, object -> camera, metres.
+        stamp_ns: sensor time of ``T_co``, integer ns.
+        state: tracking, lost or uninitialised.
+        confidence: 0..1 (Track.confidence; 0 when lost).
+        frame_id: camera frame of the pose.
+        generation: bumped by every init / reset; the worker re-initialises its
+            track when it sees a new one, and discards results of an older one.
+        restored: loaded from the state directory and not yet seen in a frame:
+            reported as ``stale``.
+        updated: ``time.monotonic()`` of the last fresh estimate (frame or init).
+        lost_reason: why tracking was lost (the loss criterion's words).
+    """
+
+    rig: str
+    obj: str
+    mesh: LoadedMesh
+    model_id: str | None
+    net: LoadedNet
+    T_co: np.ndarray
+    stamp_ns: int
+    state: str = "tracking"
+    confidence: float = 1.0
+    frame_id: str = ""
+    generation: int = 0
+    restored: bool = False
+    updated: float = field(default_factory=time.monotonic)
+    lost_reason: str = ""
+
+    def reported_status(self, now: float, stale_after_s: float) -> str:
+        """The wire status: ``stale`` for a restored object and for a tracking
+        object without a frame for ``stale_after_s``; else the state."""
+        if self.restored:
+            return "stale"
+        if self.state == "tracking" and now - self.updated > stale_after_s:
+            return "stale"
+        return self.state
+
+
+class RigState:
+    """One rig (see the module docstring). Public attributes are read and written
+    under :attr:`lock`, except :attr:`slot`."""
+
+    def __init__(self, rig: str, cfg: TrackingConfig) -> None:
+        self.rig = rig
+        self.lock = threading.Lock()
+        self.slot = FrameSlot()
+        self.imu = ImuBuffer(capacity_s=cfg.imu_capacity_s, rate_hz=cfg.imu_rate_hz,
+                             max_gap_s=cfg.imu_max_gap_s)
+        self.gyro = GyroRing(cfg.imu_capacity_s, self.imu.max_samples)
+        self.info: CameraInfo | None = None
+        self.intr: Intrinsics | None = None
+        self.T_cam_imu: np.ndarray | None = None
+        self.info_seq = 0  # bumped when the intrinsics change
+        self.objects: dict[str, ObjectEntry] = {}
+        self.worker: threading.Thread | None = None
+        self.last_frame: float | None = None  # time.monotonic() of the last processed frame
+        self.last_stamp: int | None = None  # sensor stamp of the last processed frame
+        self.heard = False  # any message (image, info, IMU) received from this rig
+        self.frames_without_info = 0
+
+    def set_camera_info(self, info: CameraInfo, intr: Intrinsics) -> bool:
+        """Store new intrinsics (call under :attr:`lock`); True if they changed."""
+        old = self.intr
+        self.info = info
+        self.T_cam_imu = None if info.T_cam_imu is None else np.array(info.T_cam_imu)
+        if old == intr:
+            return False
+        self.intr = intr
+        self.info_seq += 1
+        return True

@@ -1,0 +1,573 @@
+"""The tracking service: Zenoh session, subscriptions, queryables, workers, lifecycle.
+
+Threads (see docs/service.md):
+
+- Zenoh's callback threads run :meth:`Service._on_image`, ``_on_imu``,
+  ``_on_info`` and ``_on_query``: they decode and validate the payload, store it
+  (frame slot, IMU buffer, intrinsics, query queue) and return. They never
+  block and never call Zenoh.
+- one worker per rig (:class:`.rig_worker.RigWorker`): tracking + pose publish;
+- ``control``: init / reset queries (mesh and model loading can take a while);
+- ``read``: pose / objects / stats queries (so that a slow init never delays a
+  pose answer);
+- ``housekeeping``: periodic stats publication, saving last poses, asking a rig
+  that sends frames without intrinsics for its camera info.
+
+Usable in-process (tests): ``svc = Service(config, listen=[...]); svc.start();
+...; svc.stop()``.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections.abc import Sequence
+
+import cv2
+import torch
+import zenoh
+
+from vipose.protocol import codec
+from vipose.protocol.errors import ProtocolError
+from vipose.protocol.keys import (
+    KeyKind,
+    camera_info_key,
+    event_key,
+    parse_key,
+    pose_key,
+    service_token_key,
+    stats_key,
+    wildcard,
+)
+from vipose.protocol.limits import Limits
+from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch, ObjectEvent, ServiceStats
+from vipose.service.vision.camera import Intrinsics
+
+from .catalogue import MeshCatalogue
+from .config import ServiceConfig
+from .logs import RateLimitedLog
+from .model_cache import ModelCache, ModelError
+from .queries import QueryHandlers
+from .registry import Registry
+from .replies import error_payload
+from .rig_state import Frame, RigState
+from .rig_worker import RigWorker, drop_frame
+from .state_store import ObjectRecord, StateStore
+from .stats import Stats
+from .zenoh_config import build_zenoh_config
+
+__all__ = ["Service", "ServiceError"]
+
+log = logging.getLogger(__name__)
+_rl = RateLimitedLog(log)
+
+_CONTROL = ("init", "reset")
+_INFO_REQUEST_PERIOD_S = 2.0
+
+
+class ServiceError(RuntimeError):
+    """The service cannot start (state directory locked, Zenoh session refused, ...)."""
+
+
+class _Publishers:
+    """Publishers declared once per key; poses drop under congestion (a newer pose
+    follows), events block (a lost event must not vanish)."""
+
+    def __init__(self, session: zenoh.Session, prefix: str, stopping: threading.Event) -> None:
+        self.session = session
+        self.prefix = prefix
+        self.stopping = stopping
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._lock = threading.Lock()
+
+    def _get(self, key: str, block: bool) -> zenoh.Publisher:
+        with self._lock:
+            pub = self._pubs.get(key)
+            if pub is None:
+                pub = self._pubs[key] = self.session.declare_publisher(
+                    key,
+                    congestion_control=zenoh.CongestionControl.BLOCK if block
+                    else zenoh.CongestionControl.DROP,
+                    priority=zenoh.Priority.DATA_HIGH,
+                    express=not block,
+                    reliability=zenoh.Reliability.RELIABLE)
+            return pub
+
+    def _put(self, key: str, payload: bytes, block: bool) -> None:
+        try:
+            self._get(key, block).put(payload)
+        except Exception:
+            if not self.stopping.is_set():  # after close, puts fail by design
+                raise
+
+    def pose(self, rig: str, obj: str, payload: bytes) -> None:
+        """Publish an encoded ObjectPose on the object's pose key."""
+        self._put(pose_key(rig, obj, prefix=self.prefix), payload, False)
+
+    def event(self, event: ObjectEvent) -> None:
+        """Publish an ObjectEvent on the object's event key."""
+        self._put(event_key(event.rig, event.object, prefix=self.prefix),
+                  codec.encode(event), True)
+
+    def close(self) -> None:
+        """Undeclare every publisher."""
+        with self._lock:
+            pubs, self._pubs = list(self._pubs.values()), {}
+        for pub in pubs:
+            try:
+                pub.undeclare()
+            except Exception:
+                log.debug("publisher undeclare failed", exc_info=True)
+
+
+class Service:
+    """One vipose-service instance (see the module docstring).
+
+    Args:
+        config: the configuration.
+        connect, listen, zenoh_config_file, mode: the common Zenoh options
+            (override the config's ``[zenoh]`` table; see :mod:`.zenoh_config`).
+    """
+
+    def __init__(self, config: ServiceConfig, *, connect: Sequence[str] = (),
+                 listen: Sequence[str] = (), zenoh_config_file: str | None = None,
+                 mode: str | None = None) -> None:
+        self.config = config
+        self.instance = config.instance_id
+        self.prefix = config.prefix
+        self._zenoh_args = {"connect": list(connect), "listen": list(listen),
+                            "config_file": zenoh_config_file, "mode": mode}
+        self.stats = Stats(self.instance)
+        self.registry = Registry(config, self.stats)
+        lim = config.limits
+        self.catalogue = MeshCatalogue(
+            config.catalogue_dir, face_budget=config.tracking.face_budget,
+            max_bytes=lim.max_mesh_bytes, max_faces=lim.max_mesh_faces,
+            cache_size=lim.mesh_cache_size)
+        self.models = ModelCache(config.models)
+        path = config.state_path
+        self.store = StateStore(path) if path is not None else None
+        self._limits = Limits(max_payload_bytes=lim.max_payload_bytes)
+        self._stopping = threading.Event()
+        self._started = False
+        self._stopped = False
+        self._session: zenoh.Session | None = None
+        self._publishers: _Publishers | None = None
+        self._declared: list = []
+        self._token = None
+        self._control: queue.Queue = queue.Queue(maxsize=lim.query_queue)
+        self._read: queue.Queue = queue.Queue(maxsize=lim.query_queue)
+        self._threads: list[threading.Thread] = []
+        self._kept: list[ObjectRecord] = []
+        self._dirty = threading.Event()
+        self._save_lock = threading.Lock()
+        self._handlers: QueryHandlers | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    @property
+    def session(self) -> zenoh.Session:
+        """The open Zenoh session (after :meth:`start`)."""
+        if self._session is None:
+            raise ServiceError("service not started")
+        return self._session
+
+    def start(self) -> None:
+        """Restore state, open the session, declare everything, start the threads.
+
+        Raises :class:`ServiceError` (state directory in use, Zenoh refused the config
+        or the endpoints); nothing is left running then.
+        """
+        if self._started:
+            raise ServiceError("already started")
+        self._started = True
+        cfg = self.config
+        if cfg.threads.torch:
+            torch.set_num_threads(cfg.threads.torch)
+        if cfg.threads.opencv:
+            cv2.setNumThreads(cfg.threads.opencv)
+        try:
+            self._restore()
+            zconf = build_zenoh_config(cfg.zenoh, prefix=self.prefix, **self._zenoh_args)
+            try:
+                self._session = zenoh.open(zconf)
+            except Exception as e:
+                raise ServiceError(f"cannot open the Zenoh session: {e}. Check the endpoints "
+                                   "(--listen/--connect: is the port free, the address "
+                                   "local?) and the [zenoh] settings") from None
+            self._publishers = _Publishers(self._session, self.prefix, self._stopping)
+            self._handlers = QueryHandlers(cfg, self.registry, self.catalogue, self.models,
+                                           self.store, self.stats, self._publish_event,
+                                           self.save_state, self.stats_snapshot,
+                                           self._wake)
+            self._declare()
+        except BaseException:
+            self._teardown()
+            raise
+        for name, target, args in (("control", self._query_loop, (self._control,)),
+                                   ("read", self._query_loop, (self._read,)),
+                                   ("housekeeping", self._housekeeping, ())):
+            t = threading.Thread(target=target, args=args, name=f"vipose-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        self._log_ready()
+
+    def _log_ready(self) -> None:
+        cfg = self.config
+        try:
+            model_note = ""
+            self.models.get(cfg.models.default_path)
+        except ModelError as e:
+            model_note = f"; WARNING: default model unavailable, inits without a model id " \
+                         f"will be refused until it exists: {e}"
+        log.info("vipose-service %s ready: prefix %s, rigs %s, objects %s, state %s, "
+                 "%d object(s) restored, zenoh %s%s", self.instance, self.prefix,
+                 "all" if cfg.all_rigs else ",".join(cfg.rigs),
+                 ",".join(cfg.objects) if cfg.objects else "all",
+                 self.store.directory if self.store else "off", self.registry.n_objects(),
+                 self._zenoh_summary(), model_note)
+        if model_note:
+            log.warning("default model %s is not usable yet: %s", cfg.models.default_path,
+                        model_note.split(": ", 1)[-1])
+
+    def _zenoh_summary(self) -> str:
+        a = self._zenoh_args
+        mode = a["mode"] or self.config.zenoh.mode or "peer"
+        parts = [mode]
+        if a["listen"]:
+            parts.append("listen " + ",".join(a["listen"]))
+        if a["connect"]:
+            parts.append("connect " + ",".join(a["connect"]))
+        return " ".join(parts)
+
+    def _restore(self) -> None:
+        if self.store is None:
+            return
+        try:
+            self.store.open()
+        except Exception as e:
+            raise ServiceError(str(e)) from None
+        records = self.store.load_objects()
+        if not records:
+            return
+        n, self._kept = self.registry.restore(records, self.catalogue, self.models, self.store)
+        log.info("restored %d object(s) from %s (status stale until their next frame or an "
+                 "init)%s", n, self.store.objects_file,
+                 f"; {len(self._kept)} record(s) kept aside (not owned or not loadable)"
+                 if self._kept else "")
+
+    def _declare(self) -> None:
+        s = self.session
+        cfg = self.config
+        rigs = [None] if cfg.all_rigs else list(cfg.rigs)
+        objs = list(cfg.objects) or [None]
+        p = self.prefix
+        subs = ((KeyKind.CAMERA_IMAGE, self._on_image), (KeyKind.IMU, self._on_imu),
+                (KeyKind.CAMERA_INFO, self._on_info))
+        for rig in rigs:
+            for kind, cb in subs:
+                self._declared.append(s.declare_subscriber(wildcard(kind, rig=rig, prefix=p), cb))
+        for rig in rigs:
+            for obj in objs:
+                for kind in (KeyKind.INIT, KeyKind.RESET, KeyKind.POSE):
+                    key = wildcard(kind, rig=rig, obj=obj, prefix=p)
+                    self._declared.append(s.declare_queryable(key, self._query_cb(kind.value)))
+            self._declared.append(s.declare_queryable(wildcard(KeyKind.OBJECTS, rig=rig, prefix=p),
+                                                      self._query_cb("objects")))
+        self._declared.append(s.declare_queryable(stats_key(self.instance, prefix=p),
+                                                  self._query_cb("stats")))
+        self._token = s.liveliness().declare_token(service_token_key(self.instance, prefix=p))
+
+    def stop(self, timeout: float = 1.5) -> None:
+        """Stop within about ``timeout`` seconds: undeclare, join the threads, save the
+        state, close the session. Idempotent."""
+        if self._stopped or not self._started:
+            return
+        self._stopped = True
+        deadline = time.monotonic() + timeout
+        self._stopping.set()
+        for d in self._declared:  # no new samples or queries from here on
+            try:
+                d.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        workers = []
+        for state in self.registry.rigs():
+            state.slot.close()
+            with state.lock:
+                if state.worker is not None:
+                    workers.append(state.worker)
+        for t in [*workers, *self._threads]:
+            t.join(max(0.0, deadline - time.monotonic()))
+            if t.is_alive():
+                log.warning("thread %s did not stop in time; leaving it (daemon)", t.name)
+        for q in (self._control, self._read):  # queries that came in late: say so
+            while True:
+                try:
+                    _kind, query = q.get_nowait()
+                except queue.Empty:
+                    break
+                with query:
+                    query.reply_err(error_payload("unavailable",
+                                                  f"service {self.instance} is stopping"))
+        try:
+            self.save_state(final=True)
+        except Exception:
+            log.exception("saving the state at stop failed; the last poses since the previous "
+                          "save are lost")
+        self._teardown()
+        log.info("vipose-service %s stopped", self.instance)
+
+    def _teardown(self) -> None:
+        if self._publishers is not None:
+            self._publishers.close()
+        if self._token is not None:
+            try:
+                self._token.undeclare()
+            except Exception:
+                log.debug("token undeclare failed", exc_info=True)
+            self._token = None
+        for d in self._declared:
+            try:
+                d.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception:
+                log.debug("session close failed", exc_info=True)
+        if self.store is not None:
+            self.store.close()
+
+    def __enter__(self) -> Service:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ state
+
+    def save_state(self, final: bool = False) -> None:
+        """Write registered objects and last poses (atomically) to the state directory."""
+        if self.store is None:
+            return
+        with self._save_lock:
+            self._dirty.clear()
+            records = self.registry.records()
+            self.store.save_objects([*records, *self._kept])
+            if final:
+                keep = [(r.mesh["sha256"], r.mesh["file_type"]) for r in [*records, *self._kept]
+                        if "sha256" in r.mesh]
+                self.store.prune_meshes(keep)
+
+    def _mark_dirty(self) -> None:
+        self._dirty.set()
+
+    def stats_snapshot(self) -> ServiceStats:
+        """Counters (own plus IMU buffers', objects, rigs, caches) and latencies."""
+        extra: dict[str, int] = {}
+        rigs = self.registry.rigs()
+        n_objects = 0
+        for state in rigs:
+            with state.lock:
+                imu = state.imu.stats
+                n = len(state.objects)
+            n_objects += n
+            extra[f"objects--{state.rig}"] = n
+            for k, v in imu.items():
+                extra[f"imu_{k}"] = extra.get(f"imu_{k}", 0) + v
+                extra[f"imu_{k}--{state.rig}"] = v
+        extra.update({"rigs": len(rigs), "objects": n_objects,
+                      "meshes_cached": self.catalogue.cached,
+                      "mesh_loads": self.catalogue.loads,
+                      "models_loaded": len(self.models.loaded()),
+                      "queries_pending": self._control.qsize() + self._read.qsize()})
+        return self.stats.snapshot(extra)
+
+    # ------------------------------------------------------------------ callbacks
+
+    def _rig_of(self, sample: zenoh.Sample) -> str | None:
+        try:
+            return parse_key(str(sample.key_expr), prefix=self.prefix).rig
+        except ProtocolError:
+            return None
+
+    def _rig_state(self, rig: str) -> RigState | None:
+        if not self.config.owns_rig(rig):
+            return None
+        state = self.registry.get(rig)
+        return state if state is not None else self.registry.get_or_create(rig)
+
+    def _on_image(self, sample: zenoh.Sample) -> None:
+        try:
+            t = time.perf_counter()
+            rig = self._rig_of(sample)
+            self.stats.inc("frames_in", rig=rig)
+            try:
+                msg = codec.decode(sample.payload.to_bytes(), CameraImage, limits=self._limits)
+            except ProtocolError as e:
+                drop_frame(self.stats, rig, "decode")
+                _rl.warning(f"img-{rig}", "%s: camera image dropped: %s. Fix the publisher "
+                            "(CameraImage, see the README's key table)", sample.key_expr, e)
+                return
+            state = self._rig_state(rig) if rig is not None else None
+            if state is None:
+                drop_frame(self.stats, rig, "rig_limit")
+                return
+            if state.slot.put(Frame(msg, t)):
+                drop_frame(self.stats, rig, "stale")
+            self._ensure_worker(state)
+        except Exception:  # a bug here must not reach Zenoh's thread
+            log.exception("image callback failed")
+
+    def _wake(self, state: RigState) -> None:
+        """Objects changed on ``state``: make sure its worker runs and let it warm up."""
+        self._ensure_worker(state, heard=False)
+        state.slot.poke()
+
+    def _ensure_worker(self, state: RigState, heard: bool = True) -> None:
+        with state.lock:
+            state.heard = state.heard or heard
+            if self._stopping.is_set():
+                return
+            if state.worker is None or not state.worker.is_alive():
+                state.slot.reopen()
+                worker = RigWorker(state, self.config, self.stats, self._publishers,
+                                   self._stopping, self._mark_dirty)
+                state.worker = worker
+                worker.start()
+
+    def _on_imu(self, sample: zenoh.Sample) -> None:
+        try:
+            rig = self._rig_of(sample)
+            self.stats.inc("imu_batches_in", rig=rig)
+            try:
+                msg = codec.decode(sample.payload.to_bytes(), ImuBatch, limits=self._limits)
+            except ProtocolError as e:
+                self.stats.inc("imu_decode_errors", rig=rig)
+                _rl.warning(f"imu-{rig}", "%s: IMU batch dropped: %s. Fix the publisher "
+                            "(ImuBatch, see the README's key table)", sample.key_expr, e)
+                return
+            state = self._rig_state(rig) if rig is not None else None
+            if state is None:
+                self.stats.inc("imu_dropped_rig_limit", rig=rig)
+                return
+            with state.lock:
+                state.heard = True
+                state.imu.add_batch(msg)
+                state.gyro.add(msg.stamp_ns, msg.gyro)
+        except Exception:
+            log.exception("IMU callback failed")
+
+    def _on_info(self, sample: zenoh.Sample) -> None:
+        try:
+            self._take_info(str(sample.key_expr), sample.payload.to_bytes())
+        except Exception:
+            log.exception("camera info callback failed")
+
+    def _take_info(self, key: str, data: bytes) -> None:
+        try:
+            rig = parse_key(key, prefix=self.prefix).rig
+        except ProtocolError:
+            rig = None
+        self.stats.inc("camera_info_in", rig=rig)
+        try:
+            msg = codec.decode(data, CameraInfo, limits=self._limits)
+            intr = Intrinsics.from_camera_info(msg)
+        except (ProtocolError, ValueError) as e:
+            self.stats.inc("camera_info_errors", rig=rig)
+            _rl.warning(f"info-{rig}", "%s: camera info dropped: %s. Fix the publisher "
+                        "(CameraInfo: K without skew, fx, fy > 0)", key, e)
+            return
+        state = self._rig_state(rig) if rig is not None else None
+        if state is None:
+            return
+        with state.lock:
+            state.heard = True
+            changed = state.set_camera_info(msg, intr)
+        if changed:
+            log.info("rig %s: camera %dx%d fx=%.1f fy=%.1f cx=%.1f cy=%.1f%s", rig, intr.width,
+                     intr.height, intr.fx, intr.fy, intr.cx, intr.cy,
+                     "" if msg.T_cam_imu is not None
+                     else " (no T_cam_imu: camera and IMU taken as aligned)")
+
+    def _query_cb(self, kind: str):
+        q = self._control if kind in _CONTROL else self._read
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                q.put_nowait((kind, query))
+            except queue.Full:
+                # Dropping the query finalises it: the asker sees no reply at once.
+                self.stats.inc("queries_dropped")
+                _rl.warning(f"qfull-{kind}", "%s query %s dropped: %d queries pending; the "
+                            "service is overloaded (raise limits.query_queue or add an "
+                            "instance)", kind, query.key_expr, q.maxsize)
+            except Exception:
+                log.exception("query callback failed")
+
+        return on_query
+
+    # ------------------------------------------------------------------ threads
+
+    def _query_loop(self, q: queue.Queue) -> None:
+        assert self._handlers is not None
+        while not self._stopping.is_set():
+            try:
+                kind, query = q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self._handlers.handle(kind, query)
+
+    def _publish_event(self, event: ObjectEvent) -> None:
+        if self._publishers is not None:
+            self._publishers.event(event)
+
+    def _housekeeping(self) -> None:
+        cfg = self.config
+        now = time.monotonic()
+        next_stats = now + cfg.stats_interval_s if cfg.stats_interval_s else float("inf")
+        next_save = now + cfg.persist_interval_s
+        next_info = now + _INFO_REQUEST_PERIOD_S
+        while not self._stopping.wait(0.05):
+            now = time.monotonic()
+            try:
+                if now >= next_stats:
+                    next_stats = now + cfg.stats_interval_s
+                    self.session.put(stats_key(self.instance, prefix=self.prefix),
+                                     codec.encode(self.stats_snapshot()))
+                if now >= next_save:
+                    next_save = now + cfg.persist_interval_s
+                    if self._dirty.is_set():
+                        self.save_state()
+                if now >= next_info:
+                    next_info = now + _INFO_REQUEST_PERIOD_S
+                    self._request_missing_infos()
+            except Exception:
+                if not self._stopping.is_set():
+                    log.exception("housekeeping failed (stats / state save); retrying")
+
+    def _request_missing_infos(self) -> None:
+        """Ask rigs that send frames without intrinsics for them (camera/info is also a
+        queryable of the rig, DESIGN.md); replies arrive like published infos."""
+        for state in self.registry.rigs():
+            with state.lock:
+                missing = state.info is None and state.heard
+            if not missing:
+                continue
+            key = camera_info_key(state.rig, prefix=self.prefix)
+
+            def on_reply(reply: zenoh.Reply, key: str = key) -> None:
+                try:
+                    if reply.ok is not None:
+                        self._take_info(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                except Exception:
+                    log.exception("camera info reply failed")
+
+            self.session.get(key, on_reply, timeout=1.0)

@@ -1,0 +1,277 @@
+"""Helpers of the service tests: ports, client sessions, a synthetic live rig, collectors."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import torch
+import zenoh
+
+from vipose.protocol import codec
+from vipose.protocol.keys import camera_image_key, camera_info_key, imu_key
+from vipose.protocol.messages import (
+    CameraImage,
+    CameraInfo,
+    ErrorReply,
+    ImuBatch,
+    InitRequest,
+    Message,
+)
+from vipose.service.node.config import ModelsConfig, ServiceConfig
+from vipose.service.node.service import Service
+from vipose.service.vision import network
+
+W, H, FX = 160, 120, 150.0
+Z = 0.5  # object distance in the fake rig's scenes, metres
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def endpoint() -> str:
+    """A fresh loopback endpoint."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def client_config(connect: str) -> zenoh.Config:
+    """A peer on loopback connecting to ``connect``, multicast scouting off."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    return conf
+
+
+@contextlib.contextmanager
+def client(connect: str, timeout: float = 5.0) -> Iterator[zenoh.Session]:
+    """A client session linked to the peer at ``connect`` (waits for the link)."""
+    s = zenoh.open(client_config(connect))
+    try:
+        deadline = time.monotonic() + timeout
+        while not list(s.info.peers_zid()):
+            assert time.monotonic() < deadline, f"no link to {connect} within {timeout} s"
+            time.sleep(0.01)
+        yield s
+    finally:
+        s.close()
+
+
+def wait_for(cond, timeout: float = 5.0, what: str = "condition", step: float = 0.01) -> None:
+    """Poll ``cond()`` until true or fail after ``timeout`` seconds."""
+    deadline = time.monotonic() + timeout
+    while not cond():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(step)
+
+
+def wait_matching(session: zenoh.Session, key: str, timeout: float = 5.0) -> None:
+    """Until a subscriber of ``key`` is known to ``session``."""
+    pub = session.declare_publisher(key)
+    try:
+        wait_for(lambda: pub.matching_status.matching, timeout, f"a subscriber of {key}")
+    finally:
+        pub.undeclare()
+
+
+def make_model(path: Path, still: bool = True) -> Path:
+    """A random-init lite checkpoint; ``still`` zeroes the output layers so that it
+    always predicts no motion (objects stay 'tracking': the tests check the plumbing,
+    not tracking quality)."""
+    torch.manual_seed(0)
+    model = network.VIPoseNet(network.lite_config())
+    if still:
+        with torch.no_grad():
+            for head in (model.head_visual, model.head_fused):
+                for fc in (head.fc_t, head.fc_w):
+                    fc.weight.zero_()
+                    fc.bias.zero_()
+    network.save_checkpoint(path, model, {"stage": "test"})
+    return path
+
+
+def service_config(tmp: Path, model: Path, **over) -> ServiceConfig:
+    """A test config: own state dir, the given model, fast stats."""
+    base = dict(instance="svc", state_dir=str(tmp / "state"), stats_interval_s=0.5,
+                models=ModelsConfig(default=str(model)))
+    base.update(over)
+    return ServiceConfig(**base)
+
+
+@contextlib.contextmanager
+def running(config: ServiceConfig, listen: str | None = None, connect: str | None = None
+            ) -> Iterator[tuple[Service, str]]:
+    """A started in-process service listening on a fresh (or the given) endpoint."""
+    ep = listen or endpoint()
+    svc = Service(config, listen=[ep], connect=[connect] if connect else [])
+    svc.start()
+    try:
+        yield svc, ep
+    finally:
+        svc.stop()
+
+
+def camera_info(stamp: int = 0, w: int = W, h: int = H) -> CameraInfo:
+    """Intrinsics of the fake rig."""
+    K = np.array([[FX, 0, (w - 1) / 2], [0, FX, (h - 1) / 2], [0, 0, 1]])
+    return CameraInfo(stamp_ns=stamp, frame_id="cam", width=w, height=h, K=K,
+                      distortion_model="none", D=np.zeros(0), T_cam_imu=np.eye(4))
+
+
+def front_pose(z: float = Z, x: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """(position, quaternion xyzw) of an object straight ahead of the camera."""
+    return np.array([x, 0.0, z]), np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def init_request(obj: str, stamp: int, *, catalogue: str | None = None,
+                 mesh: bytes | None = None, fmt: str = "glb", z: float = Z,
+                 x: float = 0.0, model: str | None = None) -> InitRequest:
+    """An InitRequest for an object in front of the camera."""
+    pos, q = front_pose(z, x)
+    if mesh is not None:
+        return InitRequest(object=obj, stamp_ns=stamp, position=pos, orientation=q,
+                           mesh_bytes=mesh, mesh_format=fmt, model=model)
+    return InitRequest(object=obj, stamp_ns=stamp, position=pos, orientation=q,
+                       catalogue=catalogue or obj, model=model)
+
+
+def get(session: zenoh.Session, selector: str, payload: bytes | Message | None = None,
+        timeout: float = 5.0) -> list[tuple[bool, Message | bytes]]:
+    """Replies of one query: (ok, decoded message) per reply (ErrorReply when not ok)."""
+    if isinstance(payload, Message):  # (bytes pass through as they are)
+        payload = codec.encode(payload)
+    out = []
+    kwargs = {"payload": payload} if payload is not None else {}
+    for rep in session.get(selector, timeout=timeout, **kwargs):
+        if rep.ok is not None:
+            out.append((True, codec.decode(rep.ok.payload.to_bytes())))
+        else:
+            out.append((False, codec.decode(rep.err.payload.to_bytes(), ErrorReply)))
+    return out
+
+
+def get_one(session: zenoh.Session, selector: str, payload=None, timeout: float = 5.0):
+    """The single reply of a query (fails if not exactly one)."""
+    replies = get(session, selector, payload, timeout)
+    assert len(replies) == 1, f"{selector}: expected one reply, got {replies}"
+    return replies[0]
+
+
+def nan_pose(msg: Message) -> bytes:
+    """``msg`` encoded, then its position's float64 data replaced by NaNs on the wire
+    (the constructors refuse NaN, a hostile or broken sender does not)."""
+    doc = msgpack.unpackb(codec.encode(msg), raw=False)
+    doc["position"]["data"] = np.full(3, np.nan).tobytes()
+    return msgpack.packb(doc, use_bin_type=True)
+
+
+class Collector:
+    """Subscriber callback keeping decoded messages with their receive time."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[str, Message, float]] = []
+        self.lock = threading.Lock()
+
+    def __call__(self, sample: zenoh.Sample) -> None:
+        msg = codec.decode(sample.payload.to_bytes())
+        with self.lock:
+            self.items.append((str(sample.key_expr), msg, time.perf_counter()))
+
+    def messages(self, key_suffix: str = "") -> list[Message]:
+        with self.lock:
+            return [m for k, m, _ in self.items if k.endswith(key_suffix)]
+
+
+class FakeRig:
+    """A live rig on its own thread: camera info once (and again every second), IMU
+    at 200 Hz in batches of 4 (still, rotating about the camera's y axis at ``yaw_rate``),
+    raw rgb8 frames of a fixed random texture at ``fps``. Stamps: the monotonic clock
+    in ns (sensor clock)."""
+
+    def __init__(self, session: zenoh.Session, rig: str = "rig0", *, fps: float = 20.0,
+                 info: bool = True, yaw_rate: float = 0.0, prefix: str = "vipose") -> None:
+        self.session = session
+        self.rig = rig
+        self.fps = fps
+        self.info = info
+        self.yaw_rate = yaw_rate
+        self.prefix = prefix
+        rng = np.random.default_rng(1)
+        self.image = rng.integers(0, 255, (H, W, 3), dtype=np.uint8).tobytes()
+        self.frames_sent = 0
+        self.last_frame_ns = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name=f"fake-{rig}")
+        self._img = session.declare_publisher(camera_image_key(rig, prefix=prefix))
+        self._imu = session.declare_publisher(imu_key(rig, prefix=prefix),
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
+        self._info = session.declare_publisher(camera_info_key(rig, prefix=prefix),
+                                               congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def now(self) -> int:
+        """The sensor clock, ns."""
+        return time.monotonic_ns()
+
+    def start(self) -> FakeRig:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+        for p in (self._img, self._imu, self._info):
+            p.undeclare()
+
+    def __enter__(self) -> FakeRig:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def publish_info(self) -> None:
+        self._info.put(codec.encode(camera_info(self.now())))
+
+    def publish_frame(self, stamp: int | None = None) -> int:
+        stamp = self.now() if stamp is None else stamp
+        self._img.put(codec.encode(CameraImage(stamp_ns=stamp, frame_id="cam",
+                                               encoding="rgb8", width=W, height=H,
+                                               data=self.image)))
+        self.frames_sent += 1
+        self.last_frame_ns = stamp
+        return stamp
+
+    def _imu_batch(self, stamps: np.ndarray) -> ImuBatch:
+        n = len(stamps)
+        gyro = np.tile([0.0, self.yaw_rate, 0.0], (n, 1))
+        accel = np.tile([0.0, -9.81, 0.0], (n, 1))
+        return ImuBatch(frame_id="imu", stamp_ns=stamps, accel=accel, gyro=gyro,
+                        orientation=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)))
+
+    def _run(self) -> None:
+        period_imu = 0.02  # 4 samples of 5 ms
+        next_imu = next_frame = next_info = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self.info and now >= next_info:
+                self.publish_info()
+                next_info = now + 1.0
+            if now >= next_imu:
+                t = self.now()
+                stamps = t - np.arange(3, -1, -1, dtype=np.int64) * 5_000_000
+                self._imu.put(codec.encode(self._imu_batch(stamps)))
+                next_imu += period_imu
+            if now >= next_frame:
+                self.publish_frame()
+                next_frame += 1.0 / self.fps
+            self._stop.wait(max(0.0, min(next_imu, next_frame) - time.monotonic()))

@@ -1,0 +1,74 @@
+"""End to end: a synthetic recording replayed (init from ground truth) into a service."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from service_testlib import Collector, client, get_one, running, service_config, wait_for
+
+from vipose.protocol.keys import pose_selector
+from vipose.protocol.messages import ObjectPose, ServiceStats
+from vipose.replay.replayer import Replayer, open_source
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(60)]
+
+OBJECTS = ("sugar_box", "tomato_soup_can")
+
+
+def test_replay_poses_for_every_object_on_every_processed_frame(tmp_path, still_model,
+                                                                recording):
+    cfg = service_config(tmp_path, still_model)
+    with running(cfg) as (svc, ep), client(ep) as s:
+        poses = Collector()
+        sub = s.declare_subscriber("vipose/rig0/objects/*/pose", poses)
+        summary = Replayer(s, open_source(recording), speed=1.0, init_from_gt=True,
+                           wait_subscribers=5).run()
+        assert [r.status for r in summary.init] == ["ok", "ok"], summary.init
+        frames_sent = summary.messages["camera_image"]
+
+        def settled() -> bool:
+            c = svc.stats.counters()
+            return c.get("frames_processed", 0) + c.get("frames_dropped", 0) >= frames_sent
+
+        wait_for(settled, 10, "every frame processed or dropped")
+        time.sleep(0.2)  # last poses in flight
+        ok, stats = get_one(s, "vipose/@service/svc/stats")
+        assert ok and isinstance(stats, ServiceStats)
+
+        got = poses.messages()
+        by_stamp: dict[int, set[str]] = {}
+        for p in got:
+            assert isinstance(p, ObjectPose)
+            by_stamp.setdefault(p.stamp_ns, set()).add(p.object)
+        c = stats.counters
+        # Every processed frame gave a pose of both objects, all tracking.
+        assert c["frames_processed"] >= 0.8 * frames_sent
+        assert len(got) == 2 * c["frames_processed"]
+        assert all(objs == set(OBJECTS) for objs in by_stamp.values())
+        assert {p.status for p in got} == {"tracking"}
+        assert all(0.0 <= p.confidence <= 1.0 for p in got)
+        # Counters add up: frames in = processed + dropped (by reason).
+        assert c["frames_in"] == frames_sent
+        assert c["frames_in"] == c["frames_processed"] + c.get("frames_dropped", 0)
+        reasons = [k for k in c if k.startswith("frames_dropped_") and "--" not in k]
+        assert c.get("frames_dropped", 0) == sum(c[k] for k in reasons)
+        assert c["imu_received"] > 0 and c["imu_added"] == c["imu_received"]
+        assert c["poses_published"] == len(got)
+        for stage in ("decode", "crop", "render", "network", "update", "publish",
+                      "frame_to_pose"):
+            lat = stats.latencies[stage]
+            assert 0 < lat["p50"] <= lat["p95"] <= lat["p99"]
+        assert stats.latencies["fps"]["rig0"] > 5
+
+        # The latest pose and a prediction, each answered well within 50 ms.
+        last = max(by_stamp)
+        for at in (None, last + 20_000_000):
+            t = time.perf_counter()
+            ok, pose = get_one(s, pose_selector("rig0", "sugar_box", at))
+            assert (time.perf_counter() - t) < 0.05
+            assert ok and pose.status in ("tracking", "stale")
+            assert pose.stamp_ns == (last if at is None else at)
+            assert np.all(np.isfinite(pose.position))
+        sub.undeclare()
