@@ -1,1 +1,50 @@
-"""Drone-side sensor publisher and AR-side pose client."""
+"""Drone-side sensor publisher and AR-side pose client (base install only:
+eclipse-zenoh, msgpack, numpy; OpenCV only for JPEG and the image/video sources).
+
+AR / robot side:
+
+- :class:`~vipose.clients.pose_client.PoseClient`: ``list_objects``,
+  ``get_pose`` (``at_ns`` for a prediction), ``watch`` (iterator or callback),
+  ``init``, ``reset``; errors :class:`~vipose.clients.pose_client.NoServiceError`
+  (nobody answered) and :class:`~vipose.clients.pose_client.ServiceError` (the
+  service refused or failed).
+- ``vipose-pose`` (:mod:`vipose.clients.pose_cli`).
+
+Drone side:
+
+- :class:`~vipose.clients.sensor_publisher.SensorPublisher`: ``publish_frame``,
+  ``publish_imu``, ``publish_camera_info`` (+ a camera info queryable).
+- :mod:`vipose.clients.sources` (camera, video, image folder, EuRoC, IMU CSV),
+  :mod:`vipose.clients.camera_info` (ROS / Kalibr / EuRoC calibration files),
+  :mod:`vipose.clients.attitude` (gravity-aligned IMU attitude),
+  :mod:`vipose.clients.streamer` (paced publishing), ``vipose-publish``
+  (:mod:`vipose.clients.publish_cli`).
+
+The names above are importable from this package directly; they are loaded on
+first use, so ``import vipose.clients.sources`` does not pull in Zenoh.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_LAZY = {
+    "PoseClient": "pose_client",
+    "PoseWatch": "pose_client",
+    "NoServiceError": "pose_client",
+    "ServiceError": "pose_client",
+    "PoseClientError": "pose_client",
+    "SensorPublisher": "sensor_publisher",
+    "GravityAttitude": "attitude",
+    "load_camera_info": "camera_info",
+    "stream": "streamer",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,262 @@
+"""``vipose-publish``: stream a rig's camera (and IMU) into Zenoh for the tracking service."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from typing import Any
+
+from vipose.protocol import ProtocolError
+from vipose.protocol.session_options import add_zenoh_arguments
+
+from .camera_info import CalibrationError, load_camera_info
+from .image_codec import MissingDependency
+from .sources import (
+    CameraSource,
+    FrameSource,
+    ImageFolderSource,
+    ImuSamples,
+    SourceError,
+    SourceUnavailable,
+    VideoFileSource,
+    imu_orientation,
+    open_euroc,
+    read_imu_csv,
+)
+
+__all__ = ["build_parser", "main"]
+
+PROG = "vipose-publish"
+EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+log = logging.getLogger(PROG)
+
+DESCRIPTION = """\
+Publish one rig's camera frames, IMU samples and camera intrinsics on
+<prefix>/<RIG>/camera/image, <prefix>/<RIG>/imu and <prefix>/<RIG>/camera/info
+(also a queryable; re-published every --info-period seconds for late joiners).
+
+Sources (exactly one):
+  --camera INDEX  live camera (OpenCV); stamps = time.time_ns() at grab
+                  (--clock device: the driver's CAP_PROP_POS_MSEC)
+  --video FILE    video file; stamps = --start-ns + frame index / fps
+  --images DIR    image folder, sorted; stamps = file names when they are all
+                  integer nanoseconds (EuRoC style), else --start-ns + index / --fps
+  --euroc DIR     EuRoC / ASL sequence (mav0/cam0/data.csv + data/*.png,
+                  mav0/imu0/data.csv, mav0/cam0/sensor.yaml for intrinsics)
+
+Files are published at the pace of their stamps (--speed), each frame after the
+IMU samples up to its stamp. IMU without an attitude (EuRoC) gets a
+gravity-aligned one: gyro integration started from gravity in the first
+accelerometer samples, with a slow accelerometer tilt correction (--attitude).
+Images travel as JPEG by default (--encoding), QoS DROP; IMU and camera info
+are reliable (BLOCK), IMU at high priority.
+"""
+
+EPILOG = """\
+examples:
+  vipose-publish drone1 --euroc ~/data/MH_01_easy --connect tcp/127.0.0.1:7447
+  vipose-publish cam0 --camera 0 --camera-info ost.yaml --jpeg-quality 85
+  vipose-publish rig0 --images frames/ --fps 25 --imu-csv imu.csv --camera-info camchain.yaml
+  vipose-publish rig0 --video clip.mp4 --camera-info cam.yaml --speed 0 --max-frames 100 --json
+
+camera info files: ROS camera_info YAML (image_width, camera_matrix, ...),
+Kalibr camchain YAML (cam0: intrinsics, resolution, distortion_coeffs,
+T_cam_imu) or EuRoC sensor.yaml.
+IMU CSV: EuRoC columns: timestamp [ns], gyro x y z [rad/s], accel x y z
+[m/s^2], optionally qx qy qz qw (the device's attitude, IMU -> world, z up).
+
+exit codes: 0 done, 1 runtime failure (camera, Zenoh, missing OpenCV),
+2 bad arguments or input files, 130 interrupted (Ctrl-C)."""
+
+
+def _positive(kind: type) -> Any:
+    def conv(text: str) -> Any:
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not v > 0:
+            raise argparse.ArgumentTypeError(f"expected a value > 0, got {text}")
+        return v
+
+    conv.__name__ = kind.__name__
+    return conv
+
+
+def _non_negative(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not v >= 0:
+        raise argparse.ArgumentTypeError(f"expected a value >= 0, got {text}")
+    return v
+
+
+def _quality(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 1 <= v <= 100:
+        raise argparse.ArgumentTypeError(f"expected 1..100, got {v}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``vipose-publish``."""
+    p = argparse.ArgumentParser(
+        prog=PROG, description=DESCRIPTION, epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("rig", metavar="RIG", help="rig id ([A-Za-z0-9_-]{1,64})")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--camera", metavar="INDEX", type=int, help="live camera device index")
+    src.add_argument("--video", metavar="FILE", help="video file")
+    src.add_argument("--images", metavar="DIR", help="folder of images")
+    src.add_argument("--euroc", metavar="DIR", help="EuRoC / ASL sequence folder")
+    p.add_argument("--imu-csv", metavar="FILE",
+                   help="IMU samples (EuRoC CSV layout) on the frames' clock; "
+                   "default for --euroc: mav0/imu0/data.csv")
+    p.add_argument("--camera-info", metavar="YAML",
+                   help="intrinsics (ROS camera_info or Kalibr camchain YAML); "
+                   "default for --euroc: mav0/cam0/sensor.yaml")
+    p.add_argument("--camera-name", metavar="NAME", default=None,
+                   help="camera of a Kalibr camchain (default cam0)")
+    p.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg",
+                   help="image encoding on the wire (default jpeg)")
+    p.add_argument("--jpeg-quality", metavar="Q", type=_quality, default=90,
+                   help="JPEG quality 1..100 (default 90)")
+    p.add_argument("--fps", metavar="F", type=_positive(float), default=None,
+                   help="frame rate: for --images without stamp names (default 30), "
+                   "a --video without one, or to ask a --camera for")
+    p.add_argument("--start-ns", metavar="NS", type=int, default=0,
+                   help="stamp of the first frame when stamps come from --fps (default 0)")
+    p.add_argument("--speed", metavar="X", type=_non_negative, default=1.0,
+                   help="playback speed of files: 1 real time (default), 0 as fast as possible")
+    p.add_argument("--loop", action="store_true",
+                   help="restart files at the end (stamps keep increasing)")
+    p.add_argument("--max-frames", metavar="N", type=_positive(int), default=None,
+                   help="stop after N frames")
+    p.add_argument("--attitude", choices=("integrate", "identity"), default="integrate",
+                   help="IMU orientation when the CSV has none (default integrate)")
+    p.add_argument("--clock", choices=("wall", "device"), default="wall",
+                   help="--camera stamps: wall (time.time_ns at grab, default) or device")
+    p.add_argument("--imu-batch", metavar="S", type=_positive(float), default=0.01,
+                   help="IMU batch duration in seconds (default 0.01)")
+    p.add_argument("--info-period", metavar="S", type=_non_negative, default=1.0,
+                   help="seconds between camera info re-publications (0: only once)")
+    p.add_argument("--wait-subscribers", metavar="S", type=_non_negative, default=0.0,
+                   help="wait up to S seconds for an image subscriber before starting")
+    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
+    add_zenoh_arguments(p)
+    return p
+
+
+def _source(args: argparse.Namespace) -> tuple[FrameSource, ImuSamples | None, Any]:
+    imu = None
+    info = None
+    if args.camera is not None:
+        src: FrameSource = CameraSource(args.camera, fps=args.fps, clock=args.clock)
+        if args.imu_csv:
+            raise SourceError("--imu-csv cannot go with a live --camera (the file's clock is "
+                              "not the camera's); publish live IMU with "
+                              "SensorPublisher.publish_imu")
+    elif args.video is not None:
+        src = VideoFileSource(args.video, fps=args.fps, start_ns=args.start_ns)
+    elif args.images is not None:
+        src = ImageFolderSource(args.images, fps=args.fps, start_ns=args.start_ns)
+    else:
+        ds = open_euroc(args.euroc)
+        src, imu, info = ds.frames, ds.imu, ds.camera_info
+    if args.imu_csv:
+        imu = read_imu_csv(args.imu_csv)
+    if args.camera_info:
+        info = load_camera_info(args.camera_info, camera=args.camera_name)
+    return src, imu, info
+
+
+def _progress(summary: Any) -> None:
+    rate = summary.frames / summary.wall_s if summary.wall_s > 0 else 0.0
+    late = f", late p50 {summary.late_ms['p50']:.1f} ms" if summary.late_ms else ""
+    print(f"{PROG}: {summary.frames} frames ({rate:.1f}/s), {summary.imu_samples} IMU samples"
+          f"{late}", file=sys.stderr, flush=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``vipose-publish``; returns the exit code (see ``--help``)."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format=f"{PROG}: %(message)s")
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _run(args: argparse.Namespace) -> int:
+    # zenoh is imported here, after argument parsing, so --help stays fast.
+    import zenoh
+
+    from .sensor_publisher import SensorPublisher
+    from .streamer import stream
+
+    try:
+        src, imu, info = _source(args)
+        orientation = imu_orientation(imu, args.attitude) if imu is not None else None
+    except (SourceError, CalibrationError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    if info is None:
+        log.warning("no camera info (--camera-info): the service cannot track without "
+                    "intrinsics from this rig")
+    try:
+        pub = SensorPublisher(args, args.rig, jpeg_quality=args.jpeg_quality,
+                              info_period=args.info_period)
+    except ProtocolError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except zenoh.ZError as exc:
+        print(f"{PROG}: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    with pub:
+        try:
+            if info is not None:
+                pub.publish_camera_info(info)
+            if args.wait_subscribers > 0 and not pub.wait_for_subscribers(args.wait_subscribers):
+                log.warning("no subscriber to %s after %.1f s; publishing anyway",
+                            pub.image_key, args.wait_subscribers)
+            if not args.quiet:
+                print(f"{PROG}: {src.describe()} -> {pub.image_key}"
+                      f"{' + IMU' if imu is not None else ''}", file=sys.stderr, flush=True)
+            summary = stream(
+                pub, src, imu, orientation, speed=args.speed, loop=args.loop,
+                max_frames=args.max_frames, encoding=args.encoding,
+                imu_batch_s=args.imu_batch, progress=None if args.quiet else _progress,
+            )
+        except (SourceError, ProtocolError, ValueError) as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        except (SourceUnavailable, MissingDependency, zenoh.ZError, OSError) as exc:
+            print(f"{PROG}: failed: {exc}", file=sys.stderr)
+            return EXIT_FAILURE
+        stats = pub.stats.as_dict()
+        keys = {"image": pub.image_key, "imu": pub.imu_key, "info": pub.info_key}
+    if args.json:
+        out = {"rig": args.rig, "keys": keys, **summary.as_dict(), "publisher": stats,
+               "camera_info": info is not None}
+        print(json.dumps(out, indent=2))
+    elif not args.quiet:
+        _progress(summary)
+    if summary.stop_reason == "interrupted":
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())
