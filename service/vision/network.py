@@ -775,7 +775,7 @@ def load_checkpoint(
         ) from e
     except FileNotFoundError:
         raise
-    except (RuntimeError, EOFError, OSError, ValueError) as e:
+    except Exception as e:  # torch.load raises many types on junk (struct.error, ...)
         raise CheckpointError(f"{path}: not a readable torch checkpoint: {e}") from e
     if not isinstance(raw, dict) or raw.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")

@@ -417,6 +417,9 @@ def test_checkpoint_mismatch_refused(tmp_path):
     bad.write_bytes(b"not a checkpoint at all")
     with pytest.raises(net.CheckpointError):
         net.load_checkpoint(bad)
+    bad.write_bytes(b"junk")  # short junk made torch.load raise struct.error
+    with pytest.raises(net.CheckpointError):
+        net.load_checkpoint(bad)
     with pytest.raises(ValueError, match="JSON"):
         net.save_checkpoint(path, net.VIPoseNet(cfg), {"metrics": object()})
 

@@ -1,0 +1,185 @@
+"""``vipose-eval``: the paper's Table I for recordings, VIPose against baselines.
+
+Offline (no Zenoh), on the service's tracking code path (:mod:`..vision.tracker`).
+Exit codes: 0 done, 2 bad arguments or unreadable inputs, 1 failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger("vipose.eval")
+
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "weights" / "lite.pt"
+
+EXAMPLES = """\
+examples:
+  vipose-eval test.mcap                               # shipped lite weights, all methods
+  vipose-eval a.mcap b.mcap --model my.pt --json out/eval.json --plots out/
+  vipose-eval a.mcap --methods constant imu          # baselines only (no network)
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    from vipose.service.vision.evaluate import METHODS
+
+    p = argparse.ArgumentParser(
+        prog="vipose-eval",
+        description="Track every object of each recording from its ground-truth first pose, "
+        "re-initialise from ground truth by the paper's criterion, and report ADD / ADD-S "
+        "AUC (0-100, YCB-Video style), re-inits and speed for VIPose and, on the same "
+        "frames, the baselines: visual-only, IMU-only propagation, constant pose.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("recordings", nargs="+", help="vipose MCAP recordings with ground truth")
+    p.add_argument("--model", default=str(DEFAULT_MODEL),
+                   help="checkpoint (default: the shipped lite weights)")
+    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
+    p.add_argument("--json", metavar="OUT", help="write every figure as JSON ('-' = stdout)")
+    p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``vipose-eval``."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    import torch
+    from tqdm import tqdm
+
+    from vipose.replay.recording import RecordingError
+    from vipose.replay.sequences import load_sequences
+    from vipose.service.vision.evaluate import evaluate, summarize
+    from vipose.service.vision.network import CheckpointError, load_checkpoint
+    from vipose.service.vision.refiner import NetworkPredictor
+    from vipose.service.vision.renderer import Renderer
+    from vipose.service.vision.tracker import TrackerConfig
+
+    torch.set_num_threads(args.threads)
+    try:
+        seqs = load_sequences(args.recordings)
+    except (RecordingError, OSError, ValueError) as e:
+        print(f"vipose-eval: error: {e}", file=sys.stderr)
+        return 2
+    if args.max_frames:
+        for s in seqs:
+            _truncate(s, args.max_frames)
+    predictors = {}
+    net_hw = (120, 160)
+    model_meta: dict = {}
+    if any(m in ("vipose", "visual") for m in args.methods):
+        try:
+            model, model_meta = load_checkpoint(args.model)
+        except (CheckpointError, OSError) as e:
+            print(f"vipose-eval: error: cannot load model {args.model}: {e}", file=sys.stderr)
+            return 2
+        net_hw = (model.cfg.in_h, model.cfg.in_w)
+        predictors = {"vipose": NetworkPredictor(model, use_imu=True),
+                      "visual": NetworkPredictor(model, use_imu=False)}
+    total = sum(s.n_frames for s in seqs) * len(args.methods)
+    bar = tqdm(total=total, unit="frame", desc="evaluating", disable=args.quiet,
+               file=sys.stderr)
+    t0 = time.perf_counter()
+    with Renderer() as renderer:
+        results = evaluate(seqs, args.methods, predictors, renderer, TrackerConfig(net_hw=net_hw),
+                           progress=bar.update, keep_poses=bool(args.plots))
+    bar.close()
+    summary = summarize(results)
+    out = {"recordings": args.recordings, "model": args.model if predictors else None,
+           "model_meta": {k: model_meta.get(k) for k in ("preset", "object_mesh_hash",
+                                                         "training_command", "stage")},
+           "wall_s": round(time.perf_counter() - t0, 2), "methods": summary}
+    print(format_table(summary))
+    if args.json:
+        text = json.dumps(out, indent=2, default=float)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(text + "\n")
+    if args.plots:
+        write_plots(Path(args.plots), results, seqs)
+    return 0
+
+
+def _truncate(seq, n: int) -> None:
+    seq.frame_stamps = seq.frame_stamps[:n]
+    seq.frames = seq.frames[:n]
+    seq.gt = {k: v[:n] for k, v in seq.gt.items()}
+    seq.visible = {k: v[:n] for k, v in seq.visible.items()}
+
+
+def format_table(summary: dict) -> str:
+    """Table I: one row per method, pooled AUCs, by-visibility ADD-S, re-inits, fps."""
+    lines = [f"{'method':<10}{'ADD AUC':>9}{'ADD-S AUC':>11}{'ADD-S >75%':>12}"
+             f"{'25-75%':>9}{'<25%':>8}{'re-inits':>10}{'fps':>8}"]
+    for m, s in summary.items():
+        bv = s["by_visibility"]
+
+        def f(x):
+            return "   -" if x is None else f"{x:.2f}"
+
+        fps = "-" if s["fps"] is None else f"{s['fps']:.1f}"
+        lines.append(f"{m:<10}{s['pooled']['add_auc']:>9.2f}{s['pooled']['adds_auc']:>11.2f}"
+                     f"{f(bv['>75%']['adds_auc']):>12}{f(bv['25-75%']['adds_auc']):>9}"
+                     f"{f(bv['<25%']['adds_auc']):>8}{s['pooled']['reinits']:>10}{fps:>8}")
+    objs = sorted({o for s in summary.values() for o in s["objects"]})
+    lines.append("")
+    lines.append("per object ADD / ADD-S AUC, re-inits:")
+    for o in objs:
+        cells = []
+        for m, s in summary.items():
+            r = s["objects"].get(o)
+            if r:
+                cells.append(f"{m} {r['add_auc']:.1f}/{r['adds_auc']:.1f}/{r['reinits']}")
+        lines.append(f"  {o:<32} " + "  ".join(cells))
+    return "\n".join(lines)
+
+
+def write_plots(out_dir: Path, results: dict, seqs: list) -> None:
+    """accuracy_add.png, accuracy_adds.png and contact_sheet.png under ``out_dir``."""
+    import cv2
+
+    from vipose.service.vision.drawing import PALETTE, contact_sheet, draw_model, plot_curves
+    from vipose.service.vision.metrics import accuracy_curve
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for kind in ("add", "adds"):
+        curves = {}
+        for m, r in results.items():
+            errs = [e for sc in r.objects.values() for e in getattr(sc, kind)]
+            curves[m] = accuracy_curve(np.array(errs))
+        img = plot_curves(curves, f"{kind.upper().replace('ADDS', 'ADD-S')} accuracy vs threshold")
+        cv2.imwrite(str(out_dir / f"accuracy_{kind}.png"), img)
+    # contact sheet: 9 frames of the first sequence, VIPose (or the first method) drawn
+    method = "vipose" if "vipose" in results else next(iter(results))
+    seq = seqs[0]
+    r = results[method]
+    tiles = []
+    n = seq.n_frames
+    for f in np.linspace(1, n - 1, 9).astype(int):
+        img = cv2.cvtColor(seq.image(int(f)), cv2.COLOR_RGB2BGR)
+        for i, (oid, model) in enumerate(seq.models.items()):
+            sc = r.objects.get(f"{seq.name}/{oid}")
+            if sc is None or int(f) not in sc.poses:
+                continue
+            draw_model(img, seq.intr.K, sc.poses[int(f)], model, PALETTE[i % len(PALETTE)], oid)
+        cv2.putText(img, f"{method} frame {f}", (10, 25), cv2.FONT_HERSHEY_SIMPLEX, 0.7,
+                    (255, 255, 255), 2, cv2.LINE_AA)
+        tiles.append(img)
+    cv2.imwrite(str(out_dir / "contact_sheet.png"), contact_sheet(tiles))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

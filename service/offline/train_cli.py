@@ -1,0 +1,328 @@
+"""``vipose-train``: train a VIPose model (the paper's two stages) on CPU or CUDA.
+
+Exit codes: 0 trained, 2 bad arguments or inputs, 1 failure, 130 interrupted
+(the last checkpoint stays: run again with --resume).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, IterableDataset, get_worker_info
+
+log = logging.getLogger("vipose.train")
+
+EXAMPLES = """\
+examples:
+  # the shipped lite weights (generic over the five built-in objects), CPU, ~1 h:
+  vipose-train --out weights/lite.pt --preset lite --optimizer adam \\
+      --synth-recordings 4 --stage1-minutes 40 --stage2-minutes 15
+  # one object, the paper's schedule (long on CPU), from your own recordings:
+  vipose-train --out my_part.pt --objects ./my_part.ply --recordings rec1.mcap rec2.mcap
+"""
+
+
+class PairStream(IterableDataset):
+    """Endless batches of training pairs, built inside the DataLoader worker (each
+    worker owns its renderer: GL contexts do not cross processes)."""
+
+    def __init__(self, objects: list[str], recordings: list[str], out_hw: tuple[int, int],
+                 batch: int, synthetic_fraction: float, seed: int, imu_len: int) -> None:
+        self.objects, self.recordings = objects, recordings
+        self.out_hw, self.batch = out_hw, batch
+        self.synthetic_fraction, self.seed, self.imu_len = synthetic_fraction, seed, imu_len
+
+    def __iter__(self):
+        wi = get_worker_info()
+        seed = self.seed + 1000 * (wi.id if wi else 0)
+        n_syn = int(round(self.batch * self.synthetic_fraction))
+        n_rec = self.batch - n_syn
+        syn = _pair_sampler(self.objects, self.out_hw, seed) if n_syn else None
+        rec = _recorded_pairs(self.recordings, self.out_hw, self.imu_len, seed) if n_rec else None
+        if rec is None and n_rec:
+            raise RuntimeError("recorded pairs requested but no recordings given")
+        while True:
+            parts = []
+            if syn is not None:
+                parts.append(syn.sample_batch(n_syn))
+            if rec is not None:
+                parts.append(rec.sample_batch(n_rec))
+            keys = ("img_t", "img_r", "label") + (("imu",) if not n_syn else ())
+            yield {k: np.concatenate([p[k] for p in parts]) for k in keys}
+
+
+def _models(objects: list[str]):
+    from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_model
+    from vipose.service.vision.meshes import load_mesh
+
+    return [builtin_model(o) if o in BUILTIN_OBJECTS else load_mesh(o) for o in objects]
+
+
+def _pair_sampler(objects: list[str], out_hw: tuple[int, int], seed: int):
+    from vipose.service.vision.pairs import PairSampler
+
+    return PairSampler(_models(objects), out_hw=out_hw, seed=seed)
+
+
+def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int, seed: int):
+    if not recordings:
+        return None
+    from vipose.replay.sequences import load_sequences
+    from vipose.service.vision.recorded_pairs import RecordedPairs
+
+    return RecordedPairs(load_sequences(recordings), out_hw=out_hw, K=imu_len, seed=seed)
+
+
+def _validation(objects: list[str], recordings: list[str], out_hw, imu_len: int, seed: int,
+                n: int, device: torch.device):
+    """Fixed held-out pairs and a function scoring a model on them (median errors)."""
+    from vipose.service.vision.training import batch_to_torch
+
+    sets: dict[str, dict] = {"synthetic": _pair_sampler(objects, out_hw, seed).sample_batch(n)}
+    rec = _recorded_pairs(recordings, out_hw, imu_len, seed)
+    if rec is not None:
+        sets["recorded"] = rec.sample_batch(n)
+
+    def score(model, use_imu: bool) -> dict[str, float]:
+        out = {}
+        for name, b in sets.items():
+            img_t, img_r, imu, label = batch_to_torch(b, device)
+            with torch.no_grad():
+                pred = model(img_t, img_r, imu if (use_imu and imu is not None) else None)
+            err = (pred - label).cpu().numpy()
+            lab = label.cpu().numpy()
+            for tag, e in (("", err), ("_identity", lab)):  # identity = predict no motion
+                rot = np.median(np.linalg.norm(e[:, 3:], axis=1))
+                trans = np.median(np.linalg.norm(e[:, :3], axis=1))
+                out[f"{name}{tag}_rot_deg"] = float(np.degrees(rot))
+                out[f"{name}{tag}_trans_cm"] = float(100 * trans)
+        return out
+
+    return score
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface."""
+    p = argparse.ArgumentParser(
+        prog="vipose-train",
+        description="Train VIPose: stage 1 = visual branch + visual head on 7/8 synthetic "
+        "pairs (rendered on the fly) and 1/8 recorded pairs; stage 2 = visual + inertial "
+        "branches + a fresh fused head on recorded pairs with IMU. Paper hyper-parameters "
+        "by default (SGD, batch 64, 30 + 20 epochs, cosine lr); checkpoints as it goes.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="final checkpoint path (.pt)")
+    p.add_argument("--preset", choices=("lite", "paper"), default="lite")
+    p.add_argument("--objects", nargs="+", default=None, metavar="NAME_OR_MESH",
+                   help="built-in names or mesh files (default: the five built-ins = a model "
+                   "generic over them); one object = a per-object model as the paper")
+    p.add_argument("--recordings", nargs="*", default=[], help="vipose MCAP recordings")
+    p.add_argument("--synth-recordings", type=int, default=0,
+                   help="also synthesize N training recordings (seeds 1000+, never the test "
+                   "seeds) into --data-dir")
+    p.add_argument("--synth-seconds", type=float, default=20.0)
+    p.add_argument("--data-dir", default="data/train", help="where synthesized recordings go")
+    p.add_argument("--stage1-epochs", type=int, default=30)
+    p.add_argument("--stage2-epochs", type=int, default=20)
+    p.add_argument("--stage1-minutes", type=float, default=None, help="wall-clock cap, stage 1")
+    p.add_argument("--stage2-minutes", type=float, default=None, help="wall-clock cap, stage 2")
+    p.add_argument("--imu-pretrain-minutes", type=float, default=2.0,
+                   help="RoNIN-like pre-training of the inertial branch (0 = off)")
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--epoch-samples", type=int, default=8533)
+    p.add_argument("--optimizer", choices=("sgd", "adam"), default="sgd")
+    p.add_argument("--lr-scale", type=float, default=1.0,
+                   help="multiply every learning rate of the paper's schedule")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: cores-1)")
+    p.add_argument("--workers", type=int, default=1, help="pair-rendering worker processes")
+    p.add_argument("--val-pairs", type=int, default=256)
+    p.add_argument("--val-every", type=int, default=200, help="steps")
+    p.add_argument("--resume", action="store_true", help="continue from the stage checkpoints")
+    p.add_argument("--fp16", action="store_true", help="store the final weights in float16")
+    p.add_argument("--json", metavar="OUT", help="write the final report as JSON")
+    p.add_argument("--quiet", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``vipose-train``."""
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: "
+                        "%(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    try:
+        return _train(args, argv)
+    except KeyboardInterrupt:
+        log.warning("interrupted: the stage checkpoints are kept; rerun with --resume")
+        return 130
+
+
+def _train(args: argparse.Namespace, argv: list[str]) -> int:
+    from tqdm import tqdm
+
+    from vipose.service.vision import network as netm
+    from vipose.service.vision import training as tr
+    from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
+
+    objects = list(args.objects or BUILTIN_OBJECTS)
+    try:
+        _models(objects)
+    except (KeyError, ValueError, OSError) as e:
+        print(f"vipose-train: error: {e}", file=sys.stderr)
+        return 2
+    recordings = list(args.recordings)
+    if args.synth_recordings:
+        recordings += _synthesize_training_data(args, objects)
+    missing = [r for r in recordings if not Path(r).is_file()]
+    if missing:
+        print(f"vipose-train: error: no such recording: {', '.join(missing)}", file=sys.stderr)
+        return 2
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
+                          else ("cpu" if args.device == "auto" else args.device))
+    threads = args.threads or max(1, (torch.get_num_threads() or 2) - args.workers)
+    torch.set_num_threads(threads)
+    torch.manual_seed(args.seed)  # weight init; data randomness comes from seeded Generators
+    net_cfg = netm.lite_config() if args.preset == "lite" else netm.paper_config()
+    if recordings:
+        # normalise the IMU input with the statistics of the recordings (per channel of
+        # imu_window.CHANNELS, in the gravity-aligned frame)
+        from vipose.replay.sequences import load_sequences
+        from vipose.service.vision.imu_window import gravity_aligned
+
+        six = np.concatenate([gravity_aligned(s.imu_accel, s.imu_gyro, s.imu_orientation)
+                              for s in load_sequences(recordings)])
+        net_cfg = dataclasses.replace(
+            net_cfg, imu_mean=tuple(float(x) for x in six.mean(0)),
+            imu_std=tuple(float(max(x, 1e-3)) for x in six.std(0)))
+        log.info("IMU normalisation from %d samples: mean %s, std %s", len(six),
+                 np.round(net_cfg.imu_mean, 3).tolist(), np.round(net_cfg.imu_std, 3).tolist())
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    s1, s2 = tr.paper_stages((args.stage1_minutes, args.stage2_minutes))
+    scale = args.lr_scale
+    stages = []
+    for s, ep in ((s1, args.stage1_epochs), (s2, args.stage2_epochs)):
+        if ep <= 0:
+            continue
+        stages.append(dataclasses.replace(s, epochs=ep, lr=s.lr * scale, lr_end=s.lr_end * scale,
+                                          head_lr=s.head_lr * scale,
+                                          head_lr_end=s.head_lr_end * scale))
+    if any(s.name == "joint" for s in stages) and not recordings:
+        print("vipose-train: error: stage 2 needs recordings with IMU (--recordings or "
+              "--synth-recordings N), or pass --stage2-epochs 0", file=sys.stderr)
+        return 2
+    command = "vipose-train " + " ".join(shlex.quote(a) for a in argv)
+    cfg = tr.TrainConfig(net=net_cfg.to_dict(), stages=tuple(stages), batch=args.batch,
+                         epoch_samples=args.epoch_samples, optimizer=args.optimizer,
+                         seed=args.seed, threads=threads, val_every=args.val_every,
+                         objects=tuple(objects), recordings=tuple(recordings), command=command)
+    from vipose.service.vision.builtin_objects import builtin_hash
+
+    mesh_id = ("generic:" + ",".join(objects)) if len(objects) > 1 else (
+        builtin_hash(objects[0]) if objects[0] in BUILTIN_OBJECTS else _models(objects)[0]
+        .content_hash)
+    meta: dict[str, Any] = {"object_mesh_hash": mesh_id, "objects": objects,
+                            "training_command": command, "train_config": cfg.to_json()}
+    report: dict[str, Any] = {"command": command, "device": str(device), "threads": threads,
+                              "stages": {}}
+    t_all = time.monotonic()
+    model = None
+    validate = _validation(objects, recordings, (net_cfg.in_h, net_cfg.in_w), net_cfg.imu_len,
+                           args.seed + 424242, args.val_pairs, device)
+    for i, stage in enumerate(stages):
+        ck = out.with_suffix(f".stage{i + 1}.pt")
+        state = None
+        opt_state = None
+        if args.resume and ck.exists():
+            model, m, opt_state = tr.load_for_resume(ck)
+            model.to(device)
+            prog = m.get("stage_progress", {})
+            if m.get("stage_done"):
+                log.info("stage %s already done (%s), skipping", stage.name, ck)
+                report["stages"][stage.name] = {"resumed": "done", **prog}
+                continue
+            state = tr.StageState(prog.get("samples", 0), prog.get("steps", 0),
+                                  m.get("history", []))
+            log.info("resuming stage %s from %d samples", stage.name, state.samples)
+        if model is None:
+            model = netm.VIPoseNet(net_cfg).to(device)
+        if stage.name == "joint" and state is None and args.imu_pretrain_minutes > 0:
+            from vipose.service.offline.imu_pretrain import pretrain_inertial
+
+            report["imu_pretrain"] = pretrain_inertial(model, args.imu_pretrain_minutes,
+                                                       args.seed, device=device)
+        stream = PairStream(objects, recordings, (net_cfg.in_h, net_cfg.in_w), args.batch,
+                            stage.synthetic_fraction, args.seed + 17 * (i + 1), net_cfg.imu_len)
+        loader = DataLoader(stream, batch_size=None, num_workers=args.workers,
+                            multiprocessing_context="spawn" if args.workers else None,
+                            prefetch_factor=4 if args.workers else None,
+                            persistent_workers=False)
+        total = stage.epochs * args.epoch_samples
+        bar = tqdm(total=total, unit="pair", desc=f"stage {i + 1} ({stage.name})",
+                   disable=args.quiet, file=sys.stderr, initial=state.samples if state else 0)
+
+        def progress(done: int, tot: int, rec: dict, bar=bar) -> None:
+            bar.update(done - bar.n)
+            bar.set_postfix(loss=f"{rec['loss']:.3f}")
+
+        use_imu = stage.name == "joint"
+        t0 = time.monotonic()
+        st = tr.run_stage(model, stage, cfg, iter(loader), device, ck, meta,
+                          validate=lambda m, u=use_imu: validate(m, u), state=state,
+                          optimizer_state=opt_state, progress=progress)
+        bar.close()
+        model.eval()
+        final_val = validate(model, use_imu)
+        report["stages"][stage.name] = {"samples": st.samples, "steps": st.steps,
+                                        "minutes": round((time.monotonic() - t0) / 60, 2),
+                                        "val": final_val}
+        log.info("stage %s done: %d samples in %.1f min; %s", stage.name, st.samples,
+                 (time.monotonic() - t0) / 60, json.dumps(final_val))
+    if model is None:
+        print("vipose-train: error: no stage to run", file=sys.stderr)
+        return 2
+    report["minutes"] = round((time.monotonic() - t_all) / 60, 2)
+    meta["metrics"] = report
+    meta["stage"] = stages[-1].name
+    netm.save_checkpoint(out, model, meta, dtype=torch.float16 if args.fp16 else torch.float32)
+    log.info("wrote %s (%.1f MB)", out, out.stat().st_size / 1e6)
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+def _synthesize_training_data(args: argparse.Namespace, objects: list[str]) -> list[str]:
+    """Training recordings with seeds 1000+ (test recordings use seeds below 1000)."""
+    from vipose.replay.synth import SynthConfig, synthesize
+
+    d = Path(args.data_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    paths = []
+    combos = [("heavy", "aggressive"), ("medium", "calm"), ("heavy", "calm"),
+              ("medium", "aggressive"), ("none", "calm"), ("none", "aggressive")]
+    for k in range(args.synth_recordings):
+        occ, mot = combos[k % len(combos)]
+        seed = 1000 + args.seed * 100 + k
+        p = d / f"train_{seed}_{occ}_{mot}.mcap"
+        if not p.exists():
+            log.info("synthesizing %s (%.0f s)", p, args.synth_seconds)
+            synthesize(SynthConfig(objects=tuple(objects), seconds=args.synth_seconds, seed=seed,
+                                   occlusion=occ, motion=mot), p)
+        paths.append(str(p))
+    return paths
+
+
+if __name__ == "__main__":
+    sys.exit(main())

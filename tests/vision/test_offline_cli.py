@@ -1,0 +1,83 @@
+"""vipose-train and vipose-eval end to end on tiny inputs (a smoke test of the
+plumbing: no assertion on accuracy)."""
+
+import json
+
+import pytest
+
+from vipose.replay.synth import SynthConfig, synthesize
+from vipose.service.offline.eval_cli import main as eval_main
+from vipose.service.offline.train_cli import main as train_main
+from vipose.service.vision.network import load_checkpoint
+
+pytestmark = pytest.mark.render
+
+
+@pytest.fixture(scope="module")
+def rec(tmp_path_factory):
+    p = tmp_path_factory.mktemp("off") / "tiny.mcap"
+    synthesize(SynthConfig(seconds=0.4, objects=("sugar_box", "tomato_soup_can"), seed=9), p)
+    return p
+
+
+@pytest.fixture(scope="module")
+def trained(rec, tmp_path_factory):
+    out = tmp_path_factory.mktemp("w") / "w.pt"
+    args = ["--out", str(out), "--objects", "sugar_box", "tomato_soup_can", "--recordings",
+            str(rec), "--batch", "4", "--epoch-samples", "8", "--stage1-epochs", "2",
+            "--stage2-epochs", "1", "--imu-pretrain-minutes", "0.02", "--workers", "0",
+            "--val-pairs", "4", "--val-every", "2", "--optimizer", "adam", "--fp16", "--quiet",
+            "--json", str(out.with_suffix(".json"))]
+    assert train_main(args) == 0
+    return out, args
+
+
+def test_train_writes_a_loadable_checkpoint_with_its_story(trained):
+    out, _ = trained
+    model, meta = load_checkpoint(out)
+    assert meta["preset"] == "lite" and meta["storage_dtype"] == "float16"
+    assert meta["training_command"].startswith("vipose-train --out")
+    assert meta["object_mesh_hash"] == "generic:sugar_box,tomato_soup_can"
+    rep = json.loads(out.with_suffix(".json").read_text())
+    assert rep["stages"]["visual"]["samples"] == 16 and rep["stages"]["joint"]["samples"] == 8
+    assert "recorded_rot_deg" in rep["stages"]["joint"]["val"]
+    assert rep["imu_pretrain"]["steps"] >= 1
+
+
+def test_train_resume_skips_finished_stages(trained, caplog):
+    out, args = trained
+    with caplog.at_level("INFO"):
+        assert train_main(args + ["--resume"]) == 0
+    assert "already done" in caplog.text
+
+
+def test_train_refuses_bad_inputs(tmp_path):
+    assert train_main(["--out", str(tmp_path / "x.pt"), "--objects", "no_such_object"]) == 2
+    assert train_main(["--out", str(tmp_path / "x.pt"), "--objects", "sugar_box"]) == 2  # no rec
+    assert train_main(["--out", str(tmp_path / "x.pt"), "--recordings",
+                       str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_eval_reports_every_method(trained, rec, tmp_path, capsys):
+    out, _ = trained
+    js = tmp_path / "e.json"
+    assert eval_main([str(rec), "--model", str(out), "--json", str(js), "--plots",
+                      str(tmp_path / "plots"), "--quiet"]) == 0
+    table = capsys.readouterr().out
+    assert "ADD-S AUC" in table and "constant" in table
+    res = json.loads(js.read_text())["methods"]
+    assert set(res) == {"vipose", "visual", "imu", "constant"}
+    for m in res.values():
+        for o in m["objects"].values():
+            assert {"add_auc", "adds_auc", "reinits"} <= set(o)
+        assert "fps" in m
+    for f in ("accuracy_add.png", "accuracy_adds.png", "contact_sheet.png"):
+        assert (tmp_path / "plots" / f).stat().st_size > 1000
+
+
+def test_eval_refuses_bad_inputs(tmp_path, rec):
+    (tmp_path / "junk.mcap").write_bytes(b"junk")
+    assert eval_main([str(tmp_path / "junk.mcap"), "--quiet"]) == 2
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    assert eval_main([str(rec), "--model", str(tmp_path / "junk.pt"), "--quiet"]) == 2
+    assert eval_main([str(rec), "--methods", "constant", "imu", "--quiet"]) == 0
