@@ -420,6 +420,18 @@ class Service:
             if state is None:
                 drop_frame(self.stats, rig, "rig_limit")
                 return
+            with state.lock:
+                state.heard = True
+                has_info = state.info is not None
+            if not has_info:
+                # Dropped here, not in the worker: no thread (and no GL context) for a
+                # rig whose frames cannot be used yet.
+                drop_frame(self.stats, rig, "no_camera_info")
+                _rl.warning(f"noinfo-{rig}", "rig %s: frame dropped: no CameraInfo received "
+                            "yet. Publish the rig's intrinsics on %s (CameraInfo: width, "
+                            "height, K, D, T_cam_imu) before or with its frames", rig,
+                            camera_info_key(rig, prefix=self.prefix))
+                return
             if state.slot.put(Frame(msg, t)):
                 drop_frame(self.stats, rig, "stale")
             self._ensure_worker(state)

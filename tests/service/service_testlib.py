@@ -45,22 +45,22 @@ def endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def client_config(connect: str) -> zenoh.Config:
+def client_config(*connect: str) -> zenoh.Config:
     """A peer on loopback connecting to ``connect``, multicast scouting off."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([connect]))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     return conf
 
 
 @contextlib.contextmanager
-def client(connect: str, timeout: float = 5.0) -> Iterator[zenoh.Session]:
-    """A client session linked to the peer at ``connect`` (waits for the link)."""
-    s = zenoh.open(client_config(connect))
+def client(*connect: str, timeout: float = 5.0) -> Iterator[zenoh.Session]:
+    """A session linked to the peer(s) at ``connect`` (waits for every link)."""
+    s = zenoh.open(client_config(*connect))
     try:
         deadline = time.monotonic() + timeout
-        while not list(s.info.peers_zid()):
+        while len(list(s.info.peers_zid())) < len(connect):
             assert time.monotonic() < deadline, f"no link to {connect} within {timeout} s"
             time.sleep(0.01)
         yield s
@@ -147,12 +147,17 @@ def init_request(obj: str, stamp: int, *, catalogue: str | None = None,
 
 
 def get(session: zenoh.Session, selector: str, payload: bytes | Message | None = None,
-        timeout: float = 5.0) -> list[tuple[bool, Message | bytes]]:
-    """Replies of one query: (ok, decoded message) per reply (ErrorReply when not ok)."""
+        timeout: float = 5.0, all_replies: bool = False) -> list[tuple[bool, Message | bytes]]:
+    """Replies of one query: (ok, decoded message) per reply (ErrorReply when not ok).
+
+    ``all_replies``: no consolidation (Zenoh's default keeps one reply per key, so two
+    instances answering ``<p>/<rig>/objects`` would show as one)."""
     if isinstance(payload, Message):  # (bytes pass through as they are)
         payload = codec.encode(payload)
     out = []
-    kwargs = {"payload": payload} if payload is not None else {}
+    kwargs: dict = {"payload": payload} if payload is not None else {}
+    if all_replies:
+        kwargs["consolidation"] = zenoh.ConsolidationMode.NONE
     for rep in session.get(selector, timeout=timeout, **kwargs):
         if rep.ok is not None:
             out.append((True, codec.decode(rep.ok.payload.to_bytes())))
