@@ -1,4 +1,4 @@
-"""The vipose-service command: SIGTERM stops it within 2 s with exit code 0; config;
+"""The vipose-service command: SIGTERM / SIGINT stop it within 2 s with exit code 0; config;
 a router that is down at start is reached once it comes up."""
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ def _start(args: list[str]) -> tuple[subprocess.Popen, list[str]]:
 
 
 @pytest.mark.zenoh
-def test_sigterm_stops_within_2s_with_code_0(tmp_path, still_model):
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["TERM", "INT"])
+def test_signal_stops_within_2s_with_code_0(tmp_path, still_model, signum):
     ep = endpoint()
     proc, lines = _start(["--listen", ep, "--instance", "clitest", "--state-dir",
                           str(tmp_path / "state"), "--model", str(still_model)])
@@ -51,7 +52,7 @@ def test_sigterm_stops_within_2s_with_code_0(tmp_path, still_model):
             stats = get(s, "vipose/@service/clitest/stats")
             assert stats and stats[0][0]
         t = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signum)
         rc = proc.wait(10)
         elapsed = time.monotonic() - t
     finally:

@@ -1,0 +1,225 @@
+"""``vipose-bench-service``: the service against a replay at 25 Hz, per object count.
+
+For each ``--objects N``: a synthetic recording of the first N built-in objects
+(``vipose-synth``'s generator; cached under ``--cache``), an in-process service
+on an embedded peer (127.0.0.1, its own port) and a replaying peer linked to it
+over TCP loopback, ``--init-from-gt``. Reported:
+
+- frames in / processed / dropped (by reason) from the service's counters;
+- frame-to-pose latency: receive time of each object's pose at the replaying
+  peer minus the publish time of the camera frame with the same stamp
+  (``time.perf_counter`` of this one process: same clock, same host), ms;
+- the service's own per-stage latencies (decode, render, network, ...), ms;
+- CPU use of the process (service + replay + the subscriber) in cores
+  (``getrusage`` user + system over wall time).
+
+Default network: the configured default checkpoint; ``--untrained`` uses a
+random-init lite network with zeroed output layers instead (it predicts no
+motion, so every object keeps tracking and every frame costs what a trained
+network costs). Not a test: the figures depend on the machine and its load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["main", "run_once"]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _untrained_model(path: Path) -> Path:
+    import torch
+
+    from vipose.service.vision import network
+
+    torch.manual_seed(0)
+    model = network.VIPoseNet(network.lite_config())
+    with torch.no_grad():
+        for head in (model.head_visual, model.head_fused):
+            for fc in (head.fc_t, head.fc_w):
+                fc.weight.zero_()
+                fc.bias.zero_()
+    network.save_checkpoint(path, model, {"stage": "bench-untrained"})
+    return path
+
+
+def _recording(cache: Path, n_objects: int, seconds: float, width: int, height: int) -> Path:
+    from vipose.replay.synth import SynthConfig, synthesize
+    from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
+
+    path = cache / f"bench-{n_objects}obj-{seconds:g}s-{width}x{height}.mcap"
+    if not path.exists():
+        objs = tuple(BUILTIN_OBJECTS[:n_objects])
+        print(f"synthesizing {path.name} ({', '.join(objs)}) ...", file=sys.stderr)
+        scale = width / 640
+        synthesize(SynthConfig(objects=objs, seconds=seconds, width=width, height=height,
+                               fx=610.0 * scale, fy=610.0 * scale), path)
+    return path
+
+
+def _ms(values: Sequence[float]) -> dict[str, float] | None:
+    if not len(values):
+        return None
+    p50, p95, p99 = np.percentile(np.asarray(values) * 1e3, [50, 95, 99])
+    return {"p50": round(float(p50), 2), "p95": round(float(p95), 2),
+            "p99": round(float(p99), 2), "n": len(values)}
+
+
+def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads: int = 2,
+             state_dir: Path | None = None) -> dict[str, Any]:
+    """One replay of ``recording`` into a fresh in-process service; the figures."""
+    import zenoh
+
+    from vipose.protocol import codec
+    from vipose.replay.replayer import Replayer, open_source
+
+    from .config import ModelsConfig, ServiceConfig, ThreadsConfig
+    from .service import Service
+
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    cfg = ServiceConfig(instance="bench", persist=state_dir is not None,
+                        state_dir=str(state_dir) if state_dir else None, stats_interval_s=0,
+                        models=ModelsConfig(default=str(model)),
+                        threads=ThreadsConfig(torch=torch_threads))
+    svc = Service(cfg, listen=[ep])
+    svc.start()
+    received: list[tuple[int, str, float]] = []
+    lock = threading.Lock()
+
+    def on_pose(sample: zenoh.Sample) -> None:
+        t = time.perf_counter()  # before decoding: the receipt time
+        stamp = codec.decode(sample.payload.to_bytes()).stamp_ns
+        with lock:
+            received.append((stamp, str(sample.key_expr), t))
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    session = zenoh.open(conf)
+    try:
+        deadline = time.monotonic() + 5
+        while not list(session.info.peers_zid()) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sub = session.declare_subscriber("vipose/*/objects/*/pose", on_pose)
+        ru0, w0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        replayer = Replayer(session, open_source(recording), speed=speed, init_from_gt=True,
+                            wait_subscribers=5, keep_trace=True)
+        summary = replayer.run()
+        time.sleep(0.5)  # the last frame's step
+        ru1, w1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        sub.undeclare()
+        stats = svc.stats_snapshot()
+    finally:
+        session.close()
+        svc.stop()
+    published = {r.time_ns: r.actual_s for r in replayer.trace if r.kind == "camera_image"}
+    with lock:
+        lat = [t - published[st] for st, _k, t in received if st in published]
+    c = stats.counters
+    cpu = (ru1.ru_utime - ru0.ru_utime + ru1.ru_stime - ru0.ru_stime) / (w1 - w0)
+    drops = {k[len("frames_dropped_"):]: v for k, v in c.items()
+             if k.startswith("frames_dropped_") and "--" not in k}
+    return {
+        "recording": str(recording),
+        "objects": len({k for _st, k, _t in received}),
+        "inits": [r.status for r in summary.init],
+        "frames_sent": summary.messages.get("camera_image", 0),
+        "frames_in": c.get("frames_in", 0),
+        "frames_processed": c.get("frames_processed", 0),
+        "frames_dropped": c.get("frames_dropped", 0),
+        "dropped_by_reason": drops,
+        "poses_received": len(received),
+        "frame_to_pose_ms": _ms(lat),
+        "stages_ms": {k: {s: round(v[s] * 1e3, 2) for s in ("p50", "p95", "p99")}
+                      for k, v in stats.latencies.items() if k != "fps"},
+        "fps": stats.latencies.get("fps", {}),
+        "cpu_cores": round(cpu, 2),
+        "wall_s": round(w1 - w0, 2),
+    }
+
+
+def _format(res: dict[str, Any]) -> str:
+    f2p = res["frame_to_pose_ms"] or {}
+    st = res["stages_ms"]
+    lines = [
+        f"objects {res['objects']}: frames in {res['frames_in']} / processed "
+        f"{res['frames_processed']} / dropped {res['frames_dropped']} "
+        f"{res['dropped_by_reason'] or ''}",
+        f"  frame-to-pose ms: p50 {f2p.get('p50')}  p95 {f2p.get('p95')}  p99 {f2p.get('p99')}"
+        f"  (n={f2p.get('n', 0)})",
+        "  stages ms p50/p95: " + ", ".join(
+            f"{k} {v['p50']}/{v['p95']}" for k, v in st.items()
+            if k in ("decode", "crop", "render", "network", "publish", "step")),
+        f"  fps {', '.join(f'{k} {v:.1f}' for k, v in res['fps'].items())}; "
+        f"CPU {res['cpu_cores']} cores over {res['wall_s']} s",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``vipose-bench-service``."""
+    p = argparse.ArgumentParser(prog="vipose-bench-service", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--objects", type=int, nargs="+", default=[1, 5], metavar="N",
+                   help="object counts to run (1..5 built-in objects on one rig)")
+    p.add_argument("--seconds", type=float, default=10.0, help="recording length, s")
+    p.add_argument("--width", type=int, default=640)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--speed", type=float, default=1.0, help="replay speed (1 = 25 Hz)")
+    p.add_argument("--model", help="network checkpoint (default: the configured default)")
+    p.add_argument("--untrained", action="store_true",
+                   help="random-init lite network predicting no motion (compute stand-in)")
+    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "vipose-bench"),
+                   help="where synthesized recordings are kept")
+    p.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
+    args = p.parse_args(argv)
+    if any(not 1 <= n <= 5 for n in args.objects):
+        p.error("--objects: 1 to 5")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    if args.untrained:
+        model = _untrained_model(cache / "untrained-lite.pt")
+    else:
+        from .config import ModelsConfig
+
+        model = Path(args.model or ModelsConfig().default_path)
+        if not model.is_file():
+            print(f"vipose-bench-service: model {model} not found; pass --model PT or "
+                  "--untrained", file=sys.stderr)
+            return 2
+    results = []
+    for n in args.objects:
+        rec = _recording(cache, n, args.seconds, args.width, args.height)
+        res = run_once(rec, model, speed=args.speed, torch_threads=args.threads)
+        res["model"] = str(model)
+        results.append(res)
+        print(_format(res), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
