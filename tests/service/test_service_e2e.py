@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 
+import msgpack
 import numpy as np
 import pytest
 from service_testlib import Collector, client, get_one, running, service_config, wait_for
@@ -23,6 +24,8 @@ def test_replay_poses_for_every_object_on_every_processed_frame(tmp_path, still_
     with running(cfg) as (svc, ep), client(ep) as s:
         poses = Collector()
         sub = s.declare_subscriber("vipose/rig0/objects/*/pose", poses)
+        published_stats = Collector()
+        s.declare_subscriber("vipose/@service/*/stats", published_stats)
         summary = Replayer(s, open_source(recording), speed=1.0, init_from_gt=True,
                            wait_subscribers=5).run()
         assert [r.status for r in summary.init] == ["ok", "ok"], summary.init
@@ -77,3 +80,13 @@ def test_replay_poses_for_every_object_on_every_processed_frame(tmp_path, still_
                 assert np.all(np.isfinite(pose.position))
             assert float(np.median(times)) < 0.05, times
         sub.undeclare()
+        # the stats are also published periodically (every 0.5 s in this config)
+        assert published_stats.messages() and all(
+            isinstance(m, ServiceStats) and m.instance == "svc" for m in published_stats.messages())
+
+        # A client knowing only Zenoh and msgpack reads a pose (README's wire format).
+        raw = [r.ok.payload.to_bytes() for r in s.get("vipose/rig0/objects/sugar_box/pose")]
+        doc = msgpack.unpackb(raw[0])
+        assert doc["v"] == 1 and doc["type"] == "ObjectPose" and doc["status"] == "tracking"
+        pos = np.frombuffer(doc["position"]["data"], dtype=doc["position"]["dtype"])
+        assert doc["position"]["shape"] == [3] and np.all(np.isfinite(pos)) and pos[2] > 0

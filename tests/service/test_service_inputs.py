@@ -58,7 +58,7 @@ def _frame(stamp: int, data: bytes | None = None, encoding: str = "rgb8", w: int
 def test_malformed_and_missing_inputs_are_counted_drops(tmp_path, still_model):
     cfg = service_config(tmp_path, still_model,
                          limits=LimitsConfig(max_payload_bytes=1_000_000,
-                                             max_mesh_bytes=500_000))
+                                             max_mesh_bytes=500_000, max_rigs=3))
     with running(cfg) as (svc, ep), client(ep) as s, FakeRig(s) as rig:
         poses = Collector()
         s.declare_subscriber("vipose/rig0/objects/*/pose", poses)
@@ -142,6 +142,12 @@ def test_malformed_and_missing_inputs_are_counted_drops(tmp_path, still_model):
         assert c["imu_out_of_order--hand"] == 1
         assert c["imu_gaps--hand"] == 1
         assert len(svc.registry.get("hand").imu) == 5
+
+        # a fourth rig is over limits.max_rigs=3 (rig0, nocam, hand): dropped, counted
+        s.put(camera_image_key("extra"), _frame(t))
+        wait_for(lambda: svc.stats.counter("frames_dropped_rig_limit--extra") == 1, 5,
+                 "the rig-limit drop")
+        assert svc.registry.get("extra") is None
 
         # and rig0 kept tracking through all of it
         n = len(poses.messages())

@@ -217,3 +217,22 @@ def test_default_config_is_valid():
     cfg = ServiceConfig()
     assert cfg.all_rigs and cfg.owns_object("anything") and cfg.state_path is not None
     assert cfg.replace(persist=False).state_path is None
+
+
+def test_json_logs_and_rate_limit(capsys):
+    import logging
+
+    from vipose.service.node.logs import RateLimitedLog, setup_logging
+
+    root = logging.getLogger()
+    saved = (list(root.handlers), root.level)  # pytest's capture handlers live here
+    setup_logging("INFO", "json")
+    try:
+        rl = RateLimitedLog(logging.getLogger("vipose.test"), interval_s=60)
+        for _ in range(3):
+            rl.warning("k", "frame dropped: %s", "why")
+        lines = [json.loads(x) for x in capsys.readouterr().err.splitlines()]
+        assert [(x["level"], x["msg"]) for x in lines] == [("WARNING", "frame dropped: why")]
+    finally:
+        root.handlers[:] = saved[0]
+        root.setLevel(saved[1])
