@@ -1,13 +1,14 @@
 """Answers to the service's queries (run on the service's query threads, never in a
 Zenoh callback).
 
-- ``init`` (``InitRequest``) and ``reset`` (``ResetRequest``): a request that
-  cannot be decoded, on a wildcard key, or naming another object than its key
-  gets ``reply_err`` (``ErrorReply`` bad_request); a reset of an unregistered
-  object gets ``reply_err`` not_found; a request that was understood but is
-  refused (bad or oversized mesh, unknown catalogue name or model, pose behind
-  the camera, unknown rig, object limit) gets ``Reply(ok=False, error=...)``;
-  success ``Reply(ok=True, details=...)``. An init of a registered object
+- ``init`` (``InitRequest``) and ``reset`` (``ResetRequest``): a selector with
+  wildcards (``get <p>/**``) gets no answer from them; a request that cannot be
+  decoded or names another object than its key gets ``reply_err``
+  (``ErrorReply`` bad_request); a reset of an unregistered object gets
+  ``reply_err`` not_found; a request that was understood but is refused (bad
+  or oversized mesh, unknown catalogue name or model, pose behind the camera,
+  unknown rig, object limit) gets ``Reply(ok=False, error=...)``; success
+  ``Reply(ok=True, details=...)``. An init of a registered object
   re-initialises it (mesh and pose replaced): that is how a client recovers a
   lost object, and how a restored (stale) object is confirmed.
 - ``pose``: the latest ``ObjectPose`` (status tracking, lost, uninitialised or
@@ -114,6 +115,11 @@ class QueryHandlers:
         """Answer ``query`` (kind: init, reset, pose, objects, stats) and drop it."""
         t0 = time.perf_counter()
         with query:
+            if kind in ("init", "reset") and not _is_concrete(str(query.key_expr)):
+                # ``get vipose/**`` reaches these queryables too: it asks for data, not
+                # for an init, so it gets no answer from them (and no error).
+                self.stats.inc("queries_ignored")
+                return
             self.stats.inc(f"queries_{kind}")
             try:
                 getattr(self, f"_{kind}")(query)

@@ -2,7 +2,8 @@
 
 Counter names are ids (``frames_in``); per-rig copies carry the rig after a
 double dash (``frames_in--drone1``): counter names never contain ``--``, so the
-first ``--`` splits name and rig unambiguously. Latencies keep the last
+first ``--`` splits name and rig unambiguously (a per-rig name longer than 64
+characters, from a very long rig id, is left out of the wire message). Latencies keep the last
 :data:`WINDOW` values of each stage (seconds) and report p50 / p95 / p99 / mean.
 """
 
@@ -14,6 +15,7 @@ from collections import defaultdict, deque
 
 import numpy as np
 
+from vipose.protocol.keys import is_valid_id
 from vipose.protocol.messages import ServiceStats
 
 __all__ = ["RIG_SEP", "WINDOW", "FpsMeter", "Stats"]
@@ -115,6 +117,9 @@ class Stats:
         if extra:
             counters.update(extra)
         counters["uptime_s"] = int(time.monotonic() - self.started)
+        # A per-rig name longer than an id allows (64 characters: a long rig id) is
+        # left out rather than making the whole message invalid.
         return ServiceStats(instance=self.instance, stamp_ns=time.time_ns(),
-                            counters={k: max(0, int(v)) for k, v in counters.items()},
+                            counters={k: max(0, int(v)) for k, v in counters.items()
+                                      if is_valid_id(k)},
                             latencies=self.latencies())

@@ -71,6 +71,10 @@ def test_init_reset_pose_objects_and_errors(tmp_path, still_model):
         R0, R1 = pose.matrix()[:3, :3], pred.matrix()[:3, :3]
         angle = np.degrees(np.arccos(np.clip((np.trace(R0.T @ R1) - 1) / 2, -1, 1)))
         assert angle == pytest.approx(np.degrees(0.05), abs=0.3)
+        # `get vipose/**` (what a generic client does) gets poses and object lists only
+        kinds = sorted(type(m).__name__ for ok_, m in get(s, "vipose/**") if ok_)
+        assert kinds == ["ObjectList", "ObjectPose", "ObjectPose"], kinds
+        assert all(ok_ for ok_, _ in get(s, "vipose/**"))
         # a wildcard pose query answers every matching object
         assert {m.object for ok_, m in get(s, "vipose/rig0/objects/*/pose") if ok_} == {
             "cube", "sugar_box"}
