@@ -114,8 +114,9 @@ class NetConfig:
             10 deg, the std of the paper's sampled Euler angles.
         t_scale: translation scale (metres) of the ``t`` head: 2 cm, the
             paper's sampled translation std.
-        imu_mean, imu_std: per-channel IMU normalisation ``[ax, ay, az, gx, gy,
-            gz]`` (m/s^2, rad/s) in the gravity-aligned frame. Defaults: a
+        imu_mean, imu_std: per-channel IMU normalisation ``[gx, gy, gz, ax, ay,
+            az]`` (rad/s, m/s^2; the order of ``imu_window.CHANNELS``) in the
+            gravity-aligned frame. Defaults: a
             resting accelerometer with z up reads +9.81; overwrite them from
             data with :func:`imu_stats` (e.g. when the frame is z down).
     """
@@ -133,8 +134,8 @@ class NetConfig:
     norm: str = "batch"
     w_scale: float = 0.17
     t_scale: float = 0.02
-    imu_mean: tuple[float, ...] = (0.0, 0.0, 9.81, 0.0, 0.0, 0.0)
-    imu_std: tuple[float, ...] = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
+    imu_mean: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 9.81)
+    imu_std: tuple[float, ...] = (1.0, 1.0, 1.0, 2.0, 2.0, 2.0)
 
     def __post_init__(self) -> None:
         # JSON round trips give lists; keep the dataclass hashable and frozen-safe.
@@ -158,7 +159,7 @@ class NetConfig:
         if self.max_disp < 0 or self.stride < 1 or self.max_disp % self.stride:
             raise ValueError("max_disp must be a non-negative multiple of stride")
         if len(self.imu_mean) != 6 or len(self.imu_std) != 6:
-            raise ValueError("imu_mean and imu_std need 6 entries [accel(3), gyro(3)]")
+            raise ValueError("imu_mean and imu_std need 6 entries [gyro(3), accel(3)]")
         if min(self.imu_std) <= 0 or self.w_scale <= 0 or self.t_scale <= 0:
             raise ValueError("imu_std, w_scale and t_scale must be positive")
         if not 0.0 <= self.dropout < 1.0:
@@ -442,7 +443,8 @@ class InertialBranch(nn.Module):
     map ``(B, 8 * base, ceil(K / 32))`` is flattened (the paper; RoNIN's own
     FC output block is not used).
 
-    Input ``(B, 6, K)``: raw ``[accel m/s^2, gyro rad/s]`` in the
+    Input ``(B, 6, K)``: raw ``[gyro rad/s, accel m/s^2]`` (the order of
+    :data:`.imu_window.CHANNELS`, RoNIN's) in the
     gravity-aligned frame; normalised here with ``cfg.imu_mean/imu_std``.
     """
 
@@ -532,7 +534,8 @@ class VIPoseNet(nn.Module):
         Args:
             img_t: ``(B, 3, in_h, in_w)`` camera crop ``I_t``, RGB float in [0, 255].
             img_r: same shape, render ``I^R_{t-1}`` of the previous estimate.
-            imu: ``(B, 6, imu_len)`` raw ``[accel m/s^2, gyro rad/s]`` in the
+            imu: ``(B, 6, imu_len)`` raw ``[gyro rad/s, accel m/s^2]``
+                (``imu_window.CHANNELS``) in the
                 gravity-aligned frame, oldest sample first; ``None`` uses the
                 visual-only head (stage 1 / the visual-only baseline).
         """

@@ -52,7 +52,7 @@ def images(cfg: net.NetConfig, b: int, seed: int = 0) -> tuple[torch.Tensor, tor
 def raw_imu(cfg: net.NetConfig, b: int, seed: int = 0) -> torch.Tensor:
     gen = torch.Generator().manual_seed(seed)
     imu = torch.randn(b, 6, cfg.imu_len, generator=gen)
-    imu[:, 2] += 9.81  # resting accelerometer, z up
+    imu[:, 5] += 9.81  # resting accelerometer, z up (channels: gyro xyz, accel xyz)
     return imu
 
 
@@ -202,14 +202,14 @@ def test_forward_modes_units_and_shape_checks():
 def test_imu_normalisation_uses_config():
     cfg = tiny_config()
     mean, std = net.imu_stats(raw_imu(cfg, 8))
-    assert abs(mean[2] - 9.81) < 0.1 and all(0.8 < s < 1.2 for s in std)
+    assert abs(mean[5] - 9.81) < 0.1 and all(0.8 < s < 1.2 for s in std)
     cfg2 = dataclasses.replace(cfg, imu_mean=mean, imu_std=std)
     branch = net.InertialBranch(cfg2)
     torch.testing.assert_close(branch.imu_mean.flatten(), torch.tensor(mean, dtype=torch.float32))
     # An offset in the raw data that the stats absorb leaves the features unchanged.
     torch.manual_seed(0)
     a = net.InertialBranch(cfg).eval()
-    shifted = dataclasses.replace(cfg, imu_mean=(1.0, 2.0, 12.81, 0.5, 0.0, -0.5))
+    shifted = dataclasses.replace(cfg, imu_mean=(1.0, 2.0, 3.0, 0.5, 0.0, 9.31))
     b = net.InertialBranch(shifted).eval()
     b.load_state_dict(a.state_dict())
     imu = raw_imu(cfg, 2)
