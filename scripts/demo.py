@@ -149,7 +149,7 @@ def _stats(client) -> dict:
 
 
 def _report(rec: Path, live: dict, stats: dict, out: Path, env: dict,
-            model: str | None) -> str:
+            model_path: str | None) -> str:
     import cv2
     import numpy as np
 
@@ -190,13 +190,15 @@ def _report(rec: Path, live: dict, stats: dict, out: Path, env: dict,
         lines.append("| stage | p50 ms | p95 ms | p99 ms |")
         lines.append("|---|---|---|---|")
         for stage, q in sorted(lat.items()):
+            if stage == "fps":
+                continue
             lines.append(f"| {stage} | {1e3 * q.get('p50', 0):.2f} | {1e3 * q.get('p95', 0):.2f}"
                          f" | {1e3 * q.get('p99', 0):.2f} |")
     # offline baselines on the same frames
     ev = out / "eval.json"
-    subprocess.run([str(BIN / "vipose-eval"), str(rec), "--json", str(ev), "--quiet",
-                    "--plots", str(out / "offline")] + (["--model", model] if model else []),
-                   check=True, env=env, stdout=subprocess.DEVNULL)
+    cmd = [str(BIN / "vipose-eval"), str(rec), "--json", str(ev), "--quiet", "--plots",
+           str(out / "offline")] + (["--model", model_path] if model_path else [])
+    subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
     res = json.loads(ev.read_text())["methods"]
     lines += ["", "Offline, same frames (`vipose-eval`, re-init from ground truth on loss):", "",
               "| method | ADD AUC | ADD-S AUC | re-inits | fps |", "|---|---|---|---|---|"]
@@ -208,7 +210,9 @@ def _report(rec: Path, live: dict, stats: dict, out: Path, env: dict,
     curves = {"live service": accuracy_curve(np.array(all_adds))}
     cv2.imwrite(str(out / "accuracy_adds.png"), plot_curves(curves, "ADD-S accuracy (live)"))
     tiles = []
-    for f in np.linspace(1, seq.n_frames - 1, 9).astype(int):
+    tracked = sorted({idx[int(s)] for poses in live.values() for s in poses if int(s) in idx})
+    pick = [tracked[i] for i in np.linspace(0, len(tracked) - 1, 9).astype(int)] if tracked else []
+    for f in pick:
         img = cv2.cvtColor(seq.image(int(f)), cv2.COLOR_RGB2BGR)
         for i, (oid, model) in enumerate(seq.models.items()):
             hit = live.get(oid, {}).get(int(seq.frame_stamps[f]))

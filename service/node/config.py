@@ -185,7 +185,7 @@ class ThreadsConfig:
         opencv: OpenCV threads (``cv2.setNumThreads``); 0 leaves OpenCV's default.
     """
 
-    torch: int = 2
+    torch: int = 1  # measured: 2 threads beside the render thread on 2 cores can stall 10-100x
     opencv: int = 1
 
 
@@ -517,7 +517,7 @@ rig_idle_s = 60.0          # no frame for this long: worker + GL context release
 clock_reset_s = 5.0        # a frame this much older = the sensor clock restarted
 
 [threads]
-torch = 2                  # torch.set_num_threads; 0 = torch's default
+torch = 1                  # torch.set_num_threads; 0 = torch's default
 opencv = 1                 # cv2.setNumThreads; 0 = OpenCV's default
 '''
 """The default configuration, commented: what ``vipose-service config`` prints."""
