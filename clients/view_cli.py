@@ -181,8 +181,9 @@ def _serve(args: argparse.Namespace, view_mod: Any, meshes: dict[str, Any],
               file=sys.stderr)
         return EXIT_RUNTIME
     code = EXIT_OK
+    url = view.url  # read now: a stopped server reports port 0
     with view:
-        print(f"{PROG}: serving rig {args.rig} on {view.url} (Foxglove: Open connection -> "
+        print(f"{PROG}: serving rig {args.rig} on {url} (Foxglove: Open connection -> "
               "Foxglove WebSocket); Ctrl-C to stop", file=sys.stderr, flush=True)
         try:
             deadline = None if args.duration is None else t0 + args.duration
@@ -192,7 +193,7 @@ def _serve(args: argparse.Namespace, view_mod: Any, meshes: dict[str, Any],
         except KeyboardInterrupt:
             print(f"{PROG}: interrupted", file=sys.stderr)
             code = EXIT_INTERRUPTED
-    summary = {"rig": args.rig, "url": view.url, "seconds": round(time.monotonic() - t0, 3),
+    summary = {"rig": args.rig, "url": url, "seconds": round(time.monotonic() - t0, 3),
                "interrupted": code == EXIT_INTERRUPTED, **view.snapshot()}
     if args.json:
         print(json.dumps(summary), flush=True)

@@ -202,6 +202,7 @@ def test_view_cli_duration_json_and_interrupt(capsys, monkeypatch):
     assert view_cli.main([*argv, "--duration", "0.3"]) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["rig"] == RIG and summary["interrupted"] is False
+    assert not summary["url"].endswith(":0"), summary["url"]
     assert summary["received"] == {"image": 0, "info": 0, "pose": 0}
 
     def interrupt(_s: float) -> None:
