@@ -4,14 +4,15 @@
 #   2. a virtual environment in .venv
 #   3. torch==2.13.0 *before* the project (a bare torch requirement would pull a
 #      multi-GB CUDA build; 2.13.0 resolves to a CPU wheel here)
-#   4. the project, editable, with its extras (default: service,replay,dev)
+#   4. the project, editable, with its extras (default: service,replay,view,dev)
 # Re-running is quick: each step is skipped when already done.
-# Environment: VIPOSE_EXTRAS (comma list), VIPOSE_VENV (path), PYTHON (interpreter).
+# Environment: VIPOSE_EXTRAS (comma list, default service,replay,view,dev),
+# VIPOSE_VENV (path), PYTHON (interpreter).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 venv="${VIPOSE_VENV:-$root/.venv}"
-extras="${VIPOSE_EXTRAS:-service,replay,dev}"
+extras="${VIPOSE_EXTRAS:-service,replay,view,dev}"
 python="${PYTHON:-python3}"
 log() { printf '[setup] %s\n' "$*" >&2; }
 
