@@ -18,6 +18,9 @@ import numpy as np
 log = logging.getLogger("vipose.eval")
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "weights" / "lite.pt"
+# The visual-only baseline is the stage-1 model of the same run (its visual head was
+# trained with the stage-1 visual branch; stage 2 moves the branch on).
+DEFAULT_VISUAL_MODEL = DEFAULT_MODEL.with_name("lite.visual.pt")
 
 EXAMPLES = """\
 examples:
@@ -41,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("recordings", nargs="+", help="vipose MCAP recordings with ground truth")
     p.add_argument("--model", default=str(DEFAULT_MODEL),
                    help="checkpoint (default: the shipped lite weights)")
+    p.add_argument("--visual-model", default=None,
+                   help="checkpoint of the visual-only baseline (default: lite.visual.pt beside "
+                   "the default model when --model is not given, else --model's visual head)")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
@@ -85,8 +91,21 @@ def main(argv: list[str] | None = None) -> int:
             print(f"vipose-eval: error: cannot load model {args.model}: {e}", file=sys.stderr)
             return 2
         net_hw = (model.cfg.in_h, model.cfg.in_w)
+        visual = model
+        vpath = args.visual_model or (str(DEFAULT_VISUAL_MODEL) if args.model == str(
+            DEFAULT_MODEL) and DEFAULT_VISUAL_MODEL.exists() else None)
+        if vpath:
+            try:
+                visual, _ = load_checkpoint(vpath)
+            except (CheckpointError, OSError) as e:
+                print(f"vipose-eval: error: cannot load model {vpath}: {e}", file=sys.stderr)
+                return 2
+            if (visual.cfg.in_h, visual.cfg.in_w) != net_hw:
+                print("vipose-eval: error: --visual-model has another input size",
+                      file=sys.stderr)
+                return 2
         predictors = {"vipose": NetworkPredictor(model, use_imu=True),
-                      "visual": NetworkPredictor(model, use_imu=False)}
+                      "visual": NetworkPredictor(visual, use_imu=False)}
     total = sum(s.n_frames for s in seqs) * len(args.methods)
     bar = tqdm(total=total, unit="frame", desc="evaluating", disable=args.quiet,
                file=sys.stderr)
@@ -97,6 +116,7 @@ def main(argv: list[str] | None = None) -> int:
     bar.close()
     summary = summarize(results)
     out = {"recordings": args.recordings, "model": args.model if predictors else None,
+           "visual_model": (vpath or args.model) if predictors else None,
            "model_meta": {k: model_meta.get(k) for k in ("preset", "object_mesh_hash",
                                                          "training_command", "stage")},
            "wall_s": round(time.perf_counter() - t0, 2), "methods": summary}

@@ -33,3 +33,6 @@ def test_demo_end_to_end(tmp_path):
         assert f"| {m} |" in report
     for f in ("accuracy_adds.png", "contact_sheet.png", "service.log"):
         assert (out / f).stat().st_size > 0
+    # every process the demo started is gone (they all carry its --out path)
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True)
+    assert left.stdout.strip() == "", f"processes left running: {left.stdout}"
