@@ -11,7 +11,8 @@ For each new frame I_t and each tracked object (pose xi_{t-1}):
 5. xi_t = Delta (x) xi_{t-1} (:func:`geometry.apply_relative`);
 6. the paper's loss criterion: the mean predicted motion over the last
    ``loss_window`` frames above 10 deg or 1 cm -> the object is *lost* and stops
-   updating until it is initialised again.
+   updating until it is initialised again. Motion is judged per camera period:
+   a prediction across skipped frames is divided by the periods it spans.
 
 Rendering the previous *estimate* (not the previous frame) is the method's
 point: drift does not compound through mismatched observations.
@@ -57,6 +58,10 @@ class TrackerConfig:
     net_hw: tuple[int, int] = (120, 160)  # network input (height, width), pixels
     lam: float = 1.4
     loss_window: int = 10  # frames
+    # Nominal camera period (s). When frames were skipped (a slow step drops stale
+    # frames), a prediction spans several periods; the loss criterion judges motion
+    # per period, so such a delta is divided by the periods it spans.
+    frame_period_s: float = 0.04
     rot_limit: float = float(np.deg2rad(10.0))  # rad
     trans_limit: float = 0.01  # m
     light: Light = field(default_factory=Light)
@@ -186,11 +191,12 @@ class Tracker:
         if not np.all(np.isfinite(delta)):
             self._lose(tr, "network produced a non-finite pose")
             return
+        periods = max(1.0, (int(stamp_ns) - tr.stamp_ns) * 1e-9 / self.config.frame_period_s)
         tr.T_co = apply_relative(tr.T_co, delta)
         tr.stamp_ns = int(stamp_ns)
         tr.frames += 1
         tr.last_delta = delta
-        tr.deltas.append(delta)
+        tr.deltas.append(delta / periods)
         rot, trans = mean_motion(np.array(tr.deltas))
         cfg = self.config
         ratio = max(rot / cfg.rot_limit, trans / cfg.trans_limit)

@@ -67,3 +67,23 @@ def test_unknown_method_or_missing_predictor(seq):
             evaluate([seq], ["deepim"], {}, r)
         with pytest.raises(ValueError):
             evaluate([seq], ["visual"], {}, r)
+
+
+def test_loss_criterion_judges_motion_per_camera_period():
+    """A 2 cm prediction over 4 skipped periods is 0.5 cm per period: still tracking;
+    the same prediction one period after the last frame is lost."""
+    from vipose.service.vision.builtin_objects import builtin_model
+    from vipose.service.vision.camera import Intrinsics
+    from vipose.service.vision.geometry import make_pose
+    from vipose.service.vision.tracker import Tracker, TrackStatus
+
+    step = np.array([0.02, 0, 0, 0, 0, 0])
+    tr = Tracker(lambda a, b, c: np.tile(step, (len(a), 1)), None,
+                 Intrinsics(640, 480, 600, 600, 319.5, 239.5))
+    T = make_pose(np.eye(3), [0, 0, 0.6])
+    a = tr.init("a", builtin_model("sugar_box"), T, 0)
+    tr._update(a, step, 160_000_000)  # 4 periods of 40 ms later
+    assert a.status is TrackStatus.TRACKING
+    b = tr.init("b", builtin_model("sugar_box"), T, 0)
+    tr._update(b, step, 40_000_000)
+    assert b.status is TrackStatus.LOST
