@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from vipose.protocol import ObjectList, ObjectPose, ProtocolError, Reply
+from vipose.protocol.cli_args import positive
 from vipose.protocol.keys import validate_id
 from vipose.protocol.poses import quat_to_matrix
 from vipose.protocol.session_options import add_zenoh_arguments
@@ -117,24 +118,6 @@ def _stamp(text: str) -> int:
     return int(text)
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0 or not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a value > 0, got {text}")
-    return v
-
-
-def _count(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected >= 1, got {v}")
-    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -155,10 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
                             default=None, help="object id (default: every object of the rig)")
         sp.add_argument("--json", action="store_true", help="machine-readable output")
         if timeout is None:
-            sp.add_argument("--timeout", metavar="S", type=_positive, default=None,
+            sp.add_argument("--timeout", metavar="S", type=positive(float), default=None,
                             help="exit 3 if no pose arrives for S seconds (default: wait)")
         else:
-            sp.add_argument("--timeout", metavar="S", type=_positive, default=timeout,
+            sp.add_argument("--timeout", metavar="S", type=positive(float), default=timeout,
                             help=f"seconds to wait for the service (default {timeout:g})")
         add_zenoh_arguments(sp)
         return sp
@@ -169,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="sensor time (integer ns) to predict the pose at")
     w = command("watch", "print poses as the service publishes them", obj="optional",
                 timeout=None)
-    w.add_argument("--count", metavar="N", type=_count, default=None,
+    w.add_argument("--count", metavar="N", type=positive(int), default=None,
                    help="stop after N poses (default: until Ctrl-C)")
 
     def pose_arg(sp: argparse.ArgumentParser) -> None:
@@ -184,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     mesh.add_argument("--mesh", metavar="FILE", help="mesh file (obj, ply, glb, gltf, stl)")
     mesh.add_argument("--catalogue", metavar="NAME", type=_id("catalogue"),
                       help="id of a mesh the service knows")
-    i.add_argument("--mesh-scale", metavar="S", type=_positive, default=1.0,
+    i.add_argument("--mesh-scale", metavar="S", type=positive(float), default=1.0,
                    help="mesh units -> metres (0.001 for a mesh in mm; default 1)")
     i.add_argument("--model", metavar="M", type=_id("model"), default=None,
                    help="tracking network id (default: the service's)")

@@ -9,6 +9,7 @@ import sys
 from typing import Any
 
 from vipose.protocol import ProtocolError
+from vipose.protocol.cli_args import int_in, non_negative, positive
 from vipose.protocol.session_options import add_zenoh_arguments
 
 from .camera_info import CalibrationError, load_camera_info
@@ -72,38 +73,7 @@ exit codes: 0 done, 1 runtime failure (camera, Zenoh, missing OpenCV),
 2 bad arguments or input files, 130 interrupted (Ctrl-C)."""
 
 
-def _positive(kind: type) -> Any:
-    def conv(text: str) -> Any:
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not v > 0:
-            raise argparse.ArgumentTypeError(f"expected a value > 0, got {text}")
-        return v
 
-    conv.__name__ = kind.__name__
-    return conv
-
-
-def _non_negative(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v >= 0:
-        raise argparse.ArgumentTypeError(f"expected a value >= 0, got {text}")
-    return v
-
-
-def _quality(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if not 1 <= v <= 100:
-        raise argparse.ArgumentTypeError(f"expected 1..100, got {v}")
-    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -128,28 +98,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="camera of a Kalibr camchain (default cam0)")
     p.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg",
                    help="image encoding on the wire (default jpeg)")
-    p.add_argument("--jpeg-quality", metavar="Q", type=_quality, default=90,
+    p.add_argument("--jpeg-quality", metavar="Q", type=int_in(1, 100), default=90,
                    help="JPEG quality 1..100 (default 90)")
-    p.add_argument("--fps", metavar="F", type=_positive(float), default=None,
+    p.add_argument("--fps", metavar="F", type=positive(float), default=None,
                    help="frame rate: for --images without stamp names (default 30), "
                    "a --video without one, or to ask a --camera for")
     p.add_argument("--start-ns", metavar="NS", type=int, default=0,
                    help="stamp of the first frame when stamps come from --fps (default 0)")
-    p.add_argument("--speed", metavar="X", type=_non_negative, default=1.0,
+    p.add_argument("--speed", metavar="X", type=non_negative(float), default=1.0,
                    help="playback speed of files: 1 real time (default), 0 as fast as possible")
     p.add_argument("--loop", action="store_true",
                    help="restart files at the end (stamps keep increasing)")
-    p.add_argument("--max-frames", metavar="N", type=_positive(int), default=None,
+    p.add_argument("--max-frames", metavar="N", type=positive(int), default=None,
                    help="stop after N frames")
     p.add_argument("--attitude", choices=("integrate", "identity"), default="integrate",
                    help="IMU orientation when the CSV has none (default integrate)")
     p.add_argument("--clock", choices=("wall", "device"), default="wall",
                    help="--camera stamps: wall (time.time_ns at grab, default) or device")
-    p.add_argument("--imu-batch", metavar="S", type=_positive(float), default=0.01,
+    p.add_argument("--imu-batch", metavar="S", type=positive(float), default=0.01,
                    help="IMU batch duration in seconds (default 0.01)")
-    p.add_argument("--info-period", metavar="S", type=_non_negative, default=1.0,
+    p.add_argument("--info-period", metavar="S", type=non_negative(float), default=1.0,
                    help="seconds between camera info re-publications (0: only once)")
-    p.add_argument("--wait-subscribers", metavar="S", type=_non_negative, default=0.0,
+    p.add_argument("--wait-subscribers", metavar="S", type=non_negative(float), default=0.0,
                    help="wait up to S seconds for an image subscriber before starting")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from typing import Any
 
 from vipose.protocol import ProtocolError
+from vipose.protocol.cli_args import int_in, positive
 from vipose.protocol.keys import validate_id
 from vipose.protocol.session_options import add_zenoh_arguments
 
@@ -79,24 +79,6 @@ def _pair(what: str) -> Any:
     return conv
 
 
-def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not v > 0 or not math.isfinite(v):
-        raise argparse.ArgumentTypeError(f"expected a value > 0, got {text}")
-    return v
-
-
-def _port(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
-    if not 0 <= v <= 65535:
-        raise argparse.ArgumentTypeError(f"expected 0..65535, got {v}")
-    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,19 +89,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1",
                    help="address the WebSocket server binds to (default 127.0.0.1: this "
                    "machine only; 0.0.0.0 serves the video to the network)")
-    p.add_argument("--port", type=_port, default=8765,
+    p.add_argument("--port", type=int_in(0, 65535), default=8765,
                    help="WebSocket port (default 8765, the app's default; 0: any free port)")
     p.add_argument("--mesh", metavar="OBJ=FILE", type=_pair("FILE"), action="append",
                    default=[], help="mesh of an object (repeatable)")
-    p.add_argument("--mesh-scale", metavar="S", type=_positive, default=1.0,
+    p.add_argument("--mesh-scale", metavar="S", type=positive(float), default=1.0,
                    help="mesh units -> metres for the --mesh files (0.001 for mm; default 1)")
     p.add_argument("--catalogue", metavar="OBJ=NAME", type=_pair("NAME"), action="append",
                    default=[], help="show object OBJ as the built-in object NAME (repeatable)")
     p.add_argument("--no-builtin", action="store_true",
                    help="do not give objects named like a built-in object its mesh")
-    p.add_argument("--cube-size", metavar="M", type=_positive, default=0.1,
+    p.add_argument("--cube-size", metavar="M", type=positive(float), default=0.1,
                    help="side of the cube drawn for objects without a mesh, metres (default 0.1)")
-    p.add_argument("--duration", metavar="S", type=_positive, default=None,
+    p.add_argument("--duration", metavar="S", type=positive(float), default=None,
                    help="stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--json", action="store_true",
                    help="print a JSON summary (counters per kind, objects) at exit")

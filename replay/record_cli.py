@@ -16,6 +16,7 @@ import threading
 from collections.abc import Sequence
 from pathlib import Path
 
+from vipose.protocol.cli_args import positive
 from vipose.protocol.session_options import add_zenoh_arguments, make_zenoh_config
 
 from .recorder import Recorder, RecordSummary
@@ -41,19 +42,6 @@ counted and skipped; a full queue is counted as drops, never silent.
 """
 
 
-def _positive(kind: type) -> object:
-    def convert(text: str) -> float | int:
-        try:
-            value = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not value > 0:
-            raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-        return value
-
-    convert.__name__ = kind.__name__
-    return convert
-
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``vipose-record``."""
@@ -67,11 +55,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("output", metavar="OUT.mcap", help="file to write (overwritten)")
     p.add_argument("--keys", action="append", default=None, metavar="KEYEXPR",
                    help="key expression to record (repeatable; default '<prefix>/**')")
-    p.add_argument("--duration", type=_positive(float), default=None, metavar="S",
+    p.add_argument("--duration", type=positive(float), default=None, metavar="S",
                    help="stop after S seconds")
-    p.add_argument("--max-messages", type=_positive(int), default=None, metavar="N",
+    p.add_argument("--max-messages", type=positive(int), default=None, metavar="N",
                    help="stop after writing N messages")
-    p.add_argument("--queue-size", type=_positive(int), default=100_000, metavar="N",
+    p.add_argument("--queue-size", type=positive(int), default=100_000, metavar="N",
                    help="messages buffered between Zenoh and the writer (default 100000)")
     p.add_argument("--foxglove", action="store_true",
                    help="also write Foxglove views (/foxglove/<rig>/image, .../calibration, "

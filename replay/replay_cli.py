@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from vipose.protocol import ProtocolError
+from vipose.protocol.cli_args import non_negative, positive
 from vipose.protocol.session_options import add_zenoh_arguments, make_zenoh_config
 
 from .recording import RecordingError
@@ -60,15 +61,6 @@ the highest priority.
 """
 
 
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
-
 
 def _speed(text: str) -> float:
     try:
@@ -81,24 +73,6 @@ def _speed(text: str) -> float:
     return value
 
 
-def _nonnegative_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -118,13 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--loop", action="store_true",
                    help="start over at the end, shifting stamps forward (runs until Ctrl-C "
                    "or --duration)")
-    g.add_argument("--start", type=_nonnegative_float, default=0.0, metavar="S",
+    g.add_argument("--start", type=non_negative(float), default=0.0, metavar="S",
                    help="start S seconds into the recording (default 0)")
-    g.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+    g.add_argument("--duration", type=positive(float), default=None, metavar="S",
                    help="stop after S seconds of recording time")
-    g.add_argument("--max-messages", type=_positive_int, default=None, metavar="N",
+    g.add_argument("--max-messages", type=positive(int), default=None, metavar="N",
                    help="stop after publishing N messages")
-    g.add_argument("--wait-subscribers", type=_nonnegative_float, default=2.0, metavar="S",
+    g.add_argument("--wait-subscribers", type=non_negative(float), default=2.0, metavar="S",
                    help="wait up to S seconds for a subscriber before publishing (default 2; "
                    "0: do not wait)")
     g = p.add_argument_group("selection")
@@ -137,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--init-from-gt", action="store_true",
                    help="before each rig's first frame, send an init query per object with "
                    "its ground-truth pose and mesh (needs a running vipose-service)")
-    g.add_argument("--init-timeout", type=_positive_float, default=5.0, metavar="S",
+    g.add_argument("--init-timeout", type=positive(float), default=5.0, metavar="S",
                    help="seconds to wait for each init reply (default 5)")
     g = p.add_argument_group("ROS 2 bags")
     g.add_argument("--topic-map", action="append", default=[], metavar="TOPIC=KIND",
@@ -147,7 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default rig0)")
     g.add_argument("--ros-images", choices=("jpeg", "raw"), default="jpeg",
                    help="raw sensor_msgs/Image frames are sent as JPEG (default) or raw")
-    g.add_argument("--imu-batch", type=_positive_int, default=4, metavar="N",
+    g.add_argument("--imu-batch", type=positive(int), default=4, metavar="N",
                    help="IMU samples per ImuBatch (default 4)")
     g = p.add_argument_group("output")
     g.add_argument("--json", metavar="OUT", default=None,
