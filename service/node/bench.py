@@ -84,24 +84,18 @@ def _ms(values: Sequence[float]) -> dict[str, float] | None:
             "p99": round(float(p99), 2), "n": len(values)}
 
 
-def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads: int = 2,
-             state_dir: Path | None = None) -> dict[str, Any]:
-    """One replay of ``recording`` into a fresh in-process service; the figures."""
+def _drive(recording: str, ep: str, speed: float, out: str) -> None:
+    """The load, in its own process: replay ``recording`` into ``ep`` and time poses.
+
+    Its own process so that the replayer's Python work (pacing, MCAP reads) does
+    not compete with the service for the GIL, as a real rig's publisher does not.
+    Writes ``{"summary", "latency_s", "objects", "poses", "cpu_s", "wall_s"}`` to ``out``.
+    """
     import zenoh
 
     from vipose.protocol import codec
     from vipose.replay.replayer import Replayer, open_source
 
-    from .config import ModelsConfig, ServiceConfig, ThreadsConfig
-    from .service import Service
-
-    ep = f"tcp/127.0.0.1:{_free_port()}"
-    cfg = ServiceConfig(instance="bench", persist=state_dir is not None,
-                        state_dir=str(state_dir) if state_dir else None, stats_interval_s=0,
-                        models=ModelsConfig(default=str(model)),
-                        threads=ThreadsConfig(torch=torch_threads))
-    svc = Service(cfg, listen=[ep])
-    svc.start()
     received: list[tuple[int, str, float]] = []
     lock = threading.Lock()
 
@@ -122,38 +116,92 @@ def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads:
             time.sleep(0.01)
         sub = session.declare_subscriber("vipose/*/objects/*/pose", on_pose)
         ru0, w0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
-        replayer = Replayer(session, open_source(recording), speed=speed, init_from_gt=True,
-                            wait_subscribers=5, keep_trace=True)
+        replayer = Replayer(session, open_source(Path(recording)), speed=speed,
+                            init_from_gt=True, wait_subscribers=5, keep_trace=True)
         summary = replayer.run()
         time.sleep(0.5)  # the last frame's step
         ru1, w1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
         sub.undeclare()
-        stats = svc.stats_snapshot()
     finally:
         session.close()
-        svc.stop()
     published = {r.time_ns: r.actual_s for r in replayer.trace if r.kind == "camera_image"}
     with lock:
         lat = [t - published[st] for st, _k, t in received if st in published]
+        keys = {k for _st, k, _t in received}
+        posed = {st for st, _k, _t in received}
+    order = sorted(published)
+    Path(out).write_text(json.dumps({
+        "inits": [r.status for r in summary.init],
+        "frames_sent": summary.messages.get("camera_image", 0),
+        "latency_s": lat, "objects": len(keys), "poses": len(received),
+        "unposed_frames": [i for i, st in enumerate(order) if st not in posed],
+        "cpu_s": ru1.ru_utime - ru0.ru_utime + ru1.ru_stime - ru0.ru_stime,
+        "wall_s": w1 - w0,
+    }))
+
+
+def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads: int = 1,
+             trace: bool = True, frame_queue: int | None = None,
+             state_dir: Path | None = None) -> dict[str, Any]:
+    """One replay of ``recording`` into a fresh in-process service; the figures.
+
+    The service runs in this process (its counters and CPU use are read
+    directly); the replayer and the pose subscriber run in a child process.
+    """
+    import subprocess
+
+    from .config import ModelsConfig, ServiceConfig, ThreadsConfig, TrackingConfig
+    from .service import Service
+
+    tracking = TrackingConfig() if frame_queue is None else TrackingConfig(frame_queue=frame_queue)
+    ep = f"tcp/127.0.0.1:{_free_port()}"
+    cfg = ServiceConfig(instance="bench", persist=state_dir is not None,
+                        state_dir=str(state_dir) if state_dir else None, stats_interval_s=0,
+                        models=ModelsConfig(default=str(model), trace=trace),
+                        threads=ThreadsConfig(torch=torch_threads), tracking=tracking)
+    svc = Service(cfg, listen=[ep])
+    svc.start()
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "load.json"
+        try:
+            ru0, w0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+            # a fresh interpreter (not multiprocessing: its spawn re-runs the caller's
+            # __main__), bounded in time like every load this bench makes
+            code = ("import sys; from vipose.service.node.bench import _drive; "
+                    "_drive(sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4])")
+            child = subprocess.run([sys.executable, "-c", code, str(recording), ep, str(speed),
+                                    str(out)], timeout=600, check=False)
+            ru1, w1 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+            stats = svc.stats_snapshot()
+        finally:
+            svc.stop()
+        if child.returncode != 0 or not out.is_file():
+            raise RuntimeError(f"the replay process failed (exit code {child.returncode})")
+        load = json.loads(out.read_text())
     c = stats.counters
     cpu = (ru1.ru_utime - ru0.ru_utime + ru1.ru_stime - ru0.ru_stime) / (w1 - w0)
     drops = {k[len("frames_dropped_"):]: v for k, v in c.items()
              if k.startswith("frames_dropped_") and "--" not in k}
     return {
         "recording": str(recording),
-        "objects": len({k for _st, k, _t in received}),
-        "inits": [r.status for r in summary.init],
-        "frames_sent": summary.messages.get("camera_image", 0),
+        "trace": trace,
+        "torch_threads": torch_threads,
+        "frame_queue": tracking.frame_queue,
+        "objects": load["objects"],
+        "inits": load["inits"],
+        "frames_sent": load["frames_sent"],
         "frames_in": c.get("frames_in", 0),
         "frames_processed": c.get("frames_processed", 0),
         "frames_dropped": c.get("frames_dropped", 0),
         "dropped_by_reason": drops,
-        "poses_received": len(received),
-        "frame_to_pose_ms": _ms(lat),
+        "poses_received": load["poses"],
+        "unposed_frames": load["unposed_frames"],  # indices of frames no pose came for
+        "frame_to_pose_ms": _ms(load["latency_s"]),
         "stages_ms": {k: {s: round(v[s] * 1e3, 2) for s in ("p50", "p95", "p99")}
                       for k, v in stats.latencies.items() if k != "fps"},
         "fps": stats.latencies.get("fps", {}),
-        "cpu_cores": round(cpu, 2),
+        "cpu_cores": round(cpu, 2),  # the service's process (start-up excluded)
+        "load_cpu_cores": round(load["cpu_s"] / max(load["wall_s"], 1e-9), 2),
         "wall_s": round(w1 - w0, 2),
     }
 
@@ -164,16 +212,36 @@ def _format(res: dict[str, Any]) -> str:
     lines = [
         f"objects {res['objects']}: frames in {res['frames_in']} / processed "
         f"{res['frames_processed']} / dropped {res['frames_dropped']} "
-        f"{res['dropped_by_reason'] or ''}",
+        f"{res['dropped_by_reason'] or ''}; frames without a pose: "
+        f"{res['unposed_frames'][:12]}{' ...' if len(res['unposed_frames']) > 12 else ''}",
         f"  frame-to-pose ms: p50 {f2p.get('p50')}  p95 {f2p.get('p95')}  p99 {f2p.get('p99')}"
         f"  (n={f2p.get('n', 0)})",
         "  stages ms p50/p95: " + ", ".join(
             f"{k} {v['p50']}/{v['p95']}" for k, v in st.items()
             if k in ("decode", "crop", "render", "network", "publish", "step")),
         f"  fps {', '.join(f'{k} {v:.1f}' for k, v in res['fps'].items())}; "
-        f"CPU {res['cpu_cores']} cores over {res['wall_s']} s",
+        f"CPU: service {res['cpu_cores']}, replay {res['load_cpu_cores']} cores over "
+        f"{res['wall_s']} s (trace {'on' if res['trace'] else 'off'}, "
+        f"torch threads {res['torch_threads']}, frame queue {res['frame_queue']})",
     ]
     return "\n".join(lines)
+
+
+def _ratios(new: dict[str, Any], old: dict[str, Any]) -> str:
+    """``new / old`` of the p50 network stage and frame-to-pose p50 / p95."""
+    parts = []
+    for name, a, b in (
+        ("network p50", new["stages_ms"].get("network", {}).get("p50"),
+         old["stages_ms"].get("network", {}).get("p50")),
+        ("frame-to-pose p50", (new["frame_to_pose_ms"] or {}).get("p50"),
+         (old["frame_to_pose_ms"] or {}).get("p50")),
+        ("frame-to-pose p95", (new["frame_to_pose_ms"] or {}).get("p95"),
+         (old["frame_to_pose_ms"] or {}).get("p95")),
+    ):
+        if a and b:
+            parts.append(f"{name} {a / b:.2f}x")
+    parts.append(f"processed {new['frames_processed']} vs {old['frames_processed']}")
+    return ", ".join(parts)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -189,7 +257,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--model", help="network checkpoint (default: the configured default)")
     p.add_argument("--untrained", action="store_true",
                    help="random-init lite network predicting no motion (compute stand-in)")
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1, the service's default)")
+    p.add_argument("--trace", choices=("on", "off", "both"), default="on",
+                   help="TorchScript-traced network (models.trace); both: each object "
+                        "count off then on, with the ratio")
+    p.add_argument("--frame-queue", type=int, default=None, metavar="N",
+                   help="tracking.frame_queue: frames waiting per rig (default: the config's)")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "vipose-bench"),
                    help="where synthesized recordings are kept")
     p.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
@@ -212,10 +286,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = []
     for n in args.objects:
         rec = _recording(cache, n, args.seconds, args.width, args.height)
-        res = run_once(rec, model, speed=args.speed, torch_threads=args.threads)
-        res["model"] = str(model)
-        results.append(res)
-        print(_format(res), flush=True)
+        pair = []
+        for trace in {"on": (True,), "off": (False,), "both": (False, True)}[args.trace]:
+            res = run_once(rec, model, speed=args.speed, torch_threads=args.threads,
+                           trace=trace, frame_queue=args.frame_queue)
+            res["model"] = str(model)
+            results.append(res)
+            pair.append(res)
+            print(_format(res), flush=True)
+        if len(pair) == 2:
+            print("  trace on / off: " + _ratios(pair[1], pair[0]), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     return 0

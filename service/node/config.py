@@ -108,12 +108,15 @@ class ModelsConfig:
         use_imu: feed the IMU window (fused head); False: the visual head only.
         fold_batchnorm: fold BatchNorm into convolutions for inference (~15 % faster,
             same outputs).
+        trace: run a frozen TorchScript trace of the network (same outputs; one C++
+            call per forward, so Python threads beside it cannot stall it on the GIL).
     """
 
     default: str | None = None
     named: dict[str, str] = field(default_factory=dict)
     use_imu: bool = True
     fold_batchnorm: bool = True
+    trace: bool = True
 
     @property
     def default_path(self) -> str:
@@ -163,6 +166,9 @@ class TrackingConfig:
             GL context) released; it restarts on the next frame. Seconds.
         clock_reset_s: a frame this much older than the rig's last one is taken
             as a restarted sensor clock (accepted) rather than out of order, s.
+        frame_queue: frames waiting per rig at most (1 = latest-frame-wins; 2
+            also absorbs a burst of two frames within one step); a new frame
+            into a full queue drops the oldest waiting one (counted ``stale``).
     """
 
     imu_window: int = 200
@@ -173,6 +179,7 @@ class TrackingConfig:
     stale_after_s: float = 1.0
     rig_idle_s: float = 60.0
     clock_reset_s: float = 5.0
+    frame_queue: int = 2
 
 
 @dataclass(frozen=True)
@@ -314,7 +321,8 @@ def _validate(cfg: ServiceConfig) -> None:
                           "carrying such a mesh could never be received")
     tr = cfg.tracking
     _positive("tracking", tr, ("imu_window", "imu_rate_hz", "imu_capacity_s", "imu_max_gap_s",
-                               "face_budget", "stale_after_s", "rig_idle_s", "clock_reset_s"))
+                               "face_budget", "stale_after_s", "rig_idle_s", "clock_reset_s",
+                               "frame_queue"))
     if tr.imu_capacity_s * tr.imu_rate_hz < tr.imu_window:
         raise ConfigError(
             f"tracking.imu_capacity_s: {tr.imu_capacity_s} s at {tr.imu_rate_hz} Hz holds fewer "
@@ -492,6 +500,7 @@ log_format = "text"        # text, or json (one object per line)
 default = ""               # "" = the shipped weights: <vipose.service>/weights/lite.pt
 use_imu = true             # fused visual-inertial head; false = visual only
 fold_batchnorm = true      # fold BatchNorm for inference (same outputs, faster)
+trace = true               # TorchScript trace of the network (same outputs; GIL-proof)
 
 [models.named]             # ids an InitRequest.model may name -> checkpoint path
 # lite = "/opt/vipose/lite.pt"
@@ -515,6 +524,7 @@ face_budget = 4000         # faces of each object's render mesh
 stale_after_s = 1.0        # no frame for this long: status "stale"
 rig_idle_s = 60.0          # no frame for this long: worker + GL context released
 clock_reset_s = 5.0        # a frame this much older = the sensor clock restarted
+frame_queue = 2            # frames waiting per rig (1 = latest-frame-wins); full: oldest dropped
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -99,9 +100,14 @@ class ModelCache:
             raise ModelError(f"model checkpoint {p} cannot be used: {e}") from None
         if self.config.fold_batchnorm:
             model = fold_batchnorm(model)
+        predictor = NetworkPredictor(model, use_imu=self.config.use_imu,
+                                     trace=self.config.trace)
+        t0 = time.perf_counter()
+        predictor.prepare()  # here, not on the first frame (it takes ~1 s)
         hw = meta.get("input_hw") or [model.cfg.in_h, model.cfg.in_w]
-        net = LoadedNet(str(p), NetworkPredictor(model, use_imu=self.config.use_imu),
-                        (int(hw[0]), int(hw[1])), meta)
-        log.info("model loaded: %s (preset %s, input %dx%d, imu %s)", p, net.preset,
-                 net.net_hw[1], net.net_hw[0], "on" if self.config.use_imu else "off")
+        net = LoadedNet(str(p), predictor, (int(hw[0]), int(hw[1])), meta)
+        log.info("model loaded: %s (preset %s, input %dx%d, imu %s, traced %s, %.0f ms)", p,
+                 net.preset, net.net_hw[1], net.net_hw[0],
+                 "on" if self.config.use_imu else "off",
+                 "yes" if predictor.traced else "no", 1e3 * (time.perf_counter() - t0))
         return net

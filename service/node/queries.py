@@ -27,6 +27,7 @@ selectors that match nothing get no reply (as in any Zenoh storage).
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Callable
 
@@ -86,6 +87,9 @@ def _is_concrete(key: str) -> bool:
     return "*" not in key and "$" not in key
 
 
+_WARM_UP_WAIT_S = 3.0  # longest an init reply waits for the worker's warm-up
+
+
 class QueryHandlers:
     """The query logic; :meth:`handle` answers one query and always finalises it."""
 
@@ -94,7 +98,7 @@ class QueryHandlers:
                  publish_event: Callable[[ObjectEvent], None],
                  save_state: Callable[[], None],
                  stats_snapshot: Callable[[], ServiceStats],
-                 wake_rig: Callable[[RigState], None]) -> None:
+                 wake_rig: Callable[[RigState], threading.Event]) -> None:
         self.config = config
         self.prefix = config.prefix
         self.registry = registry
@@ -236,7 +240,13 @@ class QueryHandlers:
                 frame_id=state.info.frame_id if state.info is not None else "",
                 generation=self.registry.next_generation())
         self.save_state()
-        self.wake_rig(state)
+        # Reply once the rig's worker has rendered the mesh and run the network once
+        # (GL context, mesh upload, first forward: 100s of ms), so the frames that
+        # follow an ok are tracked at full rate instead of dropped as stale.
+        if not self.wake_rig(state).wait(_WARM_UP_WAIT_S):
+            log.warning("init %s/%s: the rig's worker did not warm up within %.0f s; "
+                        "replying anyway (the first frames may be dropped)", rig, obj,
+                        _WARM_UP_WAIT_S)
         self.stats.inc("inits_ok", rig=rig)
         log.info("init %s/%s: %s (%d render faces, sha256 %s...), model %s%s", rig, obj,
                  f"catalogue {mesh.catalogue}" if mesh.catalogue else f"{mesh.file_type} bytes",

@@ -6,9 +6,13 @@ guarded by ``RigState.lock`` except :class:`FrameSlot`, which has its own
 condition variable; every critical section is short (no decoding, no network,
 no rendering under the lock).
 
-Frames: a :class:`FrameSlot` holds at most one frame. A new frame replaces an
-unconsumed one (the replaced frame is counted as a stale drop by the caller), so
-a slow step never builds a queue: the worker always gets the newest frame.
+Frames: a :class:`FrameSlot` holds at most ``tracking.frame_queue`` frames
+(default 2). A new frame into a full slot pushes out the oldest waiting one
+(counted as a stale drop by the caller), so a slow step never builds a queue
+longer than that. Depth 1 is strict latest-frame-wins; depth 2 also absorbs
+one burst (two frames arriving within one step, as a network link or a
+publisher's hiccup delivers them) without dropping a frame, for at most one
+step of extra latency.
 
 IMU: an :class:`~vipose.service.vision.imu_window.ImuBuffer` (gravity-aligned,
 the network's input) plus a :class:`GyroRing` of the raw body-frame gyro, for
@@ -19,6 +23,7 @@ the filter's orientation, and costs 32 bytes a sample).
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from dataclasses import dataclass, field
@@ -50,47 +55,68 @@ class Frame:
 
 
 class FrameSlot:
-    """Latest-frame-wins hand-off from a Zenoh callback to a worker thread."""
+    """Bounded newest-frames-win hand-off from a Zenoh callback to a worker thread.
 
-    def __init__(self) -> None:
+    ``depth``: frames held at most (1 = only the latest). Frames are taken oldest
+    first, so the worker sees them in arrival order.
+    """
+
+    def __init__(self, depth: int = 1) -> None:
+        if depth < 1:
+            raise ValueError(f"frame slot depth must be >= 1, got {depth}")
         self._cond = threading.Condition(threading.Lock())
-        self._frame: Frame | None = None
+        self._frames: collections.deque[Frame] = collections.deque()
+        self._depth = depth
         self._closed = False
         self._poked = False
+        self._warmed: threading.Event | None = None
 
     def put(self, frame: Frame) -> bool:
-        """Store ``frame``; True if it replaced one the worker had not taken (a drop).
-        Never blocks beyond a short lock."""
+        """Store ``frame``; True if the slot was full and its oldest waiting frame
+        was pushed out (a drop). Never blocks beyond a short lock."""
         with self._cond:
-            replaced = self._frame is not None
-            self._frame = frame
+            replaced = len(self._frames) >= self._depth
+            if replaced:
+                self._frames.popleft()
+            self._frames.append(frame)
             self._cond.notify()
         return replaced
 
     def take(self, timeout: float) -> Frame | None:
-        """The frame, waiting up to ``timeout`` seconds; None if none came (or closed)."""
+        """The oldest waiting frame, waiting up to ``timeout`` seconds; None if none
+        came (or closed)."""
         with self._cond:
-            if self._frame is None and not self._closed and not self._poked:
+            if not self._frames and not self._closed and not self._poked:
                 self._cond.wait(timeout)
-            frame, self._frame = self._frame, None
-            return frame
+            return self._frames.popleft() if self._frames else None
 
-    def poke(self) -> None:
-        """Wake the worker without a frame (objects registered: time to warm up)."""
+    def poke(self) -> threading.Event:
+        """Wake the worker without a frame (objects registered: time to warm up).
+
+        Returns an event the worker sets once it has warmed up (or failed to);
+        pokes before the worker gets to them share one event.
+        """
         with self._cond:
             self._poked = True
+            if self._warmed is None:
+                self._warmed = threading.Event()
+            warmed = self._warmed
             self._cond.notify()
+        return warmed
 
-    def take_poke(self) -> bool:
-        """True once after each :meth:`poke`."""
+    def take_poke(self) -> threading.Event | None:
+        """The event of the pending :meth:`poke` (once), or None if none is pending."""
         with self._cond:
-            poked, self._poked = self._poked, False
-            return poked
+            if not self._poked:
+                return None
+            self._poked = False
+            warmed, self._warmed = self._warmed, None
+            return warmed
 
     def pending(self) -> bool:
         """Whether a frame is waiting."""
         with self._cond:
-            return self._frame is not None
+            return bool(self._frames)
 
     def close(self) -> None:
         """Wake a waiting worker for good (service stop)."""
@@ -202,7 +228,7 @@ class RigState:
     def __init__(self, rig: str, cfg: TrackingConfig) -> None:
         self.rig = rig
         self.lock = threading.Lock()
-        self.slot = FrameSlot()
+        self.slot = FrameSlot(cfg.frame_queue)
         self.imu = ImuBuffer(capacity_s=cfg.imu_capacity_s, rate_hz=cfg.imu_rate_hz,
                              max_gap_s=cfg.imu_max_gap_s)
         self.gyro = GyroRing(cfg.imu_capacity_s, self.imu.max_samples)

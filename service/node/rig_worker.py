@@ -46,6 +46,7 @@ from vipose.service.vision.sequence import decode_image
 from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus
 
 from .config import ServiceConfig
+from .heap import settle
 from .logs import RateLimitedLog
 from .model_cache import LoadedNet
 from .replies import pose_message
@@ -112,15 +113,18 @@ class RigWorker(threading.Thread):
         born = time.monotonic()
         try:
             while not self.stopping.is_set():
-                frame = self.rig.slot.take(timeout=0.1)
-                if frame is None and self.rig.slot.take_poke():
+                warmed = self.rig.slot.take_poke()
+                if warmed is not None:
                     try:
                         self._warm_up()
                     except Exception:
                         log.exception("rig %s: warm-up render failed (the first frame will "
                                       "try again)", self.rig.rig)
                         self._reset_renderer()
+                    finally:
+                        warmed.set()  # the init that poked may reply now
                     continue
+                frame = self.rig.slot.take(timeout=0.1)
                 if frame is None:
                     with self.rig.lock:
                         last = max(self.rig.last_frame or 0.0, born)
@@ -172,6 +176,7 @@ class RigWorker(threading.Thread):
                 net.predict(z, z, np.zeros((1, 6, k), np.float32))
                 self._warmed.add(net.path)
         log.debug("rig %s: warm-up %.0f ms", self.rig.rig, 1e3 * (time.perf_counter() - t0))
+        settle(f"rig {self.rig.rig} warmed up")  # GL, pyrender and meshes are long-lived
 
     def _close(self) -> None:
         if self._renderer is not None:

@@ -47,6 +47,7 @@ from vipose.service.vision.camera import Intrinsics
 
 from .catalogue import MeshCatalogue
 from .config import ServiceConfig
+from .heap import settle
 from .logs import RateLimitedLog
 from .model_cache import ModelCache, ModelError
 from .queries import QueryHandlers
@@ -213,6 +214,7 @@ class Service:
             t.start()
             self._threads.append(t)
         self._log_ready()
+        settle("service started")
 
     def _log_ready(self) -> None:
         cfg = self.config
@@ -438,10 +440,11 @@ class Service:
         except Exception:  # a bug here must not reach Zenoh's thread
             log.exception("image callback failed")
 
-    def _wake(self, state: RigState) -> None:
-        """Objects changed on ``state``: make sure its worker runs and let it warm up."""
+    def _wake(self, state: RigState) -> threading.Event:
+        """Objects changed on ``state``: make sure its worker runs and let it warm up;
+        the event is set when it has."""
         self._ensure_worker(state, heard=False)
-        state.slot.poke()
+        return state.slot.poke()
 
     def _ensure_worker(self, state: RigState, heard: bool = True) -> None:
         with state.lock:

@@ -304,6 +304,9 @@ _INDEX_CACHE: dict[tuple, Tensor] = {}
 
 def _corr_index(h: int, w: int, max_disp: int, stride: int, device: torch.device) -> Tensor:
     """(H*W, D*D) flat index into f2's positions; H*W marks out-of-bounds."""
+    # int(): under torch.jit.trace the sizes arrive as 0-d tensors; the index is
+    # a constant of the traced graph (one input size per model).
+    h, w = int(h), int(w)
     key = (h, w, max_disp, stride, str(device))
     idx = _INDEX_CACHE.get(key)
     if idx is None:

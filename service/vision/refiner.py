@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import logging
+import warnings
+
 import numpy as np
 import torch
 
@@ -9,35 +12,108 @@ from .network import VIPoseNet
 
 __all__ = ["NetworkPredictor"]
 
+log = logging.getLogger(__name__)
+
+# A traced forward may differ from the eager one by float rounding only (fused
+# ops, folded constants); anything larger means the trace is wrong.
+_TRACE_TOL = 1e-3
+
 
 class NetworkPredictor:
     """``predict(img_t, img_r, imu) -> (B, 6)`` with a :class:`VIPoseNet`.
 
     ``use_imu=False`` always uses the visual head (the visual-only baseline),
     whatever IMU window it is given. Batches go through the network at once.
+
+    ``trace=True`` (the default) runs a frozen TorchScript trace of the model
+    (made on the first call of each head, checked once against the eager
+    forward, eager kept if they disagree): one C++ call per forward instead of
+    ~100 Python-dispatched ops. That is ~20 % faster alone, and it is what keeps
+    the forward fast beside other Python threads (Zenoh callbacks, queries):
+    eager torch takes the GIL back after every op, and each time can wait a
+    whole switch interval (5 ms) for a thread that holds it (measured: 6 ms
+    alone, 480 ms beside a busy Python thread; traced 4.8 and 23 ms).
     """
 
     def __init__(self, model: VIPoseNet, use_imu: bool = True,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", trace: bool = True) -> None:
         self.model = model.to(device).eval()
         self.use_imu = use_imu
         self.device = torch.device(device)
+        self.trace = trace
+        self._traced: dict[bool, torch.jit.ScriptModule | None] = {}
+
+    @property
+    def traced(self) -> bool:
+        """Whether the head in use runs traced (False before :meth:`prepare` or the
+        first call, or when tracing failed)."""
+        return self._traced.get(self.use_imu) is not None
 
     @property
     def input_hw(self) -> tuple[int, int]:
         """(height, width) the network takes."""
         return self.model.cfg.in_h, self.model.cfg.in_w
 
+    def prepare(self) -> None:
+        """Build the trace of the head this predictor uses now (it is otherwise
+        built on the first call, which then takes ~1 s)."""
+        if self.trace and self.use_imu not in self._traced:
+            self._traced[self.use_imu] = self._make_trace(self.use_imu)
+
+    def _make_trace(self, with_imu: bool) -> torch.jit.ScriptModule | None:
+        """Frozen trace of one head at batch 2 (the batch size stays dynamic)."""
+        cfg = self.model.cfg
+        gen = torch.Generator().manual_seed(0)
+        a = torch.rand(2, 3, cfg.in_h, cfg.in_w, generator=gen) * 255
+        b = torch.rand(2, 3, cfg.in_h, cfg.in_w, generator=gen) * 255
+        inputs = (a, b, torch.randn(2, 6, cfg.imu_len, generator=gen)) if with_imu else (a, b)
+        inputs = tuple(x.to(self.device) for x in inputs)
+        try:
+            with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # TracerWarnings about constant sizes
+                traced = torch.jit.freeze(torch.jit.trace(self.model, inputs, check_trace=False))
+                for n in (1, 2, 3):  # batch sizes other than the traced one too
+                    x = tuple(t[:1].expand(n, *t.shape[1:]).contiguous() for t in inputs)
+                    err = (traced(*x) - self.model(*x)).abs().max().item()
+                    if not err <= _TRACE_TOL:
+                        raise RuntimeError(f"traced output differs by {err:.3g} at batch {n}")
+        except Exception as e:  # tracing is an optimisation: never fatal
+            log.warning("network trace failed (%s); using the eager forward", e)
+            return None
+        return traced
+
+    def _forward(self, a: torch.Tensor, b: torch.Tensor, m: torch.Tensor | None
+                 ) -> torch.Tensor:
+        if not self.trace:
+            return self.model(a, b, m)
+        with_imu = m is not None
+        if with_imu not in self._traced:
+            self._traced[with_imu] = self._make_trace(with_imu)
+        f = self._traced[with_imu]
+        if f is None:
+            return self.model(a, b, m)
+        return f(a, b, m) if with_imu else f(a, b)
+
     def __call__(self, img_t: np.ndarray, img_r: np.ndarray, imu: np.ndarray | None
                  ) -> np.ndarray:
         """img_t, img_r: (B, H, W, 3) uint8 RGB; imu: (B, 6, K) float32 or None."""
+        cfg = self.model.cfg
+        expect = (cfg.in_h, cfg.in_w, 3)
+        if img_t.ndim != 4 or tuple(img_t.shape[1:]) != expect or img_r.shape != img_t.shape:
+            # the traced graph has no shape checks of its own: check here
+            raise ValueError(f"images must be (B, {cfg.in_h}, {cfg.in_w}, 3), "
+                             f"got {img_t.shape} and {img_r.shape}")
+        m = None
+        if self.use_imu and imu is not None:
+            if tuple(np.shape(imu)) != (img_t.shape[0], 6, cfg.imu_len):
+                raise ValueError(f"imu must be (B, 6, {cfg.imu_len}) with B={img_t.shape[0]}, "
+                                 f"got {np.shape(imu)}")
         with torch.inference_mode():
             a = torch.from_numpy(np.ascontiguousarray(img_t)).to(self.device)
             b = torch.from_numpy(np.ascontiguousarray(img_r)).to(self.device)
             a = a.permute(0, 3, 1, 2).float()
             b = b.permute(0, 3, 1, 2).float()
-            m = None
             if self.use_imu and imu is not None:
                 m = torch.from_numpy(np.asarray(imu, np.float32)).to(self.device)
-            out = self.model(a, b, m)
+            out = self._forward(a, b, m)
         return out.double().cpu().numpy()

@@ -183,8 +183,22 @@ def test_frame_slot_latest_wins():
     slot.put(Frame("c", 3.0))
     t.join(1)
     assert got[0].msg == "c"
-    slot.poke()
-    assert slot.take(1.0) is None and slot.take_poke() and not slot.take_poke()
+    ev = slot.poke()
+    assert slot.poke() is ev  # pokes not yet taken share one event
+    assert slot.take(1.0) is None and slot.take_poke() is ev and slot.take_poke() is None
+    assert slot.poke() is not ev
+
+
+def test_frame_slot_depth_two_keeps_a_burst_in_order_and_drops_the_oldest():
+    slot = FrameSlot(2)
+    assert slot.put(Frame("a", 1.0)) is False
+    assert slot.put(Frame("b", 2.0)) is False  # a burst of two: both kept
+    assert slot.put(Frame("c", 3.0)) is True  # full: "a" pushed out
+    assert slot.pending()
+    assert [slot.take(0.01).msg, slot.take(0.01).msg] == ["b", "c"]  # oldest first
+    assert slot.take(0.01) is None and not slot.pending()
+    with pytest.raises(ValueError):
+        FrameSlot(0)
 
 
 def test_gyro_ring_sorted_bounded():
