@@ -1,4 +1,4 @@
-"""``vipose-pose``: list, get, watch, init and reset object poses of a vipose service."""
+"""``vipose-pose``: list, get, watch, init, reset and remove objects of a vipose service."""
 
 from __future__ import annotations
 
@@ -47,6 +47,7 @@ examples:
   vipose-pose init drone1 mug --mesh mug.glb --pose 0 0 0.5 0 0 0 1
   vipose-pose init drone1 box --catalogue cracker_box --pose 0.1 0 0.6 0 0 0 1 --model lite
   vipose-pose reset drone1 mug --pose 0 0.02 0.48 0 0 0 1
+  vipose-pose remove drone1 mug
 
 exit codes: 0 ok, 1 the service answered with an error, 2 bad arguments,
 3 no service answered within --timeout (is `vipose-service start` running
@@ -121,7 +122,7 @@ def _stamp(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of ``vipose-pose`` (subcommands list, get, watch, init, reset)."""
+    """The parser of ``vipose-pose`` (subcommands list, get, watch, init, reset, remove)."""
     p = argparse.ArgumentParser(prog=PROG, description=DESCRIPTION, epilog=EPILOG,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
@@ -174,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     pose_arg(i)
     r = command("reset", "re-initialise a tracked object's pose")
     pose_arg(r)
+    rm = command("remove", "stop tracking an object; the service forgets it")
+    rm.add_argument("--reason", default="", help="why (in the service log and the event)")
     return p
 
 
@@ -236,6 +239,10 @@ def _command(args: argparse.Namespace, client: Any) -> int:
         return EXIT_OK
     if args.command == "watch":
         return _watch(args, client)
+    if args.command == "remove":
+        reply = client.remove(args.rig, args.object, reason=args.reason)
+        _emit(args, f"remove {args.rig}/{args.object}: ok", _reply_dict(reply))
+        return EXIT_OK
     pose = np.asarray(args.pose, dtype=np.float64)
     if args.command == "init":
         reply = client.init(args.rig, args.object, args.mesh, catalogue=args.catalogue,

@@ -50,6 +50,7 @@ from vipose.protocol import (
     ObjectList,
     ObjectPose,
     ProtocolError,
+    RemoveRequest,
     Reply,
     ResetRequest,
     codec,
@@ -60,6 +61,7 @@ from vipose.protocol.keys import (
     parse_key,
     pose_key,
     pose_selector,
+    remove_key,
     reset_key,
     validate_id,
     wildcard,
@@ -466,6 +468,19 @@ class PoseClient:
                            stamp_ns=0 if stamp_ns is None else stamp_ns,
                            position=p, orientation=q)
         key = reset_key(rig, obj, prefix=self.prefix)
+        out = self._query(key, key, Reply, codec.encode(req), timeout)
+        assert isinstance(out, Reply)
+        return out
+
+    def remove(self, rig: str, obj: str, *, reason: str = "",
+               timeout: float | None = None) -> Reply:
+        """Stop tracking ``obj`` on ``rig``; the service forgets it (mesh, pose, state).
+
+        Returns the Reply; raises ServiceError (``not_found`` for an object the
+        service does not have), NoServiceError.
+        """
+        req = RemoveRequest(object=validate_id(obj, "object"), reason=reason)
+        key = remove_key(rig, obj, prefix=self.prefix)
         out = self._query(key, key, Reply, codec.encode(req), timeout)
         assert isinstance(out, Reply)
         return out

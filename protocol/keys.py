@@ -18,6 +18,7 @@ encoded with :func:`vipose.protocol.codec.encode`; ``<p>`` is the prefix):
 | `<p>/<rig>/objects/<obj>/pose` | queryable | service | `ObjectPose`: latest, or `?at=<stamp_ns>` |
 | `<p>/<rig>/objects/<obj>/init` | queryable | service | query `InitRequest`, reply `Reply` |
 | `<p>/<rig>/objects/<obj>/reset` | queryable | service | query `ResetRequest`, reply `Reply` |
+| `<p>/<rig>/objects/<obj>/remove` | queryable | service | query `RemoveRequest`, reply `Reply` |
 | `<p>/<rig>/objects/<obj>/event` | pub/sub | service | `ObjectEvent` (lost, reset, ...) |
 | `<p>/<rig>/objects/<obj>/gt` | pub/sub | replay | `GroundTruth` (recordings only) |
 | `<p>/<rig>/objects` | queryable | service | `ObjectList` |
@@ -67,6 +68,7 @@ __all__ = [
     "parse_key",
     "pose_key",
     "pose_selector",
+    "remove_key",
     "reset_key",
     "service_token_key",
     "stats_key",
@@ -99,6 +101,7 @@ class KeyKind(str, Enum):
     POSE = "pose"
     INIT = "init"
     RESET = "reset"
+    REMOVE = "remove"
     EVENT = "event"
     GT = "gt"
     STATS = "stats"
@@ -116,6 +119,7 @@ _OBJECT_KINDS = {
     KeyKind.POSE: "pose",
     KeyKind.INIT: "init",
     KeyKind.RESET: "reset",
+    KeyKind.REMOVE: "remove",
     KeyKind.EVENT: "event",
     KeyKind.GT: "gt",
 }
@@ -284,6 +288,11 @@ def reset_key(rig: str, obj: str, *, prefix: str = DEFAULT_PREFIX) -> str:
     return build_key(KeyKind.RESET, rig=rig, obj=obj, prefix=prefix)
 
 
+def remove_key(rig: str, obj: str, *, prefix: str = DEFAULT_PREFIX) -> str:
+    """``<prefix>/<rig>/objects/<obj>/remove``: queryable taking a ``RemoveRequest``."""
+    return build_key(KeyKind.REMOVE, rig=rig, obj=obj, prefix=prefix)
+
+
 def event_key(rig: str, obj: str, *, prefix: str = DEFAULT_PREFIX) -> str:
     """``<prefix>/<rig>/objects/<obj>/event``: state changes (``ObjectEvent``)."""
     return build_key(KeyKind.EVENT, rig=rig, obj=obj, prefix=prefix)
@@ -362,6 +371,7 @@ def parse_key(key: object, *, prefix: str = DEFAULT_PREFIX) -> ParsedKey:
         return ParsedKey(_OBJECT_LEAVES[rest[2]], rig, validate_id(rest[1], "obj"))
     raise ProtocolError(
         f"unknown key {text!r}: expected <prefix>/<rig>/camera/image|camera/info|imu|objects, "
-        "<prefix>/<rig>/objects/<obj>/pose|init|reset|event|gt or <prefix>/@service/<instance>",
+        "<prefix>/<rig>/objects/<obj>/pose|init|reset|remove|event|gt or "
+        "<prefix>/@service/<instance>",
         "key",
     )

@@ -57,6 +57,7 @@ __all__ = [
     "ObjectList",
     "ObjectPose",
     "ObjectStatus",
+    "RemoveRequest",
     "Reply",
     "ResetRequest",
     "ServiceStats",
@@ -417,8 +418,22 @@ class ResetRequest(Message, _Posed):
 
 
 @dataclass(frozen=True, eq=False, repr=False, kw_only=True)
+class RemoveRequest(Message):
+    """Stop tracking an object and forget it (its mesh, pose and persisted state).
+    Query payload on ``.../<obj>/remove``.
+
+    Attributes:
+        object: object id; must equal the ``<obj>`` of the key.
+        reason: why, for the service's log and the ``removed`` event (optional).
+    """
+
+    object: str = wire(ID)
+    reason: str = wire(Str(), default="")
+
+
+@dataclass(frozen=True, eq=False, repr=False, kw_only=True)
 class Reply(Message):
-    """Answer to an init or reset query that was understood (ok or refused).
+    """Answer to an init, reset or remove query that was understood (ok or refused).
 
     Attributes:
         ok: True if the request was carried out.
@@ -561,6 +576,7 @@ MESSAGE_TYPES: tuple[type[Message], ...] = (
     ObjectPose,
     InitRequest,
     ResetRequest,
+    RemoveRequest,
     Reply,
     ErrorReply,
     ObjectList,

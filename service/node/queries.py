@@ -11,6 +11,9 @@ Zenoh callback).
   ``Reply(ok=True, details=...)``. An init of a registered object
   re-initialises it (mesh and pose replaced): that is how a client recovers a
   lost object, and how a restored (stale) object is confirmed.
+- ``remove`` (``RemoveRequest``): the object stops being tracked and is
+  forgotten (registration, pose, persisted mesh); a ``removed`` event is
+  published; an unregistered object gets ``reply_err`` not_found (as reset).
 - ``pose``: the latest ``ObjectPose`` (status tracking, lost, uninitialised or
   stale); ``?at=<stamp_ns>`` predicts it to that sensor time from the rig's
   gyro samples since the pose's frame (rotation only, see
@@ -52,6 +55,7 @@ from vipose.protocol.messages import (
     ObjectEvent,
     ObjectList,
     ObjectStatus,
+    RemoveRequest,
     ResetRequest,
     ServiceStats,
 )
@@ -96,7 +100,7 @@ class QueryHandlers:
     def __init__(self, config: ServiceConfig, registry: Registry, catalogue: MeshCatalogue,
                  models: ModelCache, store: StateStore | None, stats: Stats,
                  publish_event: Callable[[ObjectEvent], None],
-                 save_state: Callable[[], None],
+                 save_state: Callable[..., None],
                  stats_snapshot: Callable[[], ServiceStats],
                  wake_rig: Callable[[RigState], threading.Event]) -> None:
         self.config = config
@@ -116,10 +120,10 @@ class QueryHandlers:
     # ------------------------------------------------------------------ dispatch
 
     def handle(self, kind: str, query: zenoh.Query) -> None:
-        """Answer ``query`` (kind: init, reset, pose, objects, stats) and drop it."""
+        """Answer ``query`` (kind: init, reset, remove, pose, objects, stats) and drop it."""
         t0 = time.perf_counter()
         with query:
-            if kind in ("init", "reset") and not _is_concrete(str(query.key_expr)):
+            if kind in ("init", "reset", "remove") and not _is_concrete(str(query.key_expr)):
                 # ``get vipose/**`` reaches these queryables too: it asks for data, not
                 # for an init, so it gets no answer from them (and no error).
                 self.stats.inc("queries_ignored")
@@ -292,6 +296,27 @@ class QueryHandlers:
         self.publish_event(ObjectEvent(rig=p.rig, object=p.obj, stamp_ns=int(req.stamp_ns),
                                        event="reset"))
         query.reply(key, reply_payload(True))
+
+    def _remove(self, query: zenoh.Query) -> None:
+        p = self._parse(query, KeyKind.REMOVE)
+        req = self._decode(query, RemoveRequest)
+        assert isinstance(req, RemoveRequest)
+        if req.object != p.obj:
+            raise _BadRequest("bad_request", f"RemoveRequest.object is {req.object!r} but the "
+                              f"key names object {p.obj!r}")
+        entry = self._entry(p.rig, p.obj)  # not_found when unknown
+        state = self.registry.get(p.rig)
+        assert state is not None
+        with state.lock:
+            if state.objects.get(p.obj) is entry:
+                del state.objects[p.obj]  # the worker drops its track on the next frame
+            stamp = int(state.last_stamp if state.last_stamp is not None else entry.stamp_ns)
+        self.save_state(prune=True)  # its mesh file goes too (no record refers to it)
+        self.stats.inc("removes_ok", rig=p.rig)
+        log.info("remove %s/%s%s", p.rig, p.obj, f": {req.reason}" if req.reason else "")
+        self.publish_event(ObjectEvent(rig=p.rig, object=p.obj, stamp_ns=stamp,
+                                       event="removed", reason=req.reason))
+        query.reply(str(query.key_expr), reply_payload(True))
 
     def _entry(self, rig: str, obj: str) -> ObjectEntry:
         state = self.registry.get(rig)

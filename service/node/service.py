@@ -7,7 +7,7 @@ Threads (see docs/service.md):
   (frame slot, IMU buffer, intrinsics, query queue) and return. They never
   block and never call Zenoh.
 - one worker per rig (:class:`.rig_worker.RigWorker`): tracking + pose publish;
-- ``control``: init / reset queries (mesh and model loading can take a while);
+- ``control``: init / reset / remove queries (mesh and model loading can take a while);
 - ``read``: pose / objects / stats queries (so that a slow init never delays a
   pose answer);
 - ``housekeeping``: periodic stats publication, saving last poses, asking a rig
@@ -64,7 +64,7 @@ __all__ = ["Service", "ServiceError"]
 log = logging.getLogger(__name__)
 _rl = RateLimitedLog(log)
 
-_CONTROL = ("init", "reset")
+_CONTROL = ("init", "reset", "remove")
 _INFO_REQUEST_PERIOD_S = 2.0
 
 
@@ -273,7 +273,7 @@ class Service:
                 self._declared.append(s.declare_subscriber(wildcard(kind, rig=rig, prefix=p), cb))
         for rig in rigs:
             for obj in objs:
-                for kind in (KeyKind.INIT, KeyKind.RESET, KeyKind.POSE):
+                for kind in (KeyKind.INIT, KeyKind.RESET, KeyKind.REMOVE, KeyKind.POSE):
                     key = wildcard(kind, rig=rig, obj=obj, prefix=p)
                     self._declared.append(s.declare_queryable(key, self._query_cb(kind.value)))
             self._declared.append(s.declare_queryable(wildcard(KeyKind.OBJECTS, rig=rig, prefix=p),
@@ -355,15 +355,17 @@ class Service:
 
     # ------------------------------------------------------------------ state
 
-    def save_state(self, final: bool = False) -> None:
-        """Write registered objects and last poses (atomically) to the state directory."""
+    def save_state(self, final: bool = False, prune: bool = False) -> None:
+        """Write registered objects and last poses (atomically) to the state directory;
+        ``final`` or ``prune``: also delete mesh files no record refers to (only from
+        the control thread or at stop, so never under an init that is saving one)."""
         if self.store is None:
             return
         with self._save_lock:
             self._dirty.clear()
             records = self.registry.records()
             self.store.save_objects([*records, *self._kept])
-            if final:
+            if final or prune:
                 keep = [(r.mesh["sha256"], r.mesh["file_type"]) for r in [*records, *self._kept]
                         if "sha256" in r.mesh]
                 self.store.prune_meshes(keep)

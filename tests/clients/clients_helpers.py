@@ -28,6 +28,7 @@ from vipose.protocol import (
     ObjectPose,
     ObjectStatus,
     ProtocolError,
+    RemoveRequest,
     Reply,
     ResetRequest,
     codec,
@@ -107,6 +108,7 @@ class FakeService:
 
     Behaviour: ``init`` registers an object (catalogue ``"nope"`` is refused with
     Reply(ok=False)); ``reset`` needs a registered object (else Reply(ok=False));
+    ``remove`` forgets one (unknown: ``reply_err`` not_found, as the service);
     ``pose`` answers the stored pose (``?at=`` moves the stamp to ``at``), an
     unknown object gets ``reply_err`` ErrorReply(not_found); ``objects`` lists
     them. Requests are kept in ``requests`` for the tests to inspect.
@@ -121,6 +123,7 @@ class FakeService:
             session.declare_queryable(f"{prefix}/*/objects/*/pose", self._pose),
             session.declare_queryable(f"{prefix}/*/objects/*/init", self._init),
             session.declare_queryable(f"{prefix}/*/objects/*/reset", self._reset),
+            session.declare_queryable(f"{prefix}/*/objects/*/remove", self._remove),
             session.declare_queryable(f"{prefix}/*/objects", self._objects),
         ]
 
@@ -197,6 +200,21 @@ class FakeService:
                 self.set_pose(k.rig, k.obj, req.stamp_ns, req.position, req.orientation)
                 reply = Reply(ok=True)
             query.reply(query.key_expr, codec.encode(reply))
+
+    def _remove(self, query: zenoh.Query) -> None:
+        with query:
+            k = parse_key(str(query.key_expr), prefix=self.prefix)
+            try:
+                req = codec.decode(query.payload.to_bytes() if query.payload else b"",
+                                   RemoveRequest)
+            except ProtocolError as exc:
+                return self._err(query, "bad_request", str(exc))
+            self.requests.append(("remove", str(query.key_expr), req))
+            with self.lock:
+                pose = self.poses.pop((k.rig, k.obj), None)
+            if pose is None:
+                return self._err(query, "not_found", f"no object {k.obj} on rig {k.rig}")
+            query.reply(query.key_expr, codec.encode(Reply(ok=True)))
 
     def _objects(self, query: zenoh.Query) -> None:
         with query:

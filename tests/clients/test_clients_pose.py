@@ -58,6 +58,15 @@ def test_get_list_init_reset(fake_service, tmp_path):
     assert client.reset("drone1", "mug", position=[0, 0, 0.4], orientation=[0, 0, 0, 2]).ok
     assert client.get_pose("drone1", "mug").position[2] == pytest.approx(0.4)
     np.testing.assert_allclose(svc.requests[-2][2].orientation, [0, 0, 0, 1])  # normalised
+
+    assert client.remove("drone1", "box", reason="done").ok
+    kind, key, req = svc.requests[-1]
+    assert (kind, key, req.object, req.reason) == (
+        "remove", "vipose/drone1/objects/box/remove", "box", "done")
+    assert [o.object for o in client.list_objects("drone1").objects] == ["mug"]
+    with pytest.raises(ServiceError) as err:
+        client.remove("drone1", "box")
+    assert err.value.code == "not_found"
     client.close()
 
 
@@ -203,6 +212,8 @@ def test_pose_cli_human_json_and_exit_codes(fake_service, tmp_path):
     assert r.returncode == 2 and "OBJECT" in r.stderr
     r = run_cli("pose_cli", "reset", "drone1", "mug", "--pose", "0", "0", *con)
     assert r.returncode == 2
+    r = run_cli("pose_cli", "remove", "drone1", "ghost", "--json", *con)
+    assert r.returncode == 1 and json.loads(r.stdout)["code"] == "not_found"
     r = run_cli("pose_cli", "init", "drone1", "mug", "--mesh", str(tmp_path / "a.xyz"),
                 "--pose", *"0001000", *con)
     assert r.returncode == 2 and "unknown mesh format" in r.stderr

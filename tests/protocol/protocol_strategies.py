@@ -124,6 +124,11 @@ def reset_requests(draw: st.DrawFn) -> m.ResetRequest:
     )
 
 
+@st.composite
+def remove_requests(draw: st.DrawFn) -> m.RemoveRequest:
+    return m.RemoveRequest(object=draw(ids), reason=draw(st.text(max_size=40)))
+
+
 scalars = (
     st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | finite | st.text(max_size=20)
 )
@@ -196,6 +201,7 @@ STRATEGIES = {
     m.ObjectPose: object_poses(),
     m.InitRequest: init_requests(),
     m.ResetRequest: reset_requests(),
+    m.RemoveRequest: remove_requests(),
     m.Reply: replies(),
     m.ErrorReply: error_replies(),
     m.ObjectList: object_lists(),
@@ -237,6 +243,7 @@ def examples() -> dict[type[m.Message], m.Message]:
         m.ResetRequest: m.ResetRequest(
             object="box", stamp_ns=43, position=[0.0, 0.1, 0.5], orientation=q
         ),
+        m.RemoveRequest: m.RemoveRequest(object="box", reason="left the table"),
         m.Reply: m.Reply(ok=True, details={"mesh_faces": 12, "hash": "ab12"}),
         m.ErrorReply: m.ErrorReply(code="not_found", message="no object 'mug' on rig 'r1'"),
         m.ObjectList: m.ObjectList(

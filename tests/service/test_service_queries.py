@@ -18,12 +18,20 @@ from service_testlib import (
     wait_for,
 )
 
-from vipose.protocol.keys import init_key, objects_key, pose_key, pose_selector, reset_key
+from vipose.protocol.keys import (
+    init_key,
+    objects_key,
+    pose_key,
+    pose_selector,
+    remove_key,
+    reset_key,
+)
 from vipose.protocol.messages import (
     ErrorReply,
     ObjectEvent,
     ObjectList,
     ObjectPose,
+    RemoveRequest,
     Reply,
     ResetRequest,
 )
@@ -168,3 +176,45 @@ def test_lost_event_and_reinit(tmp_path, random_model):
         assert ok and rep.ok and rep.details["replaced"]
         ok, lst = get_one(s, objects_key("rig0"))
         assert lst.objects[0].status == "tracking"
+
+
+def test_remove_forgets_the_object_and_its_state_and_keeps_the_others(tmp_path, still_model):
+    box = trimesh.creation.box(extents=(0.06, 0.06, 0.06)).export(file_type="glb")
+    cfg = service_config(tmp_path, still_model)  # persisting into tmp_path/state
+    with running(cfg) as (svc, ep), client(ep) as s, FakeRig(s) as rig:
+        poses, events = Collector(), Collector()
+        s.declare_subscriber("vipose/rig0/objects/*/pose", poses)
+        s.declare_subscriber("vipose/rig0/objects/*/event", events)
+        wait_for(lambda: svc.registry.known("rig0"), 5, "the rig heard")
+        assert _init(s, "cube", init_request("cube", rig.now(), mesh=box, x=-0.1))[1].ok
+        assert _init(s, "sugar_box", init_request("sugar_box", rig.now(), x=0.1))[1].ok
+        wait_for(lambda: _tracking_frames(poses, "cube") >= 2, 10, "poses of the cube")
+        meshes = tmp_path / "state" / "meshes"
+        wait_for(lambda: len(list(meshes.glob("*.glb"))) == 1, 5, "the inline mesh persisted")
+
+        ok, err = get_one(s, remove_key("rig0", "cube"), RemoveRequest(object="other"))
+        assert not ok and err.code == "bad_request"  # key and payload disagree
+        ok, rep = get_one(s, remove_key("rig0", "cube"),
+                          RemoveRequest(object="cube", reason="left the table"))
+        assert ok and isinstance(rep, Reply) and rep.ok
+        wait_for(lambda: any(e.event == "removed" for e in events.messages()), 5,
+                 "the removed event")
+        removed = [e for e in events.messages() if e.event == "removed"]
+        assert [(e.object, e.reason) for e in removed] == [("cube", "left the table")]
+
+        ok, lst = get_one(s, objects_key("rig0"))
+        assert ok and [o.object for o in lst.objects] == ["sugar_box"]
+        ok, err = get_one(s, pose_key("rig0", "cube"))
+        assert not ok and err.code == "not_found"
+        ok, err = get_one(s, remove_key("rig0", "cube"), RemoveRequest(object="cube"))
+        assert not ok and err.code == "not_found"  # already gone
+        assert not list(meshes.glob("*.glb"))  # its persisted mesh went with it
+        # no more cube poses; the sugar box goes on
+        n_cube, n_sugar = _tracking_frames(poses, "cube"), _tracking_frames(poses, "sugar_box")
+        wait_for(lambda: _tracking_frames(poses, "sugar_box") >= n_sugar + 3, 10,
+                 "more sugar box poses")
+        assert _tracking_frames(poses, "cube") <= n_cube + 1  # at most one step in flight
+    # restarted from the same state: only the sugar box comes back
+    with running(cfg) as (svc, ep), client(ep) as s:
+        ok, lst = get_one(s, objects_key("rig0"))
+        assert ok and [o.object for o in lst.objects] == ["sugar_box"]
