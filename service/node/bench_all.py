@@ -1,0 +1,290 @@
+"""``vipose-bench``: every stage of a tracking step, fps per object count, and the
+end-to-end latency through a running service, for each network preset.
+
+One run measures, per preset (``--preset lite|paper|both``):
+
+- **stages**, ms per frame or per object (median over ``--frames`` frames of a
+  synthetic 640x480 recording of the built-in objects): JPEG decode, IMU
+  (rotating a 40 ms batch into the gravity-aligned buffer + the K=200 window),
+  render (each object's previous pose into its crop window at network size),
+  crop (+ resize of the camera frame), network forward (one batched pass),
+  pose update, msgpack encode of each pose, Zenoh publish of each pose (a
+  loopback peer with a subscriber);
+- **offline fps** for 1, 2, 5 and 8 objects on one rig (``--objects``): frames/s
+  and object-frames/s of the whole step (decode .. publish), and the
+  single-object fps as the issue counts it (render + crop + network + update);
+  more than 5 objects repeat built-ins under new ids;
+- **end to end** (skipped with ``--no-service``): ``vipose-bench-service``'s
+  run, 1 object at 25 Hz through an in-process service on loopback with the
+  replay in its own process: frames in / processed / dropped and frame-to-pose
+  p50 / p95 / p99.
+
+The lite preset uses the shipped weights; the paper preset has no trained
+weights, so it runs a random-init network (the same compute). Objects that the
+tracker loses are re-initialised from ground truth so that every frame costs N
+objects. A CUDA device is used when present (``--device``). Not a test: the
+figures depend on the machine and its load (run it on an idle machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["main", "offline_run"]
+
+_STAGES = ("decode", "imu", "render", "crop", "network", "update", "encode", "publish")
+
+
+def _median_ms(values: Sequence[float]) -> float:
+    return round(float(np.median(values)) * 1e3, 3) if len(values) else float("nan")
+
+
+def _models(seq, n: int) -> list[tuple[str, str]]:
+    """(object id, source object) for ``n`` objects: the recording's, then repeats."""
+    names = sorted(seq.models)
+    return [(names[i % len(names)] + ("" if i < len(names) else f"-{i // len(names)}"),
+             names[i % len(names)]) for i in range(n)]
+
+
+def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> dict[str, Any]:
+    """Time every stage of ``frames`` tracking steps of ``n_objects`` objects."""
+    from vipose.protocol import codec
+    from vipose.protocol.keys import pose_key
+    from vipose.service.vision.imu_window import ImuBuffer
+    from vipose.service.vision.renderer import Renderer
+    from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus
+
+    from .replies import pose_message
+
+    objs = _models(seq, n_objects)
+    times: dict[str, list[float]] = {k: [] for k in _STAGES}
+    totals: list[float] = []
+    net_only: list[float] = []
+    pubs = {o: session.declare_publisher(pose_key("bench", o)) for o, _ in objs} if session \
+        else {}
+    imu = ImuBuffer(capacity_s=2.0)
+    reinits = 0
+    with Renderer() as renderer:
+        tracker = Tracker(predictor, renderer, seq.intr, TrackerConfig(net_hw=predictor.input_hw))
+        for obj, src in objs:
+            tracker.init(obj, seq.models[src], seq.gt[src][0], int(seq.frame_stamps[0]))
+        prev = int(seq.frame_stamps[0])
+        n = min(frames, seq.n_frames - 1)
+        for i in range(1, n + 1):
+            stamp = int(seq.frame_stamps[i])
+            t0 = time.perf_counter()
+            image = seq.image(i)
+            t1 = time.perf_counter()
+            sel = (seq.imu_stamps > prev) & (seq.imu_stamps <= stamp)
+            imu.add(seq.imu_stamps[sel], seq.imu_accel[sel], seq.imu_gyro[sel],
+                    seq.imu_orientation[sel])
+            window, _ = imu.window(stamp)
+            t2 = time.perf_counter()
+            tm = tracker.step(image, stamp, window)
+            t3 = time.perf_counter()
+            payloads = [(o, codec.encode(pose_message("bench", o, tracker.tracks[o].T_co,
+                                                      stamp, "cam", "tracking", 1.0)))
+                        for o, _ in objs]
+            t4 = time.perf_counter()
+            for o, data in payloads:
+                if o in pubs:
+                    pubs[o].put(data)
+            t5 = time.perf_counter()
+            for stage, v in (("decode", t1 - t0), ("imu", t2 - t1), ("render", tm.render_s),
+                             ("crop", tm.crop_s), ("network", tm.network_s),
+                             ("update", tm.update_s), ("encode", t4 - t3),
+                             ("publish", t5 - t4)):
+                times[stage].append(v)
+            totals.append(t5 - t0)
+            net_only.append(tm.total())
+            prev = stamp
+            for obj, src in objs:  # keep n objects active: re-init a lost one from truth
+                if tracker.tracks[obj].status is not TrackStatus.TRACKING and \
+                        np.all(np.isfinite(seq.gt[src][i])):
+                    tracker.init(obj, seq.models[src], seq.gt[src][i], stamp)
+                    reinits += 1
+    for p in pubs.values():
+        p.undeclare()
+    step_ms = _median_ms(totals)
+    return {
+        "objects": n_objects,
+        "frames": len(totals),
+        "stages_ms": {k: _median_ms(v) for k, v in times.items()},
+        "step_ms": step_ms,
+        "fps": round(1e3 / step_ms, 1),
+        "object_fps": round(n_objects * 1e3 / step_ms, 1),
+        "track_ms": _median_ms(net_only),  # render + crop + network + update
+        "track_object_fps": round(n_objects * 1e3 / _median_ms(net_only), 1),
+        "reinits": reinits,
+    }
+
+
+def _predictor(preset: str, device: str, cache: Path):
+    """(NetworkPredictor, model description) for a preset."""
+    import torch
+
+    from vipose.service.vision import network
+    from vipose.service.vision.refiner import NetworkPredictor
+
+    from .config import ModelsConfig
+
+    shipped = Path(ModelsConfig().default_path)
+    if preset == "lite" and shipped.is_file():
+        model, _ = network.load_checkpoint(shipped)
+        what = f"shipped {shipped.name}"
+    else:
+        torch.manual_seed(0)
+        cfg = network.paper_config() if preset == "paper" else network.lite_config()
+        model = network.VIPoseNet(cfg).eval()
+        what = "random init (no trained weights of this preset; same compute)"
+    pred = NetworkPredictor(network.fold_batchnorm(model), device=device)
+    pred.prepare()
+    return pred, what
+
+
+def _e2e(preset: str, cache: Path, seconds: float, threads: int) -> dict[str, Any]:
+    import torch
+
+    from vipose.service.vision import network
+
+    from . import bench
+    from .config import ModelsConfig
+
+    if preset == "lite" and Path(ModelsConfig().default_path).is_file():
+        model = Path(ModelsConfig().default_path)
+    else:
+        model = cache / f"random-{preset}.pt"
+        if not model.exists():
+            torch.manual_seed(0)
+            cfg = network.paper_config() if preset == "paper" else network.lite_config()
+            network.save_checkpoint(model, network.VIPoseNet(cfg), {"stage": "bench-random"})
+    rec = bench._recording(cache, 1, seconds, 640, 480)
+    r = bench.run_once(rec, model, torch_threads=threads)
+    return {k: r[k] for k in ("frames_sent", "frames_in", "frames_processed", "frames_dropped",
+                              "dropped_by_reason", "frame_to_pose_ms", "cpu_cores")}
+
+
+def _table(res: dict[str, Any]) -> str:
+    lines = [f"vipose-bench: {res['env']['cpu_count']} CPUs, torch {res['env']['torch']} "
+             f"({res['env']['threads']} threads), device {res['env']['device']}"]
+    for preset, r in res["presets"].items():
+        lines.append(f"\n[{preset}] model: {r['model']}")
+        head = "objects | " + " | ".join(f"{s:>7}" for s in _STAGES) + \
+            " |  step ms |  fps | obj-fps | track obj-fps"
+        lines.append(head)
+        lines.append("-" * len(head))
+        for o in r["offline"]:
+            st = o["stages_ms"]
+            lines.append(f"{o['objects']:>7} | " + " | ".join(f"{st[s]:7.2f}" for s in _STAGES)
+                         + f" | {o['step_ms']:8.2f} | {o['fps']:4.0f} | {o['object_fps']:7.0f}"
+                         f" | {o['track_object_fps']:7.0f}")
+        lines.append("  (stages: decode/imu/step per frame; render, crop: all objects; network: "
+                     "one batch; encode, publish: all poses)")
+        e = r.get("e2e")
+        if e:
+            f = e["frame_to_pose_ms"] or {}
+            lines.append(f"  end to end, 1 object at 25 Hz: sent {e['frames_sent']}, in "
+                         f"{e['frames_in']}, processed {e['frames_processed']}, dropped "
+                         f"{e['frames_dropped']} {e['dropped_by_reason'] or ''}; frame-to-pose "
+                         f"p50 {f.get('p50')} / p95 {f.get('p95')} / p99 {f.get('p99')} ms; "
+                         f"service CPU {e['cpu_cores']} cores")
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``vipose-bench``; 0 measured, 2 bad arguments."""
+    p = argparse.ArgumentParser(prog="vipose-bench", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", choices=("lite", "paper", "both"), default="both")
+    p.add_argument("--objects", type=int, nargs="+", default=[1, 2, 5, 8], metavar="N",
+                   help="object counts on one rig (default 1 2 5 8)")
+    p.add_argument("--frames", type=int, default=60, help="tracking steps per count")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1, the service's default)")
+    p.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
+    p.add_argument("--no-service", action="store_true", help="skip the end-to-end run")
+    p.add_argument("--e2e-seconds", type=float, default=8.0,
+                   help="length of the end-to-end replay, s")
+    p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "vipose-bench"),
+                   help="where synthesized recordings are kept")
+    p.add_argument("--json", metavar="OUT", help="also write every figure as JSON")
+    args = p.parse_args(argv)
+    if any(n < 1 for n in args.objects) or args.frames < 2 or args.threads < 1:
+        p.error("--objects, --frames and --threads must be positive (--frames >= 2)")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    import torch
+    import zenoh
+
+    from vipose.replay.sequences import load_sequence
+
+    from . import bench
+    from .heap import settle
+
+    device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" \
+        else args.device
+    if device == "cuda" and not torch.cuda.is_available():
+        p.error("--device cuda: no CUDA device")
+    torch.set_num_threads(args.threads)
+    cache = Path(args.cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    rec = bench._recording(cache, 5, max(4.0, (args.frames + 2) / 25), 640, 480)
+    seq = load_sequence(rec)
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    port = bench._free_port()
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    pub_session = zenoh.open(conf)
+    sub_conf = zenoh.Config()
+    sub_conf.insert_json5("mode", '"peer"')
+    sub_conf.insert_json5("scouting/multicast/enabled", "false")
+    sub_conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    sub_session = zenoh.open(sub_conf)
+    received = [0]
+    sub = sub_session.declare_subscriber("vipose/bench/objects/*/pose",
+                                         lambda _s: received.__setitem__(0, received[0] + 1))
+    res: dict[str, Any] = {
+        "env": {"torch": torch.__version__, "threads": torch.get_num_threads(),
+                "cpu_count": os.cpu_count(), "device": device,
+                "machine": platform.machine(), "python": platform.python_version()},
+        "presets": {},
+    }
+    presets = ("lite", "paper") if args.preset == "both" else (args.preset,)
+    try:
+        for preset in presets:
+            pred, what = _predictor(preset, device, cache)
+            settle(f"bench {preset}")
+            r: dict[str, Any] = {"model": what, "offline": []}
+            for n in args.objects:
+                print(f"[{preset}] {n} object(s), {args.frames} frames ...", file=sys.stderr,
+                      flush=True)
+                r["offline"].append(offline_run(seq, pred, n, args.frames, pub_session))
+            if not args.no_service:
+                print(f"[{preset}] end to end through the service ...", file=sys.stderr,
+                      flush=True)
+                r["e2e"] = _e2e(preset, cache, args.e2e_seconds, args.threads)
+            res["presets"][preset] = r
+    finally:
+        sub.undeclare()
+        sub_session.close()
+        pub_session.close()
+    res["poses_received_by_subscriber"] = received[0]
+    print(_table(res), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

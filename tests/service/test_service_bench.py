@@ -1,0 +1,39 @@
+"""vipose-bench runs end to end on a tiny problem and reports every stage (no timing
+assertions: figures depend on the machine)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from vipose.service.node import bench_all
+
+pytestmark = [pytest.mark.render, pytest.mark.timeout(240)]
+
+
+def test_bench_reports_every_stage_for_each_object_count(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    rc = bench_all.main(["--preset", "lite", "--objects", "1", "6", "--frames", "3",
+                         "--no-service", "--cache", str(tmp_path / "cache"),
+                         "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    runs = res["presets"]["lite"]["offline"]
+    assert [r["objects"] for r in runs] == [1, 6]  # 6 > the 5 built-ins: repeats
+    for r in runs:
+        assert r["frames"] == 3
+        assert set(r["stages_ms"]) == set(bench_all._STAGES)
+        assert all(math.isfinite(v) and v >= 0 for v in r["stages_ms"].values())
+        assert r["fps"] > 0 and r["object_fps"] == pytest.approx(r["objects"] * r["fps"], 0.02)
+    # the poses really went over Zenoh: 3 frames x (1 + 6) objects
+    assert 0 < res["poses_received_by_subscriber"] <= 21
+    table = capsys.readouterr().out
+    assert "[lite] model:" in table and "obj-fps" in table
+
+
+def test_bench_refuses_bad_arguments():
+    with pytest.raises(SystemExit) as e:
+        bench_all.main(["--objects", "0"])
+    assert e.value.code == 2
