@@ -461,6 +461,7 @@ class Service:
                 worker.start()
 
     def _on_imu(self, sample: zenoh.Sample) -> None:
+        rig = None
         try:
             rig = self._rig_of(sample)
             self.stats.inc("imu_batches_in", rig=rig)
@@ -473,13 +474,17 @@ class Service:
                 return
             state = self._rig_state(rig) if rig is not None else None
             if state is None:
+                # batches and their samples: every sample sent is accepted by the IMU
+                # buffer (imu_received and its reasons) or in a counted drop
                 self.stats.inc("imu_dropped_rig_limit", rig=rig)
+                self.stats.inc("imu_samples_dropped_rig_limit", len(msg), rig=rig)
                 return
             with state.lock:
                 state.heard = True
                 state.imu.add_batch(msg)
                 state.gyro.add(msg.stamp_ns, msg.gyro)
         except Exception:
+            self.stats.inc("imu_callback_errors", rig=rig)  # a batch lost to a bug: counted
             log.exception("IMU callback failed")
 
     def _on_info(self, sample: zenoh.Sample) -> None:
