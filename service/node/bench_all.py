@@ -226,6 +226,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
     import zenoh
 
+    from vipose.protocol.session_options import make_zenoh_config
     from vipose.replay.sequences import load_sequence
 
     from . import bench
@@ -240,17 +241,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     cache.mkdir(parents=True, exist_ok=True)
     rec = bench._recording(cache, 5, max(4.0, (args.frames + 2) / 25), 640, 480)
     seq = load_sequence(rec)
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    port = bench._free_port()
-    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    pub_session = zenoh.open(conf)
-    sub_conf = zenoh.Config()
-    sub_conf.insert_json5("mode", '"peer"')
-    sub_conf.insert_json5("scouting/multicast/enabled", "false")
-    sub_conf.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    sub_session = zenoh.open(sub_conf)
+    ep = f"tcp/127.0.0.1:{bench._free_port()}"  # --listen/--connect: multicast off
+    pub_session = zenoh.open(make_zenoh_config({"listen": [ep]}, zenoh.Config))
+    sub_session = zenoh.open(make_zenoh_config({"connect": [ep]}, zenoh.Config))
     received = [0]
     sub = sub_session.declare_subscriber("vipose/bench/objects/*/pose",
                                          lambda _s: received.__setitem__(0, received[0] + 1))
