@@ -38,7 +38,7 @@ from .catalogue import LoadedMesh
 from .config import TrackingConfig
 from .model_cache import LoadedNet
 
-__all__ = ["Frame", "FrameSlot", "GyroRing", "ObjectEntry", "RigState"]
+__all__ = ["Frame", "FrameSlot", "GyroRing", "ObjectEntry", "RigImuBuffer", "RigState"]
 
 
 @dataclass(frozen=True)
@@ -130,15 +130,48 @@ class FrameSlot:
             self._closed = False
 
 
+def _clock_went_back(newest: int | None, stamps: np.ndarray, reset_ns: int | None) -> bool:
+    """A batch entirely more than ``reset_ns`` older than the newest sample held: the
+    sensor clock restarted (the frames' rule, ``tracking.clock_reset_s``)."""
+    return (reset_ns is not None and newest is not None and len(stamps) > 0
+            and int(stamps.max()) < newest - reset_ns)
+
+
+class RigImuBuffer(ImuBuffer):
+    """The rig's :class:`ImuBuffer`, plus the frames' rule for a restarted sensor
+    clock: a batch stamped more than ``clock_reset_s`` before the newest sample held
+    forgets the old clock's samples first (counted ``clock_resets``, so
+    ``imu_clock_resets`` in the stats). Without it every sample of the new clock
+    would be rejected as ``too_old`` until the new clock passed the old one, and
+    every window after the restart would be empty."""
+
+    def __init__(self, *, clock_reset_s: float | None = None, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.reset_ns = None if clock_reset_s is None else int(round(clock_reset_s * 1e9))
+        self._stats["clock_resets"] = 0
+
+    def add(self, stamp_ns: np.ndarray, accel: np.ndarray, gyro: np.ndarray,
+            orientation: np.ndarray) -> int:
+        if _clock_went_back(self.newest_ns, np.asarray(stamp_ns, np.int64).reshape(-1),
+                            self.reset_ns):
+            self.clear()
+            self._stats["clock_resets"] += 1
+        return super().add(stamp_ns, accel, gyro, orientation)
+
+
 class GyroRing:
     """Raw body-frame gyro samples, sorted by stamp, bounded in time and count.
 
-    Duplicated stamps keep the first copy (as :class:`ImuBuffer` does).
+    Duplicated stamps keep the first copy (as :class:`ImuBuffer` does). With
+    ``clock_reset_s``, a batch that far behind the newest sample (a restarted
+    sensor clock) replaces the old clock's samples, as in :class:`RigImuBuffer`.
     """
 
-    def __init__(self, capacity_s: float, max_samples: int) -> None:
+    def __init__(self, capacity_s: float, max_samples: int,
+                 clock_reset_s: float | None = None) -> None:
         self.capacity_ns = int(capacity_s * 1e9)
         self.max_samples = int(max_samples)
+        self.reset_ns = None if clock_reset_s is None else int(round(clock_reset_s * 1e9))
         self._st = np.zeros(0, np.int64)
         self._g = np.zeros((0, 3), np.float64)
 
@@ -150,6 +183,8 @@ class GyroRing:
         st, g = st[ok], g[ok]
         if not len(st):
             return
+        if _clock_went_back(int(self._st[-1]) if len(self._st) else None, st, self.reset_ns):
+            self._st, self._g = self._st[:0], self._g[:0]
         st = np.concatenate([self._st, st])
         g = np.concatenate([self._g, g])
         if len(st) > 1 and not bool((st[1:] > st[:-1]).all()):
@@ -229,9 +264,9 @@ class RigState:
         self.rig = rig
         self.lock = threading.Lock()
         self.slot = FrameSlot(cfg.frame_queue)
-        self.imu = ImuBuffer(capacity_s=cfg.imu_capacity_s, rate_hz=cfg.imu_rate_hz,
-                             max_gap_s=cfg.imu_max_gap_s)
-        self.gyro = GyroRing(cfg.imu_capacity_s, self.imu.max_samples)
+        self.imu = RigImuBuffer(capacity_s=cfg.imu_capacity_s, rate_hz=cfg.imu_rate_hz,
+                                max_gap_s=cfg.imu_max_gap_s, clock_reset_s=cfg.clock_reset_s)
+        self.gyro = GyroRing(cfg.imu_capacity_s, self.imu.max_samples, cfg.clock_reset_s)
         self.info: CameraInfo | None = None
         self.intr: Intrinsics | None = None
         self.T_cam_imu: np.ndarray | None = None

@@ -89,6 +89,16 @@ class ObjectRecord:
             raise ValueError(f"bad model id {rec.model!r}")
         if rec.status not in ("tracking", "lost", "uninitialised"):
             raise ValueError(f"bad status {rec.status!r}")
+        # Types checked here so that a damaged record is skipped with a message
+        # instead of failing the start where it is used (float("x"), int("x")).
+        if isinstance(rec.stamp_ns, bool) or not isinstance(rec.stamp_ns, int):
+            raise ValueError(f"stamp_ns: expected an integer, got {rec.stamp_ns!r}")
+        T = rec.T_co
+        if not (isinstance(T, list) and len(T) == 4 and all(
+                isinstance(row, list) and len(row) == 4 and all(
+                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in row)
+                for row in T)):
+            raise ValueError("T_co: expected a 4x4 list of numbers")
         m = rec.mesh
         if not isinstance(m, dict):
             raise ValueError("mesh: expected an object")
@@ -97,6 +107,9 @@ class ObjectRecord:
                 raise ValueError(f"mesh: bad sha256/file_type {m}")
         elif not is_valid_id(m.get("catalogue")):
             raise ValueError(f"mesh: expected sha256 or catalogue, got {m}")
+        scale = m.get("scale", 1.0)
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)):
+            raise ValueError(f"mesh: scale: expected a number, got {scale!r}")
         return rec
 
 
@@ -160,6 +173,13 @@ class StateStore:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"pid {os.getpid()}\n".encode(), 0)
         self._lock_fd = fd
+        # Temporaries of a writer killed between write and rename (SIGKILL, power
+        # loss): never read, so only litter; we hold the lock, nobody writes them now.
+        for d in (self.directory, self.meshes_dir):
+            for p in d.glob(".*.tmp-*"):
+                with contextlib.suppress(OSError):
+                    p.unlink()
+                    log.info("removed %s (left by a writer that did not finish)", p)
 
     def close(self) -> None:
         """Release the directory lock. Idempotent."""
@@ -225,7 +245,7 @@ class StateStore:
         """The records of ``objects.json`` ([] when absent). Bad records are skipped
         and logged; an unparsable file is moved aside and logged."""
         try:
-            text = self.objects_file.read_text(encoding="utf-8")
+            data = self.objects_file.read_bytes()
         except FileNotFoundError:
             return []
         except OSError as e:
@@ -233,7 +253,10 @@ class StateStore:
                       self.objects_file, e)
             return []
         try:
-            doc = json.loads(text)
+            # Decoded here, not by read_text: bytes that are not UTF-8 (a garbled
+            # file) are a corrupt state file like any other (UnicodeDecodeError is a
+            # ValueError), not a crash of the start.
+            doc = json.loads(data.decode("utf-8"))
             if not isinstance(doc, dict) or doc.get("version") != STATE_VERSION:
                 raise ValueError(f"expected version {STATE_VERSION}")
             items = doc["objects"]

@@ -202,7 +202,7 @@ class FakeRig:
     """A live rig on its own thread: camera info once (and again every second), IMU
     at 200 Hz in batches of 4 (still, rotating about the camera's y axis at ``yaw_rate``),
     raw rgb8 frames of a fixed random texture at ``fps``. Stamps: the monotonic clock
-    in ns (sensor clock)."""
+    in ns (sensor clock). ``send_frames`` / ``send_imu`` = False pause a stream."""
 
     def __init__(self, session: zenoh.Session, rig: str = "rig0", *, fps: float = 20.0,
                  info: bool = True, yaw_rate: float = 0.0, prefix: str = "vipose") -> None:
@@ -216,6 +216,9 @@ class FakeRig:
         self.image = rng.integers(0, 255, (H, W, 3), dtype=np.uint8).tobytes()
         self.frames_sent = 0
         self.last_frame_ns = 0
+        # Set False to pause that stream (a sensor gap); the schedule runs on meanwhile.
+        self.send_frames = True
+        self.send_imu = True
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True, name=f"fake-{rig}")
         self._img = session.declare_publisher(camera_image_key(rig, prefix=prefix))
@@ -272,11 +275,13 @@ class FakeRig:
                 self.publish_info()
                 next_info = now + 1.0
             if now >= next_imu:
-                t = self.now()
-                stamps = t - np.arange(3, -1, -1, dtype=np.int64) * 5_000_000
-                self._imu.put(codec.encode(self._imu_batch(stamps)))
+                if self.send_imu:
+                    t = self.now()
+                    stamps = t - np.arange(3, -1, -1, dtype=np.int64) * 5_000_000
+                    self._imu.put(codec.encode(self._imu_batch(stamps)))
                 next_imu += period_imu
             if now >= next_frame:
-                self.publish_frame()
+                if self.send_frames:
+                    self.publish_frame()
                 next_frame += 1.0 / self.fps
             self._stop.wait(max(0.0, min(next_imu, next_frame) - time.monotonic()))
