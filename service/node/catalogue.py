@@ -10,7 +10,10 @@ Sources:
 
 Names are key-safe ids (no ``/``, no ``..``), and every candidate path is
 resolved (symlinks followed) and must still lie inside the catalogue directory:
-a symlink pointing elsewhere is refused, not followed.
+a symlink pointing elsewhere is refused, not followed; so is anything that is not a
+regular file (a FIFO would block the reader, a device never end). Files are read
+at most ``max_bytes`` (+1, to tell that a file grew past the limit after its size
+was checked).
 
 Loaded models are kept in a bounded LRU keyed by (sha256 of the file bytes,
 format, scale, face budget): the same mesh sent by two clients, or for two rigs,
@@ -102,22 +105,30 @@ class MeshCatalogue:
                     found.append(p.stem)
         return found + [n for n in BUILTIN_OBJECTS if n not in found]
 
+    def _checked(self, candidate: Path) -> Path | str | None:
+        """The resolved path of a usable entry; a str saying why it is refused; None
+        if there is no such entry (or a dangling link)."""
+        assert self.directory is not None
+        if not candidate.exists():
+            return None
+        real = candidate.resolve()
+        # A symlink (or anything else) leading out of the directory is refused.
+        if not real.is_relative_to(self.directory):
+            return (f"catalogue entry {candidate} resolves to {real}, outside the catalogue "
+                    f"directory {self.directory}: refused (copy the file into the directory)")
+        if not real.is_file():  # a FIFO would block the reader, a device never end
+            return f"catalogue entry {candidate} is not a regular file"
+        return real
+
     def _find_file(self, name: str) -> tuple[Path, str] | None:
         if self.directory is None or not self.directory.is_dir():
             return None
         for suffix in CATALOGUE_SUFFIXES:
-            candidate = self.directory / f"{name}.{suffix}"
-            if not candidate.exists():
-                continue
-            real = candidate.resolve()
-            # A symlink (or anything else) leading out of the directory is refused.
-            if not real.is_relative_to(self.directory):
-                raise CatalogueError(
-                    f"catalogue entry {candidate} resolves to {real}, outside the catalogue "
-                    f"directory {self.directory}: refused (copy the file into the directory)")
-            if not real.is_file():
-                raise CatalogueError(f"catalogue entry {candidate} is not a regular file")
-            return real, suffix
+            checked = self._checked(self.directory / f"{name}.{suffix}")
+            if isinstance(checked, str):
+                raise CatalogueError(checked)
+            if checked is not None:
+                return checked, suffix
         return None
 
     def lookup(self, name: str, scale: float = 1.0) -> LoadedMesh:
@@ -131,14 +142,18 @@ class MeshCatalogue:
         hit = self._find_file(name)
         if hit is not None:
             path, suffix = hit
-            size = path.stat().st_size
-            if size > self.max_bytes:
-                raise CatalogueError(f"catalogue mesh {path} is {size} bytes, above "
-                                     f"limits.max_mesh_bytes={self.max_bytes}")
             try:
-                data = path.read_bytes()
+                size = path.stat().st_size
+                if size > self.max_bytes:
+                    raise CatalogueError(f"catalogue mesh {path} is {size} bytes, above "
+                                         f"limits.max_mesh_bytes={self.max_bytes}")
+                with path.open("rb") as f:  # bounded even if the file grew since stat
+                    data = f.read(self.max_bytes + 1)
             except OSError as e:
                 raise CatalogueError(f"cannot read catalogue mesh {path}: {e}") from None
+            if len(data) > self.max_bytes:
+                raise CatalogueError(f"catalogue mesh {path} is above "
+                                     f"limits.max_mesh_bytes={self.max_bytes}")
             return self.load_bytes(data, suffix, scale, name=name, catalogue=name)
         if name in BUILTIN_OBJECTS:
             return self.load_bytes(builtin_glb(name), "glb", scale, name=name, catalogue=name)
