@@ -42,7 +42,7 @@ from vipose.protocol.messages import ObjectEvent
 from vipose.service.vision import imu_window as imuw
 from vipose.service.vision.camera import crop_intrinsics, enlarged_box
 from vipose.service.vision.renderer import Renderer
-from vipose.service.vision.sequence import decode_image
+from vipose.service.vision.sequence import decode_image, encoded_size
 from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus
 
 from .config import ServiceConfig
@@ -224,7 +224,7 @@ class RigWorker(threading.Thread):
                         "publish CameraInfo for the resolution the camera sends", rig_id,
                         msg.width, msg.height, intr.width, intr.height)
             return
-        clock_reset = False
+        clock_reset = False  # counted below, once the frame has decoded
         if last_stamp is not None and stamp <= last_stamp:
             if last_stamp - stamp <= self.config.tracking.clock_reset_s * 1e9:
                 drop_frame(self.stats, rig_id, "out_of_order")
@@ -233,6 +233,24 @@ class RigWorker(threading.Thread):
                             "frame %d (out of order or duplicated)", rig_id, stamp, last_stamp)
                 return
             clock_reset = True
+        # Decoded (or, with nothing to track, its header checked) before the frame
+        # may move the rig's clock: a garbage frame stamped ahead must not turn the
+        # camera's real frames into out_of_order drops.
+        t0 = time.perf_counter()
+        try:
+            if snaps:
+                image = decode_image(msg.data, msg.encoding, msg.width, msg.height)
+            elif msg.encoding in ("jpeg", "png") and \
+                    encoded_size(msg.data, msg.encoding) != (msg.width, msg.height):
+                raise ValueError("header size differs from the frame's width x height")
+        except (ValueError, cv2.error) as e:
+            drop_frame(self.stats, rig_id, "decode")
+            _rl.warning(f"decode-{rig_id}", "rig %s: frame %d dropped: %s image does not "
+                        "decode (%s); check the camera publisher's encoder", rig_id, stamp,
+                        msg.encoding, e)
+            return
+        t1 = time.perf_counter()
+        if clock_reset:
             log.warning("rig %s: frame stamp went back %.1f s: taking it as a restarted "
                         "sensor clock; tracking goes on from the current poses", rig_id,
                         (last_stamp - stamp) / 1e9)
@@ -242,17 +260,6 @@ class RigWorker(threading.Thread):
         if not snaps:
             self._finish(frame, t_start, [])
             return
-
-        t0 = time.perf_counter()
-        try:
-            image = decode_image(msg.data, msg.encoding, msg.width, msg.height)
-        except (ValueError, cv2.error) as e:
-            drop_frame(self.stats, rig_id, "decode")
-            _rl.warning(f"decode-{rig_id}", "rig %s: frame %d dropped: %s image does not "
-                        "decode (%s); check the camera publisher's encoder", rig_id, stamp,
-                        msg.encoding, e)
-            return
-        t1 = time.perf_counter()
         self.stats.observe("decode", t1 - t0)
         trk = self.config.tracking
         n = int(np.searchsorted(imu_st, stamp, side="right"))

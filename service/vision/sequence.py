@@ -17,7 +17,50 @@ import numpy as np
 from .camera import Intrinsics
 from .meshes import ObjectModel
 
-__all__ = ["Sequence", "decode_image"]
+__all__ = ["Sequence", "decode_image", "encoded_size"]
+
+# JPEG start-of-frame markers (baseline, progressive, lossless, ...): C0-CF except
+# C4 (Huffman tables), C8 (reserved) and CC (arithmetic coding conditioning).
+_SOF_MARKERS = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
+
+
+def encoded_size(data: bytes, encoding: str) -> tuple[int, int]:
+    """(width, height) a JPEG or PNG says it is, read from its header (no decoding).
+
+    Lets a decoder refuse an image whose size is wrong *before* allocating it: a
+    100 kB PNG can claim 6000x6000 pixels (108 MB decoded). Raises ValueError
+    when the header is not a JPEG / PNG header.
+    """
+    if encoding == "png":
+        if len(data) < 24 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+            raise ValueError("not a PNG (no PNG signature and IHDR chunk)")
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    if encoding == "jpeg":
+        if data[:2] != b"\xff\xd8":
+            raise ValueError("not a JPEG (no start-of-image marker)")
+        i = 2
+        while i + 4 <= len(data):
+            if data[i] != 0xFF:
+                raise ValueError(f"not a JPEG (bad marker at byte {i})")
+            marker = data[i + 1]
+            if marker == 0xFF:  # fill byte
+                i += 1
+                continue
+            if marker in (0x01, *range(0xD0, 0xD8)):  # stand-alone markers: no length
+                i += 2
+                continue
+            length = int.from_bytes(data[i + 2:i + 4], "big")
+            if marker in _SOF_MARKERS:
+                if length < 7 or i + 9 > len(data):
+                    raise ValueError("not a JPEG (truncated frame header)")
+                h = int.from_bytes(data[i + 5:i + 7], "big")
+                w = int.from_bytes(data[i + 7:i + 9], "big")
+                return w, h
+            if length < 2:
+                raise ValueError(f"not a JPEG (bad segment length at byte {i})")
+            i += 2 + length
+        raise ValueError("not a JPEG (no frame header before the data ends)")
+    raise ValueError(f"no header size for encoding {encoding!r}")
 
 
 def decode_image(data: bytes, encoding: str, width: int, height: int,
@@ -26,9 +69,14 @@ def decode_image(data: bytes, encoding: str, width: int, height: int,
 
     ``reduced`` = 2 or 4 decodes a JPEG at 1/2 or 1/4 size (much faster; for
     crops that are smaller than the object's footprint anyway).
-    Raises ValueError when the data does not decode to the stated size.
+    Raises ValueError when the data does not decode to the stated size; a JPEG
+    or PNG whose header states another size is refused before it is decoded.
     """
     if encoding in ("jpeg", "png"):
+        claimed = encoded_size(data, encoding)
+        if claimed != (width, height):
+            raise ValueError(f"{encoding} header says {claimed[0]}x{claimed[1]}, expected "
+                             f"{width}x{height}: not decoded")
         flag = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2,
                 4: cv2.IMREAD_REDUCED_COLOR_4}[reduced]
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), flag)

@@ -768,10 +768,6 @@ def _png_of_zeros(w: int, h: int) -> bytes:
             + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (reported): the worker decodes a JPEG/PNG before "
-                   "comparing its real size with the CameraInfo (service/vision/sequence.py "
-                   "decode_image): a 105 kB PNG of 6000x6000 makes it allocate 108 MB; a 3 MB "
-                   "one under the default 64 MiB payload limit, 30000x30000 = 2.7 GB")
 def test_image_bomb_is_not_decoded(env, monkeypatch):
     import cv2
 
@@ -793,10 +789,6 @@ def test_image_bomb_is_not_decoded(env, monkeypatch):
     assert all(h * w <= H * W for h, w, *_ in decoded), decoded
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (reported): a frame that does not decode still "
-                   "advances the rig's last stamp (rig_worker.process sets last_stamp before "
-                   "decoding), so one garbage frame stamped a few seconds ahead makes every "
-                   "real frame until then an out_of_order drop")
 def test_undecodable_frame_does_not_move_the_clock(env):
     key = camera_image_key(HAND)
     t = 10**12 + 2 * 10**9
