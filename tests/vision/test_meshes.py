@@ -334,3 +334,12 @@ def test_render_arrays_keep_box_edges_sharp_and_spheres_smooth() -> None:
     arrays = render_arrays(sphere)
     radial = arrays.positions / np.linalg.norm(arrays.positions, axis=1, keepdims=True)
     assert np.einsum("nd,nd->n", radial, arrays.normals).min() > 0.99
+
+
+def test_obj_with_a_latin1_comment_loads():
+    """A mesh exported by a tool that writes Latin-1 comments (trimesh needs
+    charset-normalizer to decode non-UTF-8 text)."""
+    obj = (b"# caf\xe9 cr\xe8me\nv 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\n"
+           b"f 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
+    model = load_mesh(obj, file_type="obj")
+    assert model.n_faces >= 4
