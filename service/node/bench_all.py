@@ -57,10 +57,8 @@ def _models(seq, n: int) -> list[tuple[str, str]]:
              names[i % len(names)]) for i in range(n)]
 
 
-def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
-                pipeline: bool = True) -> dict[str, Any]:
-    """Time every stage of ``frames`` tracking steps of ``n_objects`` objects
-    (``pipeline``: :attr:`TrackerConfig.pipeline`)."""
+def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> dict[str, Any]:
+    """Time every stage of ``frames`` tracking steps of ``n_objects`` objects."""
     from vipose.protocol import codec
     from vipose.protocol.keys import pose_key
     from vipose.service.vision.imu_window import ImuBuffer
@@ -78,8 +76,7 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
     imu = ImuBuffer(capacity_s=2.0)
     reinits = 0
     with Renderer() as renderer:
-        tracker = Tracker(predictor, renderer, seq.intr,
-                          TrackerConfig(net_hw=predictor.input_hw, pipeline=pipeline))
+        tracker = Tracker(predictor, renderer, seq.intr, TrackerConfig(net_hw=predictor.input_hw))
         for obj, src in objs:
             tracker.init(obj, seq.models[src], seq.gt[src][0], int(seq.frame_stamps[0]))
         prev = int(seq.frame_stamps[0])
@@ -110,20 +107,18 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
                              ("publish", t5 - t4)):
                 times[stage].append(v)
             totals.append(t5 - t0)
-            net_only.append(tm.wall_s)
+            net_only.append(tm.total())
             prev = stamp
             for obj, src in objs:  # keep n objects active: re-init a lost one from truth
                 if tracker.tracks[obj].status is not TrackStatus.TRACKING and \
                         np.all(np.isfinite(seq.gt[src][i])):
                     tracker.init(obj, seq.models[src], seq.gt[src][i], stamp)
                     reinits += 1
-        tracker.close()
     for p in pubs.values():
         p.undeclare()
     step_ms = _median_ms(totals)
     return {
         "objects": n_objects,
-        "pipeline": pipeline,
         "frames": len(totals),
         "stages_ms": {k: _median_ms(v) for k, v in times.items()},
         "step_ms": step_ms,
@@ -185,24 +180,17 @@ def _table(res: dict[str, Any]) -> str:
              f"({res['env']['threads']} threads), device {res['env']['device']}"]
     for preset, r in res["presets"].items():
         lines.append(f"\n[{preset}] model: {r['model']}")
-        head = "objects | pipe | " + " | ".join(f"{s:>7}" for s in _STAGES) + \
+        head = "objects | " + " | ".join(f"{s:>7}" for s in _STAGES) + \
             " |  step ms |  fps | obj-fps | track obj-fps"
         lines.append(head)
         lines.append("-" * len(head))
         for o in r["offline"]:
             st = o["stages_ms"]
-            lines.append(f"{o['objects']:>7} | {'on' if o['pipeline'] else 'off':>4} | "
-                         + " | ".join(f"{st[s]:7.2f}" for s in _STAGES)
+            lines.append(f"{o['objects']:>7} | " + " | ".join(f"{st[s]:7.2f}" for s in _STAGES)
                          + f" | {o['step_ms']:8.2f} | {o['fps']:4.0f} | {o['object_fps']:7.0f}"
                          f" | {o['track_object_fps']:7.0f}")
         lines.append("  (stages: decode/imu/step per frame; render, crop: all objects; network: "
-                     "every batch's forward; encode, publish: all poses; with the pipeline the "
-                     "network overlaps the render, so the stages sum to more than the step)")
-        by = {(o["objects"], o["pipeline"]): o for o in r["offline"]}
-        for n in sorted({o["objects"] for o in r["offline"]}):
-            if (n, True) in by and (n, False) in by:
-                lines.append(f"  pipeline on / off, {n} object(s): step "
-                             f"{by[(n, True)]['step_ms'] / by[(n, False)]['step_ms']:.2f}x")
+                     "one batch; encode, publish: all poses)")
         e = r.get("e2e")
         if e:
             f = e["frame_to_pose_ms"] or {}
@@ -225,10 +213,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1, the service's default)")
     p.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
-    p.add_argument("--pipeline", choices=("on", "off", "both"), default="on",
-                   help="overlap the network of half the objects with the render of the "
-                        "other half (TrackerConfig.pipeline); both: off then on per count, "
-                        "with the ratio")
     p.add_argument("--no-service", action="store_true", help="skip the end-to-end run")
     p.add_argument("--e2e-seconds", type=float, default=8.0,
                    help="length of the end-to-end replay, s")
@@ -275,13 +259,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             pred, what = _predictor(preset, device, cache)
             settle(f"bench {preset}")
             r: dict[str, Any] = {"model": what, "offline": []}
-            modes = {"on": (True,), "off": (False,), "both": (False, True)}[args.pipeline]
             for n in args.objects:
-                for pipe in modes:
-                    print(f"[{preset}] {n} object(s), {args.frames} frames, pipeline "
-                          f"{'on' if pipe else 'off'} ...", file=sys.stderr, flush=True)
-                    r["offline"].append(offline_run(seq, pred, n, args.frames, pub_session,
-                                                    pipeline=pipe))
+                print(f"[{preset}] {n} object(s), {args.frames} frames ...", file=sys.stderr,
+                      flush=True)
+                r["offline"].append(offline_run(seq, pred, n, args.frames, pub_session))
             if not args.no_service:
                 print(f"[{preset}] end to end through the service ...", file=sys.stderr,
                       flush=True)

@@ -185,8 +185,6 @@ class RigWorker(threading.Thread):
             except Exception:  # closing a broken context must not mask the stop
                 log.debug("renderer close failed", exc_info=True)
             self._renderer = None
-        for tracker in self._trackers.values():
-            tracker.close()
         self._trackers.clear()
         self._warmed.clear()
 
@@ -283,7 +281,7 @@ class RigWorker(threading.Thread):
             tm = tracker.step(image, stamp, window, objects=active)
             for stage in ("crop_s", "render_s", "network_s", "update_s"):
                 self.stats.observe(stage[:-2], getattr(tm, stage))
-            self.stats.observe("track", tm.wall_s)
+            self.stats.observe("track", tm.total())
         self._finish(frame, t_start, snaps, msg.frame_id or info.frame_id)
 
     def _tracker(self, net: LoadedNet, intr) -> Tracker:

@@ -131,7 +131,7 @@ def _run(seq: Sequence, method: str, predict: Predictor | None, renderer: Render
                 tm = tracker.step(image, stamp, win, objects=active)
             else:
                 tm = _step_without_network(tracker, seq, method, active, stamp)
-            for k in ("crop_s", "render_s", "network_s", "update_s", "wall_s"):
+            for k in ("crop_s", "render_s", "network_s", "update_s"):
                 setattr(res.timings, k, getattr(res.timings, k) + getattr(tm, k))
             res.object_frames += len(active)
         res.frames += 1
@@ -155,7 +155,6 @@ def _run(seq: Sequence, method: str, predict: Predictor | None, renderer: Render
                 tracker.init(oid, seq.models[oid], T_gt, stamp)
         if progress:
             progress(1)
-    tracker.close()
 
 
 def _step_without_network(tracker: Tracker, seq: Sequence, method: str, active: list[str],
@@ -198,8 +197,7 @@ def summarize(results: dict[str, MethodResult]) -> dict[str, dict]:
             by_vis[name] = {"add_auc": auc(add[sel]) if sel.any() else None,
                             "adds_auc": auc(adds[sel]) if sel.any() else None,
                             "frames": int(sel.sum())}
-        # the steps' wall time: the stages overlap in a pipelined step
-        track_s = r.timings.wall_s or r.timings.total()
+        track_s = r.timings.total()
         out[m] = {
             "objects": per_obj,
             "pooled": {"add_auc": auc(add), "adds_auc": auc(adds),

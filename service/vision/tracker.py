@@ -26,7 +26,6 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import Enum
 
@@ -66,11 +65,6 @@ class TrackerConfig:
     rot_limit: float = float(np.deg2rad(10.0))  # rad
     trans_limit: float = 0.01  # m
     light: Light = field(default_factory=Light)
-    # Not the paper's: with 2+ objects, run the network on the first half of them
-    # (on a thread of the tracker's) while the second half is rendered, so that the
-    # render (Python + GL, one core) and the forward (one torch thread, GIL
-    # released) overlap on 2 cores. Same inputs, same outputs as one batch.
-    pipeline: bool = True
 
 
 @dataclass
@@ -95,9 +89,8 @@ class StepTimings:
 
     crop_s: float = 0.0
     render_s: float = 0.0
-    network_s: float = 0.0  # forward time (summed over the batches of a pipelined step)
+    network_s: float = 0.0
     update_s: float = 0.0
-    wall_s: float = 0.0  # the whole step; less than the sum when the stages overlapped
 
     def total(self) -> float:
         """Sum of the stages."""
@@ -115,13 +108,6 @@ class Tracker:
         self.intr = intr
         self.config = config or TrackerConfig()
         self.tracks: dict[str, Track] = {}
-        self._pool: ThreadPoolExecutor | None = None  # the pipeline's network thread
-
-    def close(self) -> None:
-        """Stop the pipeline's network thread (if one was started). Idempotent."""
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
 
     def init(self, obj_id: str, model: ObjectModel, T_co: np.ndarray, stamp_ns: int) -> Track:
         """Start (or restart) tracking ``obj_id`` from pose ``T_co`` at ``stamp_ns``."""
@@ -185,58 +171,20 @@ class Tracker:
         ``imu`` is the (6, K) gravity-aligned IMU window ending at ``stamp_ns``
         (shared by all objects of the rig), or None for the visual-only model.
         """
-        t_start = time.perf_counter()
         ids = list(self.tracks) if objects is None else list(objects)
         active = [self.tracks[i] for i in ids
                   if i in self.tracks and self.tracks[i].status is TrackStatus.TRACKING]
-        if self.config.pipeline and len(active) >= 2:
-            tm = self._step_pipelined(image, stamp_ns, imu, active, image_scale)
-            tm.wall_s = time.perf_counter() - t_start
-            return tm
         ok, img_t, img_r, _, tm = self.crops(image, active, image_scale)
         if not ok:
-            tm.wall_s = time.perf_counter() - t_start
             return tm
-        deltas, tm.network_s = self._forward(img_t, img_r, imu)
+        t0 = time.perf_counter()
+        imu_b = None if imu is None else np.repeat(np.asarray(imu, np.float32)[None], len(ok), 0)
+        deltas = np.asarray(self.predict(img_t, img_r, imu_b), dtype=np.float64)
         t1 = time.perf_counter()
         for tr, d in zip(ok, deltas, strict=True):
             self._update(tr, d, stamp_ns)
+        tm.network_s = t1 - t0
         tm.update_s = time.perf_counter() - t1
-        tm.wall_s = time.perf_counter() - t_start
-        return tm
-
-    def _forward(self, img_t: np.ndarray, img_r: np.ndarray, imu: np.ndarray | None
-                 ) -> tuple[np.ndarray, float]:
-        """(deltas (B, 6), seconds) of one network call."""
-        t0 = time.perf_counter()
-        imu_b = None if imu is None else np.repeat(np.asarray(imu, np.float32)[None],
-                                                   len(img_t), 0)
-        deltas = np.asarray(self.predict(img_t, img_r, imu_b), dtype=np.float64)
-        return deltas, time.perf_counter() - t0
-
-    def _step_pipelined(self, image: np.ndarray, stamp_ns: int, imu: np.ndarray | None,
-                        active: list[Track], image_scale: float) -> StepTimings:
-        """:meth:`step` in two halves: the first half's forward runs on the network
-        thread while the second half is cropped and rendered here. The smaller half
-        goes first so that the network starts as early as possible."""
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(1, thread_name_prefix="vipose-net")
-        tm = StepTimings()
-        jobs = []
-        half = len(active) // 2
-        for part in (active[:half], active[half:]):
-            ok, img_t, img_r, _, tmc = self.crops(image, part, image_scale)
-            tm.crop_s += tmc.crop_s
-            tm.render_s += tmc.render_s
-            if ok:
-                jobs.append((ok, self._pool.submit(self._forward, img_t, img_r, imu)))
-        for ok, job in jobs:
-            deltas, dt = job.result()
-            tm.network_s += dt
-            t1 = time.perf_counter()
-            for tr, d in zip(ok, deltas, strict=True):
-                self._update(tr, d, stamp_ns)
-            tm.update_s += time.perf_counter() - t1
         return tm
 
     def _update(self, tr: Track, delta: np.ndarray, stamp_ns: int) -> None:

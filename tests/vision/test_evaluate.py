@@ -8,7 +8,6 @@ from vipose.replay.synth import SynthConfig, synthesize
 from vipose.service.vision.evaluate import evaluate, summarize
 from vipose.service.vision.geometry import relative_label
 from vipose.service.vision.renderer import Renderer
-from vipose.service.vision.tracker import TrackerConfig
 
 pytestmark = pytest.mark.render
 
@@ -19,10 +18,6 @@ def seq(tmp_path_factory):
     synthesize(SynthConfig(seconds=0.6, objects=("sugar_box", "tomato_soup_can"),
                            motion="aggressive", seed=5), p)
     return load_sequence(p)
-
-
-# The oracle maps batch rows to objects by order: one batch per frame (no pipeline).
-ONE_BATCH = TrackerConfig(pipeline=False)
 
 
 def _oracle(seq, offset=None):
@@ -43,8 +38,7 @@ def _oracle(seq, offset=None):
 
 def test_oracle_scores_perfectly_and_baselines_do_not(seq):
     with Renderer() as r:
-        res = evaluate([seq], ["vipose", "constant", "imu"], {"vipose": _oracle(seq)}, r,
-                       ONE_BATCH)
+        res = evaluate([seq], ["vipose", "constant", "imu"], {"vipose": _oracle(seq)}, r)
     s = summarize(res)
     assert s["vipose"]["pooled"]["add_auc"] > 99.9
     assert s["vipose"]["pooled"]["reinits"] == 0
@@ -62,7 +56,7 @@ def test_oracle_scores_perfectly_and_baselines_do_not(seq):
 def test_a_diverging_predictor_is_reinitialised(seq):
     bad = np.array([0.0, 0.0, 0.0, np.deg2rad(15), 0.0, 0.0])  # 15 deg every frame
     with Renderer() as r:
-        s = summarize(evaluate([seq], ["vipose"], {"vipose": _oracle(seq, bad)}, r, ONE_BATCH))
+        s = summarize(evaluate([seq], ["vipose"], {"vipose": _oracle(seq, bad)}, r))
     # every frame exceeds 10 deg: lost and re-initialised from ground truth each time
     assert s["vipose"]["pooled"]["reinits"] == 2 * (seq.n_frames - 1)
 
