@@ -223,6 +223,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if any(n < 1 for n in args.objects) or args.frames < 2 or args.threads < 1:
         p.error("--objects, --frames and --threads must be positive (--frames >= 2)")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from vipose.service.vision.renderer import rasterize_inline
+
+    rasterize_inline()  # as the service does
     import torch
     import zenoh
 

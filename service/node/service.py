@@ -44,6 +44,7 @@ from vipose.protocol.keys import (
 from vipose.protocol.limits import Limits
 from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch, ObjectEvent, ServiceStats
 from vipose.service.vision.camera import Intrinsics
+from vipose.service.vision.renderer import rasterize_inline
 
 from .catalogue import MeshCatalogue
 from .config import ServiceConfig
@@ -185,6 +186,7 @@ class Service:
             raise ServiceError("already started")
         self._started = True
         cfg = self.config
+        rasterize_inline()  # before any rig worker makes its GL context
         if cfg.threads.torch:
             torch.set_num_threads(cfg.threads.torch)
         if cfg.threads.opencv:

@@ -69,8 +69,10 @@ def main(argv: list[str] | None = None) -> int:
     from vipose.service.vision.evaluate import evaluate, summarize
     from vipose.service.vision.network import CheckpointError, load_checkpoint
     from vipose.service.vision.refiner import NetworkPredictor
-    from vipose.service.vision.renderer import Renderer
+    from vipose.service.vision.renderer import Renderer, rasterize_inline
     from vipose.service.vision.tracker import TrackerConfig
+
+    rasterize_inline()  # the tracker's crop renders, as in the service
 
     torch.set_num_threads(args.threads)
     try:

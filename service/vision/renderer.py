@@ -61,7 +61,21 @@ from pyrender.constants import RenderFlags  # noqa: E402
 
 from .meshes import ObjectModel, render_arrays  # noqa: E402
 
-__all__ = ["Light", "RenderResult", "Renderer", "RenderError"]
+__all__ = ["Light", "RenderResult", "Renderer", "RenderError", "rasterize_inline"]
+
+
+def rasterize_inline() -> None:
+    """Ask Mesa's llvmpipe to rasterize on the rendering thread (``LP_NUM_THREADS=0``)
+    unless the user chose otherwise; call before the process's first GL context.
+
+    For the tracker's crop-size renders (160x120) llvmpipe's rasterizer threads
+    cost more than they share, and on 2 cores they take CPU from the network
+    forward that follows. Measured with ``vipose-bench --objects 5 1`` (lite, idle
+    machine): 1 object render 2.4 -> 1.6 ms, network 7.1 -> 4.5 ms, step 12.6 ->
+    8.5 ms; 5 objects step 32-34 -> 30 ms. Full-frame renders (``vipose-synth``)
+    keep llvmpipe's threads: they are big enough to split.
+    """
+    os.environ.setdefault("LP_NUM_THREADS", "0")
 
 # Up to 255 objects per scene: labels are read back as one byte per pixel.
 MAX_OBJECTS = 255
