@@ -36,15 +36,11 @@ class NetworkPredictor:
     """
 
     def __init__(self, model: VIPoseNet, use_imu: bool = True,
-                 device: str | torch.device = "cpu", trace: bool = True,
-                 optimize: bool = False) -> None:
+                 device: str | torch.device = "cpu", trace: bool = True) -> None:
         self.model = model.to(device).eval()
         self.use_imu = use_imu
         self.device = torch.device(device)
         self.trace = trace
-        # torch.jit.optimize_for_inference on top of the trace (CPU: oneDNN
-        # convolutions); same outputs to ~1e-8, checked like the trace.
-        self.optimize = optimize and self.device.type == "cpu"
         self._traced: dict[bool, torch.jit.ScriptModule | None] = {}
 
     @property
@@ -75,9 +71,7 @@ class NetworkPredictor:
         try:
             with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # TracerWarnings about constant sizes
-                traced = torch.jit.trace(self.model, inputs, check_trace=False)
-                traced = (torch.jit.optimize_for_inference(traced) if self.optimize
-                          else torch.jit.freeze(traced))
+                traced = torch.jit.freeze(torch.jit.trace(self.model, inputs, check_trace=False))
                 for n in (1, 2, 3):  # batch sizes other than the traced one too
                     x = tuple(t[:1].expand(n, *t.shape[1:]).contiguous() for t in inputs)
                     err = (traced(*x) - self.model(*x)).abs().max().item()

@@ -26,10 +26,9 @@ def _inputs(cfg: network.NetConfig, b: int, seed: int):
 
 
 @pytest.mark.parametrize("use_imu", [True, False])
-@pytest.mark.parametrize("optimize", [False, True])
-def test_traced_equals_eager_at_every_batch_size(model, use_imu, optimize):
+def test_traced_equals_eager_at_every_batch_size(model, use_imu):
     eager = NetworkPredictor(model, use_imu=use_imu, trace=False)
-    traced = NetworkPredictor(model, use_imu=use_imu, trace=True, optimize=optimize)
+    traced = NetworkPredictor(model, use_imu=use_imu, trace=True)
     traced.prepare()
     assert traced.traced and not eager.traced
     for b in (1, 4):  # neither is the batch size the trace was made at (2)
