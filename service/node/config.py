@@ -190,10 +190,14 @@ class ThreadsConfig:
         torch: torch intra-op threads (``torch.set_num_threads``); 0 leaves
             torch's default. Shared by every rig worker.
         opencv: OpenCV threads (``cv2.setNumThreads``); 0 leaves OpenCV's default.
+        gil_switch_ms: Python's thread switch interval (``sys.setswitchinterval``), ms:
+            how long a busy thread (a rig worker in pyrender) may keep the GIL while
+            a query thread waits for it; 0 leaves Python's default (5 ms).
     """
 
     torch: int = 1  # measured: 2 threads beside the render thread on 2 cores can stall 10-100x
     opencv: int = 1
+    gil_switch_ms: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -330,7 +334,7 @@ def _validate(cfg: ServiceConfig) -> None:
             f"{tr.imu_window / tr.imu_rate_hz:g} s")
     if tr.face_budget < 4:
         raise ConfigError(f"tracking.face_budget: expected >= 4, got {tr.face_budget}")
-    _positive("threads", cfg.threads, ("torch", "opencv"), allow_zero=True)
+    _positive("threads", cfg.threads, ("torch", "opencv", "gil_switch_ms"), allow_zero=True)
 
 
 # --------------------------------------------------------------------------- loading
@@ -529,5 +533,6 @@ frame_queue = 2            # frames waiting per rig (1 = latest-frame-wins); ful
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default
 opencv = 1                 # cv2.setNumThreads; 0 = OpenCV's default
+gil_switch_ms = 1.0        # sys.setswitchinterval, ms (query threads wait less); 0 = Python's 5
 '''
 """The default configuration, commented: what ``vipose-service config`` prints."""

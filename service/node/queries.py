@@ -33,6 +33,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -165,15 +166,22 @@ class QueryHandlers:
         except ProtocolError as e:
             raise _BadRequest("bad_request", f"undecodable {cls.__name__}: {e}") from None
 
+    def _object_request(self, query: zenoh.Query, kind: KeyKind, cls: type
+                        ) -> tuple[ParsedKey, Any]:
+        """The parsed key and the decoded request of an object's control query; the
+        request must name the key's object."""
+        p = self._parse(query, kind)
+        req = self._decode(query, cls)
+        assert isinstance(req, cls)
+        if req.object != p.obj:
+            raise _BadRequest("bad_request", f"{cls.__name__}.object is {req.object!r} but the "
+                              f"key names object {p.obj!r}")
+        return p, req
+
     # ------------------------------------------------------------------ init / reset
 
     def _init(self, query: zenoh.Query) -> None:
-        p = self._parse(query, KeyKind.INIT)
-        req = self._decode(query, InitRequest)
-        assert isinstance(req, InitRequest)
-        if req.object != p.obj:
-            raise _BadRequest("bad_request", f"InitRequest.object is {req.object!r} but the key "
-                              f"names object {p.obj!r}")
+        p, req = self._object_request(query, KeyKind.INIT, InitRequest)
         key = str(query.key_expr)
         try:
             details = self._register(p.rig, p.obj, req)
@@ -264,12 +272,7 @@ class QueryHandlers:
                 "catalogue": mesh.catalogue}
 
     def _reset(self, query: zenoh.Query) -> None:
-        p = self._parse(query, KeyKind.RESET)
-        req = self._decode(query, ResetRequest)
-        assert isinstance(req, ResetRequest)
-        if req.object != p.obj:
-            raise _BadRequest("bad_request", f"ResetRequest.object is {req.object!r} but the "
-                              f"key names object {p.obj!r}")
+        p, req = self._object_request(query, KeyKind.RESET, ResetRequest)
         key = str(query.key_expr)
         entry = self._entry(p.rig, p.obj)
         T = req.matrix()
@@ -298,12 +301,7 @@ class QueryHandlers:
         query.reply(key, reply_payload(True))
 
     def _remove(self, query: zenoh.Query) -> None:
-        p = self._parse(query, KeyKind.REMOVE)
-        req = self._decode(query, RemoveRequest)
-        assert isinstance(req, RemoveRequest)
-        if req.object != p.obj:
-            raise _BadRequest("bad_request", f"RemoveRequest.object is {req.object!r} but the "
-                              f"key names object {p.obj!r}")
+        p, req = self._object_request(query, KeyKind.REMOVE, RemoveRequest)
         entry = self._entry(p.rig, p.obj)  # not_found when unknown
         state = self.registry.get(p.rig)
         assert state is not None

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -191,6 +192,8 @@ class Service:
             torch.set_num_threads(cfg.threads.torch)
         if cfg.threads.opencv:
             cv2.setNumThreads(cfg.threads.opencv)
+        if cfg.threads.gil_switch_ms:
+            sys.setswitchinterval(cfg.threads.gil_switch_ms / 1e3)
         try:
             self._restore()
             zconf = build_zenoh_config(cfg.zenoh, prefix=self.prefix, **self._zenoh_args)
