@@ -174,8 +174,16 @@ def test_lost_event_and_reinit(tmp_path, random_model):
         ok, rep = get_one(s, init_key("rig0", "can"),
                           init_request("can", rig.now(), catalogue="tomato_soup_can"))
         assert ok and rep.ok and rep.details["replaced"]
-        ok, lst = get_one(s, objects_key("rig0"))
-        assert lst.objects[0].status == "tracking"
+        # Back to tracking: the registry says so at once, and the random network may
+        # lose it again on the very next frame (the init replies after the rig's
+        # warm-up, which can take a frame), which is a second lost event, not a
+        # stuck one.
+        entry = svc.registry.get("rig0").objects["can"]
+        wait_for(lambda: entry.state == "tracking"
+                 or sum(e.event == "lost" for e in events.messages()) >= 2, 5,
+                 "tracking again (or lost again, with its event)")
+        wait_for(lambda: sum(e.event == "initialised" for e in events.messages()) == 2, 5,
+                 "the second initialised event")
 
 
 def test_remove_forgets_the_object_and_its_state_and_keeps_the_others(tmp_path, still_model):
