@@ -130,7 +130,7 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> di
     }
 
 
-def _predictor(preset: str, device: str, cache: Path):
+def _predictor(preset: str, device: str):
     """(NetworkPredictor, model description) for a preset."""
     import torch
 
@@ -259,7 +259,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     presets = ("lite", "paper") if args.preset == "both" else (args.preset,)
     try:
         for preset in presets:
-            pred, what = _predictor(preset, device, cache)
+            pred, what = _predictor(preset, device)
             settle(f"bench {preset}")
             r: dict[str, Any] = {"model": what, "offline": []}
             for n in args.objects:

@@ -159,6 +159,7 @@ class RigWorker(threading.Thread):
             return
         k = self.config.tracking.imu_window
         t0 = time.perf_counter()
+        before = len(self._warmed)
         for model, T, net in todo:
             h, w = net.net_hw
             if model.render_key not in self._warmed:
@@ -175,6 +176,8 @@ class RigWorker(threading.Thread):
                 z = np.zeros((1, h, w, 3), np.uint8)
                 net.predict(z, z, np.zeros((1, 6, k), np.float32))
                 self._warmed.add(net.path)
+        if len(self._warmed) == before:
+            return  # an init or re-init of what this rig already rendered: nothing new
         log.debug("rig %s: warm-up %.0f ms", self.rig.rig, 1e3 * (time.perf_counter() - t0))
         settle(f"rig {self.rig.rig} warmed up")  # GL, pyrender and meshes are long-lived
 

@@ -69,11 +69,11 @@ def rasterize_inline() -> None:
     unless the user chose otherwise; call before the process's first GL context.
 
     For the tracker's crop-size renders (160x120) llvmpipe's rasterizer threads
-    cost more than they share, and on 2 cores they take CPU from the network
-    forward that follows. Measured with ``vipose-bench --objects 5 1`` (lite, idle
-    machine): 1 object render 2.4 -> 1.6 ms, network 7.1 -> 4.5 ms, step 12.6 ->
-    8.5 ms; 5 objects step 32-34 -> 30 ms. Full-frame renders (``vipose-synth``)
-    keep llvmpipe's threads: they are big enough to split.
+    cost more than they share. Measured with ``vipose-bench --preset lite
+    --objects 1 5 --no-service``, ``LP_NUM_THREADS`` 2 and 0 alternating twice:
+    5 objects render 11.0 / 11.6 -> 9.3 / 9.5 ms, step 32.2 / 34.3 -> 30.5 /
+    31.3 ms; 1 object no difference (step 9.1 / 9.5 vs 9.4 / 9.0 ms). Full-frame
+    renders (``vipose-synth``) keep llvmpipe's threads: they are big enough to split.
     """
     os.environ.setdefault("LP_NUM_THREADS", "0")
 

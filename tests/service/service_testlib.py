@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -285,3 +288,19 @@ class FakeRig:
                     self.publish_frame()
                 next_frame += 1.0 / self.fps
             self._stop.wait(max(0.0, min(next_imu, next_frame) - time.monotonic()))
+
+
+def start_cli(args: list[str]) -> tuple[subprocess.Popen, list[str]]:
+    """``python -m vipose.service.node.cli start ARGS`` as a subprocess; its stderr
+    lines are collected (by a reader thread) into the returned list."""
+    env = dict(os.environ, PYOPENGL_PLATFORM="egl")
+    proc = subprocess.Popen([sys.executable, "-m", "vipose.service.node.cli", "start", *args],
+                            stderr=subprocess.PIPE, text=True, env=env)
+    lines: list[str] = []
+
+    def read() -> None:
+        for line in proc.stderr:
+            lines.append(line)
+
+    threading.Thread(target=read, daemon=True).start()
+    return proc, lines

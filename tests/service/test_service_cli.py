@@ -4,17 +4,13 @@ a router that is down at start is reached once it comes up."""
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
-import threading
 import time
 
 import pytest
 import tomllib
 import zenoh
-from service_testlib import client, endpoint, get, running, service_config, wait_for
+from service_testlib import client, endpoint, get, running, service_config, start_cli, wait_for
 
 from vipose.service.node.cli import main
 from vipose.service.node.config import DEFAULT_CONFIG_TOML, ServiceConfig, parse_config
@@ -22,25 +18,11 @@ from vipose.service.node.config import DEFAULT_CONFIG_TOML, ServiceConfig, parse
 pytestmark = [pytest.mark.timeout(60)]
 
 
-def _start(args: list[str]) -> tuple[subprocess.Popen, list[str]]:
-    env = dict(os.environ, PYOPENGL_PLATFORM="egl")
-    proc = subprocess.Popen([sys.executable, "-m", "vipose.service.node.cli", "start", *args],
-                            stderr=subprocess.PIPE, text=True, env=env)
-    lines: list[str] = []
-
-    def read() -> None:
-        for line in proc.stderr:
-            lines.append(line)
-
-    threading.Thread(target=read, daemon=True).start()
-    return proc, lines
-
-
 @pytest.mark.zenoh
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["TERM", "INT"])
 def test_signal_stops_within_2s_with_code_0(tmp_path, still_model, signum):
     ep = endpoint()
-    proc, lines = _start(["--listen", ep, "--instance", "clitest", "--state-dir",
+    proc, lines = start_cli(["--listen", ep, "--instance", "clitest", "--state-dir",
                           str(tmp_path / "state"), "--model", str(still_model)])
     try:
         wait_for(lambda: any(" ready: " in ln for ln in lines) or proc.poll() is not None, 40,

@@ -18,8 +18,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
-import threading
 import time
 from collections.abc import Iterator
 
@@ -39,6 +37,7 @@ from service_testlib import (
     init_request,
     running,
     service_config,
+    start_cli,
     wait_for,
 )
 
@@ -489,16 +488,7 @@ def test_duplicated_and_reordered_frames(tmp_path, still_model):
 
 
 def _start_cli(args: list[str]) -> tuple[subprocess.Popen, list[str]]:
-    env = dict(os.environ, PYOPENGL_PLATFORM="egl")
-    proc = subprocess.Popen([sys.executable, "-m", "vipose.service.node.cli", "start", *args],
-                            stderr=subprocess.PIPE, text=True, env=env)
-    lines: list[str] = []
-
-    def read() -> None:
-        for line in proc.stderr:
-            lines.append(line)
-
-    threading.Thread(target=read, daemon=True).start()
+    proc, lines = start_cli(args)
     wait_for(lambda: any(" ready: " in ln for ln in lines) or proc.poll() is not None, 45,
              "the service ready", step=0.05)
     assert proc.poll() is None, "".join(lines)
