@@ -2,8 +2,10 @@
 
 After start-up the process holds a few hundred thousand long-lived objects
 (torch, trimesh, pyrender, scipy, the models). Every full (generation 2)
-collection walks all of them: measured 200 ms pauses, five in a 10 s replay,
-each one dropping frames. :func:`settle` collects once and moves everything
+collection walks all of them: in an 8 s, 1-object replay through the service
+(gc callbacks around ``vipose-bench-service``'s ``run_once``) one full
+collection ran on the rig's thread and took 126 ms, three frames' worth; with
+the heap settled the same collection took 1 ms. :func:`settle` collects once and moves everything
 alive into the permanent generation (:func:`gc.freeze`), so later full
 collections only walk what was allocated since. Objects freed by reference
 counting are still freed at once; only cyclic garbage among the frozen objects
