@@ -36,10 +36,16 @@ from vipose.replay.layout import layout_objects
 from vipose.replay.recording import RecordingWriter
 from vipose.replay.scene import build_environment, distractor_box
 from vipose.replay.trajectory import MOTION_PROFILES, random_trajectory
-from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_glb, builtin_model
+from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.geometry import invert
 from vipose.service.vision.meshes import ObjectModel, load_mesh
+from vipose.service.vision.procedural_objects import (
+    expand_object_names,
+    is_named_object,
+    named_glb,
+    named_model,
+)
 from vipose.service.vision.renderer import Light, Renderer
 
 __all__ = ["SceneObject", "SynthConfig", "SynthSummary", "resolve_objects", "synthesize"]
@@ -104,17 +110,19 @@ class SynthSummary:
 
 
 def resolve_objects(names: Sequence[str]) -> list[SceneObject]:
-    """Built-in names or mesh file paths -> scene objects with unique key-safe ids."""
+    """Built-in names, ``procedural:<seed>`` names (or ``procedural:<a>-<b>`` ranges) or
+    mesh file paths -> scene objects with unique key-safe ids (``procedural_<seed>``)."""
     out: list[SceneObject] = []
     seen: set[str] = set()
-    for name in names:
-        if name in BUILTIN_OBJECTS:
-            oid, model, glb = name, builtin_model(name), builtin_glb(name)
+    for name in expand_object_names(list(names)):
+        if is_named_object(name):
+            oid, model, glb = _ID_BAD.sub("_", name), named_model(name), named_glb(name)
         else:
             path = Path(name)
             if not path.is_file():
                 raise ValueError(f"{name!r} is neither a built-in object "
-                                 f"({', '.join(BUILTIN_OBJECTS)}) nor a mesh file")
+                                 f"({', '.join(BUILTIN_OBJECTS)}), procedural:<seed> nor a "
+                                 "mesh file")
             model = load_mesh(path)
             oid = _ID_BAD.sub("_", path.stem)[:48] or "mesh"
             glb = model.mesh.export(file_type="glb")

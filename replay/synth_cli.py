@@ -40,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output MCAP file")
     p.add_argument("--objects", nargs="+", default=list(BUILTIN_OBJECTS),
                    metavar="NAME_OR_MESH_PATH",
-                   help=f"built-in names ({', '.join(BUILTIN_OBJECTS)}) or mesh files "
+                   help=f"built-in names ({', '.join(BUILTIN_OBJECTS)}), procedural objects "
+                   "(procedural:<seed>, or a range procedural:<a>-<b>) or mesh files "
                    "(OBJ, PLY, GLB/GLTF, STL in metres); default: the five built-ins")
     p.add_argument("--seconds", type=float, default=10.0, help="camera seconds (default 10)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

@@ -27,9 +27,15 @@ examples:
   # the shipped lite weights (generic over the five built-in objects), CPU, ~1 h:
   vipose-train --out weights/lite.pt --preset lite --optimizer adam \\
       --synth-recordings 4 --stage1-minutes 40 --stage2-minutes 15
+  # a generic model over 64 procedural objects, for objects it never saw:
+  vipose-train --out generic.pt --objects procedural:0-63 --optimizer adam \
+      --synth-recordings 8 --data-dir data/train_procedural
   # one object, the paper's schedule (long on CPU), from your own recordings:
   vipose-train --out my_part.pt --objects ./my_part.ply --recordings rec1.mcap rec2.mcap
 """
+
+
+_SCENE_OBJECTS = 5
 
 
 class PairStream(IterableDataset):
@@ -62,10 +68,10 @@ class PairStream(IterableDataset):
 
 
 def _models(objects: list[str]):
-    from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_model
     from vipose.service.vision.meshes import load_mesh
+    from vipose.service.vision.procedural_objects import is_named_object, named_model
 
-    return [builtin_model(o) if o in BUILTIN_OBJECTS else load_mesh(o) for o in objects]
+    return [named_model(o) if is_named_object(o) else load_mesh(o) for o in objects]
 
 
 def _pair_sampler(objects: list[str], out_hw: tuple[int, int], seed: int):
@@ -123,7 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="final checkpoint path (.pt)")
     p.add_argument("--preset", choices=("lite", "paper"), default="lite")
     p.add_argument("--objects", nargs="+", default=None, metavar="NAME_OR_MESH",
-                   help="built-in names or mesh files (default: the five built-ins = a model "
+                   help="built-in names, procedural objects (procedural:<seed> or a range "
+                   "procedural:<a>-<b>) or mesh files (default: the five built-ins = a model "
                    "generic over them); one object = a per-object model as the paper")
     p.add_argument("--recordings", nargs="*", default=[], help="vipose MCAP recordings")
     p.add_argument("--synth-recordings", type=int, default=0,
@@ -175,9 +182,10 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     from vipose.service.vision import network as netm
     from vipose.service.vision import training as tr
     from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
+    from vipose.service.vision.procedural_objects import expand_object_names
 
-    objects = list(args.objects or BUILTIN_OBJECTS)
     try:
+        objects = expand_object_names(list(args.objects or BUILTIN_OBJECTS))
         _models(objects)
     except (KeyError, ValueError, OSError) as e:
         print(f"vipose-train: error: {e}", file=sys.stderr)
@@ -228,11 +236,10 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
                          epoch_samples=args.epoch_samples, optimizer=args.optimizer,
                          seed=args.seed, threads=threads, val_every=args.val_every,
                          objects=tuple(objects), recordings=tuple(recordings), command=command)
-    from vipose.service.vision.builtin_objects import builtin_hash
-
-    mesh_id = ("generic:" + ",".join(objects)) if len(objects) > 1 else (
-        builtin_hash(objects[0]) if objects[0] in BUILTIN_OBJECTS else _models(objects)[0]
-        .content_hash)
+    # A generic model names what it was trained on as given (ranges unexpanded); a
+    # per-object model carries its mesh's content hash, as the paper's models are.
+    mesh_id = ("generic:" + ",".join(args.objects or BUILTIN_OBJECTS)) if len(objects) > 1 \
+        else _models(objects)[0].content_hash
     meta: dict[str, Any] = {"object_mesh_hash": mesh_id, "objects": objects,
                             "training_command": command, "train_config": cfg.to_json()}
     report: dict[str, Any] = {"command": command, "device": str(device), "threads": threads,
@@ -303,6 +310,15 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     return 0
 
 
+def scene_objects(objects: list[str], k: int, per_scene: int = _SCENE_OBJECTS) -> list[str]:
+    """The objects of training recording k: all of them if they fit one scene (as the
+    test scenes, at most ``per_scene``), else the next ``per_scene`` in turn, so that
+    every object appears once the recordings have gone round."""
+    if len(objects) <= per_scene:
+        return list(objects)
+    return [objects[(k * per_scene + j) % len(objects)] for j in range(per_scene)]
+
+
 def _synthesize_training_data(args: argparse.Namespace, objects: list[str]) -> list[str]:
     """Training recordings with seeds 1000+ (test recordings use seeds below 1000)."""
     from vipose.replay.synth import SynthConfig, synthesize
@@ -315,10 +331,11 @@ def _synthesize_training_data(args: argparse.Namespace, objects: list[str]) -> l
     for k in range(args.synth_recordings):
         occ, mot = combos[k % len(combos)]
         seed = 1000 + args.seed * 100 + k
+        scene = scene_objects(objects, k)
         p = d / f"train_{seed}_{occ}_{mot}.mcap"
         if not p.exists():
-            log.info("synthesizing %s (%.0f s)", p, args.synth_seconds)
-            synthesize(SynthConfig(objects=tuple(objects), seconds=args.synth_seconds, seed=seed,
+            log.info("synthesizing %s (%.0f s, %s)", p, args.synth_seconds, ", ".join(scene))
+            synthesize(SynthConfig(objects=tuple(scene), seconds=args.synth_seconds, seed=seed,
                                    occlusion=occ, motion=mot), p)
         paths.append(str(p))
     return paths

@@ -292,19 +292,20 @@ def _barcode(draw: ImageDraw.ImageDraw, box: Rect, rng: np.random.Generator) -> 
 def _atlas_for_faces(
     sizes: dict[str, tuple[float, float]], painters: dict[str, Painter], seed: int,
     columns: list[list[str]],
+    px: Callable[[float], int] = _px,
 ) -> tuple[Image.Image, dict[str, Rect]]:
-    """Paint each face at _PX_PER_M and pack them: ``columns`` lists faces stacked
-    top to bottom in each atlas column."""
+    """Paint each face at ``px`` pixels per metre (default _PX_PER_M) and pack them:
+    ``columns`` lists faces stacked top to bottom in each atlas column."""
     rng = np.random.default_rng(seed)
-    col_w = [max(_px(sizes[f][0]) for f in col) for col in columns]
-    col_h = [sum(_px(sizes[f][1]) for f in col) for col in columns]
+    col_w = [max(px(sizes[f][0]) for f in col) for col in columns]
+    col_h = [sum(px(sizes[f][1]) for f in col) for col in columns]
     atlas = Image.new("RGB", (sum(col_w), max(col_h)), (0, 0, 0))
     rects: dict[str, Rect] = {}
     x = 0
     for col, w in zip(columns, col_w, strict=True):
         y = 0
         for face in col:
-            fw, fh = _px(sizes[face][0]), _px(sizes[face][1])
+            fw, fh = px(sizes[face][0]), px(sizes[face][1])
             tile = Image.new("RGB", (fw, fh), (128, 128, 128))
             painters[face](tile, rng)
             atlas.paste(tile, (x, y))
