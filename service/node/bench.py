@@ -142,7 +142,7 @@ def _drive(recording: str, ep: str, speed: float, out: str) -> None:
 
 def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads: int = 1,
              trace: bool = True, frame_queue: int | None = None,
-             state_dir: Path | None = None) -> dict[str, Any]:
+             state_dir: Path | None = None, precision: str | None = None) -> dict[str, Any]:
     """One replay of ``recording`` into a fresh in-process service; the figures.
 
     The service runs in this process (its counters and CPU use are read
@@ -157,7 +157,8 @@ def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads:
     ep = f"tcp/127.0.0.1:{_free_port()}"
     cfg = ServiceConfig(instance="bench", persist=state_dir is not None,
                         state_dir=str(state_dir) if state_dir else None, stats_interval_s=0,
-                        models=ModelsConfig(default=str(model), trace=trace),
+                        models=ModelsConfig(default=str(model), trace=trace,
+                                            precision=precision or ModelsConfig().precision),
                         threads=ThreadsConfig(torch=torch_threads), tracking=tracking)
     svc = Service(cfg, listen=[ep])
     svc.start()
@@ -185,6 +186,7 @@ def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads:
     return {
         "recording": str(recording),
         "trace": trace,
+        "precision": cfg.models.precision,
         "torch_threads": torch_threads,
         "frame_queue": tracking.frame_queue,
         "objects": load["objects"],
@@ -262,6 +264,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--trace", choices=("on", "off", "both"), default="on",
                    help="TorchScript-traced network (models.trace); both: each object "
                         "count off then on, with the ratio")
+    p.add_argument("--precision", choices=("float32", "bfloat16", "auto"), default=None,
+                   help="models.precision (default: the config's)")
     p.add_argument("--frame-queue", type=int, default=None, metavar="N",
                    help="tracking.frame_queue: frames waiting per rig (default: the config's)")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "vipose-bench"),
@@ -289,7 +293,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         pair = []
         for trace in {"on": (True,), "off": (False,), "both": (False, True)}[args.trace]:
             res = run_once(rec, model, speed=args.speed, torch_threads=args.threads,
-                           trace=trace, frame_queue=args.frame_queue)
+                           trace=trace, frame_queue=args.frame_queue,
+                           precision=args.precision)
             res["model"] = str(model)
             results.append(res)
             pair.append(res)

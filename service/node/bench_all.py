@@ -130,7 +130,7 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> di
     }
 
 
-def _predictor(preset: str, device: str):
+def _predictor(preset: str, device: str, precision: str):
     """(NetworkPredictor, model description) for a preset."""
     import torch
 
@@ -148,12 +148,13 @@ def _predictor(preset: str, device: str):
         cfg = network.paper_config() if preset == "paper" else network.lite_config()
         model = network.VIPoseNet(cfg).eval()
         what = "random init (no trained weights of this preset; same compute)"
-    pred = NetworkPredictor(network.fold_batchnorm(model), device=device)
+    pred = NetworkPredictor(network.fold_batchnorm(model), device=device, precision=precision)
     pred.prepare()
     return pred, what
 
 
-def _e2e(preset: str, cache: Path, seconds: float, threads: int) -> dict[str, Any]:
+def _e2e(preset: str, cache: Path, seconds: float, threads: int, precision: str
+         ) -> dict[str, Any]:
     import torch
 
     from vipose.service.vision import network
@@ -170,7 +171,7 @@ def _e2e(preset: str, cache: Path, seconds: float, threads: int) -> dict[str, An
             cfg = network.paper_config() if preset == "paper" else network.lite_config()
             network.save_checkpoint(model, network.VIPoseNet(cfg), {"stage": "bench-random"})
     rec = bench._recording(cache, 1, seconds, 640, 480)
-    r = bench.run_once(rec, model, torch_threads=threads)
+    r = bench.run_once(rec, model, torch_threads=threads, precision=precision)
     return {k: r[k] for k in ("frames_sent", "frames_in", "frames_processed", "frames_dropped",
                               "dropped_by_reason", "frame_to_pose_ms", "cpu_cores")}
 
@@ -179,7 +180,7 @@ def _table(res: dict[str, Any]) -> str:
     lines = [f"vipose-bench: {res['env']['cpu_count']} CPUs, torch {res['env']['torch']} "
              f"({res['env']['threads']} threads), device {res['env']['device']}"]
     for preset, r in res["presets"].items():
-        lines.append(f"\n[{preset}] model: {r['model']}")
+        lines.append(f"\n[{preset}] model: {r['model']}, {r['precision']}")
         head = "objects | " + " | ".join(f"{s:>7}" for s in _STAGES) + \
             " |  step ms |  fps | obj-fps | track obj-fps"
         lines.append(head)
@@ -199,7 +200,19 @@ def _table(res: dict[str, Any]) -> str:
                          f"{e['frames_dropped']} {e['dropped_by_reason'] or ''}; frame-to-pose "
                          f"p50 {f.get('p50')} / p95 {f.get('p95')} / p99 {f.get('p99')} ms; "
                          f"service CPU {e['cpu_cores']} cores")
+    for a, b in _precision_pairs(res["presets"]):
+        ra, rb = res["presets"][a]["offline"], res["presets"][b]["offline"]
+        lines.append(f"\n{b} / {a} step time: " + ", ".join(
+            f"{x['objects']} obj {y['step_ms'] / x['step_ms']:.2f}x (network "
+            f"{y['stages_ms']['network'] / x['stages_ms']['network']:.2f}x)"
+            for x, y in zip(ra, rb, strict=True)))
     return "\n".join(lines)
+
+
+def _precision_pairs(presets: dict[str, Any]) -> list[tuple[str, str]]:
+    """(float32 key, bfloat16 key) of each preset measured both ways."""
+    return [(k, k.replace("float32", "bfloat16")) for k in presets
+            if k.endswith("/float32") and k.replace("float32", "bfloat16") in presets]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -213,6 +226,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1, the service's default)")
     p.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
+    p.add_argument("--precision", choices=("float32", "bfloat16", "auto", "both"),
+                   default=None, help="network precision (default: the service's "
+                   "models.precision); both: float32 then bfloat16, with the ratio")
     p.add_argument("--no-service", action="store_true", help="skip the end-to-end run")
     p.add_argument("--e2e-seconds", type=float, default=8.0,
                    help="length of the end-to-end replay, s")
@@ -256,21 +272,27 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "machine": platform.machine(), "python": platform.python_version()},
         "presets": {},
     }
+    from .config import ModelsConfig
+
     presets = ("lite", "paper") if args.preset == "both" else (args.preset,)
+    precisions = ("float32", "bfloat16") if args.precision == "both" else (
+        args.precision or ModelsConfig().precision,)
+    runs = [(pr, pc) for pr in presets for pc in precisions]
     try:
-        for preset in presets:
-            pred, what = _predictor(preset, device)
+        for preset, precision in runs:
+            pred, what = _predictor(preset, device, precision)
             settle(f"bench {preset}")
-            r: dict[str, Any] = {"model": what, "offline": []}
+            key = preset if len(precisions) == 1 else f"{preset}/{precision}"
+            r: dict[str, Any] = {"model": what, "precision": pred.precision, "offline": []}
             for n in args.objects:
-                print(f"[{preset}] {n} object(s), {args.frames} frames ...", file=sys.stderr,
+                print(f"[{key}] {n} object(s), {args.frames} frames ...", file=sys.stderr,
                       flush=True)
                 r["offline"].append(offline_run(seq, pred, n, args.frames, pub_session))
             if not args.no_service:
-                print(f"[{preset}] end to end through the service ...", file=sys.stderr,
+                print(f"[{key}] end to end through the service ...", file=sys.stderr,
                       flush=True)
-                r["e2e"] = _e2e(preset, cache, args.e2e_seconds, args.threads)
-            res["presets"][preset] = r
+                r["e2e"] = _e2e(preset, cache, args.e2e_seconds, args.threads, precision)
+            res["presets"][key] = r
     finally:
         sub.undeclare()
         sub_session.close()

@@ -30,6 +30,7 @@ except ModuleNotFoundError:  # Python 3.10: the same parser as a package
 from vipose.protocol.errors import ProtocolError
 from vipose.protocol.keys import DEFAULT_PREFIX, is_valid_id, validate_prefix
 from vipose.protocol.session_options import MODES
+from vipose.service.vision.precision import PRECISIONS
 
 __all__ = [
     "DEFAULT_CONFIG_TOML",
@@ -110,6 +111,10 @@ class ModelsConfig:
             same outputs).
         trace: run a frozen TorchScript trace of the network (same outputs; one C++
             call per forward, so Python threads beside it cannot stall it on the GIL).
+        precision: ``float32``, ``bfloat16`` (convolutions and matrix products in
+            bf16 under autocast) or ``auto`` (bfloat16 where it is native: CPUs with
+            AMX, CUDA; else float32). See the README for its measured speed and
+            accuracy.
     """
 
     default: str | None = None
@@ -117,6 +122,12 @@ class ModelsConfig:
     use_imu: bool = True
     fold_batchnorm: bool = True
     trace: bool = True
+    precision: str = "float32"
+
+    def __post_init__(self) -> None:
+        if self.precision not in PRECISIONS:
+            raise ConfigError(f"models.precision: expected one of {PRECISIONS}, "
+                              f"got {self.precision!r}")
 
     @property
     def default_path(self) -> str:
@@ -505,6 +516,7 @@ default = ""               # "" = the shipped weights: <vipose.service>/weights/
 use_imu = true             # fused visual-inertial head; false = visual only
 fold_batchnorm = true      # fold BatchNorm for inference (same outputs, faster)
 trace = true               # TorchScript trace of the network (same outputs; GIL-proof)
+precision = "float32"      # float32, bfloat16 (autocast) or auto (bf16 where native)
 
 [models.named]             # ids an InitRequest.model may name -> checkpoint path
 # lite = "/opt/vipose/lite.pt"

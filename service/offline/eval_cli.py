@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vipose.service.vision.precision import PRECISIONS
+
 log = logging.getLogger("vipose.eval")
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "weights" / "lite.pt"
@@ -49,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "the default model when --model is not given, else --model's visual head)")
     p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     p.add_argument("--threads", type=int, default=2, help="torch threads")
+    p.add_argument("--precision", choices=PRECISIONS, default="float32",
+                   help="network precision, as the service's models.precision (default "
+                   "float32, the service's default); auto = bfloat16 where native (AMX)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--json", metavar="OUT", help="write every figure as JSON ('-' = stdout)")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
@@ -106,8 +111,9 @@ def main(argv: list[str] | None = None) -> int:
                 print("vipose-eval: error: --visual-model has another input size",
                       file=sys.stderr)
                 return 2
-        predictors = {"vipose": NetworkPredictor(model, use_imu=True),
-                      "visual": NetworkPredictor(visual, use_imu=False)}
+        predictors = {"vipose": NetworkPredictor(model, use_imu=True, precision=args.precision),
+                      "visual": NetworkPredictor(visual, use_imu=False,
+                                                 precision=args.precision)}
     total = sum(s.n_frames for s in seqs) * len(args.methods)
     bar = tqdm(total=total, unit="frame", desc="evaluating", disable=args.quiet,
                file=sys.stderr)
@@ -121,6 +127,7 @@ def main(argv: list[str] | None = None) -> int:
            "visual_model": (vpath or args.model) if predictors else None,
            "model_meta": {k: model_meta.get(k) for k in ("preset", "object_mesh_hash",
                                                          "training_command", "stage")},
+           "precision": predictors["vipose"].precision if predictors else None,
            "wall_s": round(time.perf_counter() - t0, 2), "methods": summary}
     print(format_table(summary))
     if args.json:

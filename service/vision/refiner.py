@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from .network import VIPoseNet
+from .precision import resolve_precision
 
 __all__ = ["NetworkPredictor"]
 
@@ -17,6 +18,23 @@ log = logging.getLogger(__name__)
 # A traced forward may differ from the eager one by float rounding only (fused
 # ops, folded constants); anything larger means the trace is wrong.
 _TRACE_TOL = 1e-3
+# bfloat16 keeps 8 bits of mantissa: the forward differs from float32 by ~1e-3 of
+# the normalised outputs; the accuracy that matters is the evaluator's (README).
+_BF16_TOL = 5e-2
+
+class _Autocast(torch.nn.Module):
+    """The model under autocast to bfloat16 (convolutions, matrix products and
+    linear layers in bf16; the rest, and the output, in float32)."""
+
+    def __init__(self, model: VIPoseNet, device_type: str) -> None:
+        super().__init__()
+        self.model = model
+        self.device_type = device_type
+
+    def forward(self, img_t: torch.Tensor, img_r: torch.Tensor,
+                imu: torch.Tensor | None = None) -> torch.Tensor:
+        with torch.autocast(self.device_type, dtype=torch.bfloat16):
+            return self.model(img_t, img_r, imu).float()
 
 
 class NetworkPredictor:
@@ -33,14 +51,22 @@ class NetworkPredictor:
     eager torch takes the GIL back after every op, and each time can wait a
     whole switch interval (5 ms) for a thread that holds it (measured: 6 ms
     alone, 480 ms beside a busy Python thread; traced 4.8 and 23 ms).
+
+    ``precision="bfloat16"`` runs convolutions, matrix products and linear layers
+    in bfloat16 under autocast (``"auto"``: where that is native, see
+    :func:`.precision.fast_bfloat16`); the weights stay float32.
     """
 
     def __init__(self, model: VIPoseNet, use_imu: bool = True,
-                 device: str | torch.device = "cpu", trace: bool = True) -> None:
+                 device: str | torch.device = "cpu", trace: bool = True,
+                 precision: str = "float32") -> None:
         self.model = model.to(device).eval()
         self.use_imu = use_imu
         self.device = torch.device(device)
         self.trace = trace
+        self.precision = resolve_precision(precision, self.device)
+        self._run = (_Autocast(self.model, self.device.type).eval()
+                     if self.precision == "bfloat16" else self.model)
         self._traced: dict[bool, torch.jit.ScriptModule | None] = {}
 
     @property
@@ -71,11 +97,13 @@ class NetworkPredictor:
         try:
             with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # TracerWarnings about constant sizes
-                traced = torch.jit.freeze(torch.jit.trace(self.model, inputs, check_trace=False))
+                traced = torch.jit.freeze(torch.jit.trace(self._run, inputs, check_trace=False))
+                tol = _TRACE_TOL if self.precision == "float32" else _BF16_TOL
                 for n in (1, 2, 3):  # batch sizes other than the traced one too
                     x = tuple(t[:1].expand(n, *t.shape[1:]).contiguous() for t in inputs)
+                    # against the float32 eager forward: a trace in bf16 must stay close
                     err = (traced(*x) - self.model(*x)).abs().max().item()
-                    if not err <= _TRACE_TOL:
+                    if not err <= tol:
                         raise RuntimeError(f"traced output differs by {err:.3g} at batch {n}")
         except Exception as e:  # tracing is an optimisation: never fatal
             log.warning("network trace failed (%s); using the eager forward", e)
@@ -85,13 +113,13 @@ class NetworkPredictor:
     def _forward(self, a: torch.Tensor, b: torch.Tensor, m: torch.Tensor | None
                  ) -> torch.Tensor:
         if not self.trace:
-            return self.model(a, b, m)
+            return self._run(a, b, m)
         with_imu = m is not None
         if with_imu not in self._traced:
             self._traced[with_imu] = self._make_trace(with_imu)
         f = self._traced[with_imu]
         if f is None:
-            return self.model(a, b, m)
+            return self._run(a, b, m)
         return f(a, b, m) if with_imu else f(a, b)
 
     def __call__(self, img_t: np.ndarray, img_r: np.ndarray, imu: np.ndarray | None

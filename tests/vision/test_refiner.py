@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from vipose.service.vision import network
+from vipose.service.vision.precision import fast_bfloat16, resolve_precision
 from vipose.service.vision.refiner import NetworkPredictor
 
 
@@ -58,3 +59,40 @@ def test_a_trace_that_fails_falls_back_to_eager(model, monkeypatch, caplog):
     out = p(img, ren, imu)
     assert not p.traced and "eager forward" in caplog.text
     np.testing.assert_allclose(out, NetworkPredictor(model, trace=False)(img, ren, imu))
+
+
+@pytest.mark.parametrize("trace", [True, False])
+def test_bfloat16_stays_close_to_float32(model, trace):
+    f32 = NetworkPredictor(model, trace=False)
+    bf16 = NetworkPredictor(model, trace=trace, precision="bfloat16")
+    assert bf16.precision == "bfloat16"
+    img, ren, imu = _inputs(model.cfg, 3, seed=5)
+    a, b = f32(img, ren, imu), bf16(img, ren, imu)
+    assert b.dtype == np.float64 and b.shape == (3, 6)
+    scale = np.abs(a).max()
+    assert scale > 0
+    # bf16 keeps 8 mantissa bits: close, but not equal (the autocast did run)
+    assert 0 < np.abs(b - a).max() <= 0.05 * scale + 1e-4
+
+
+def test_precision_names():
+    assert resolve_precision("float32") == "float32"
+    assert resolve_precision("bfloat16") == "bfloat16"
+    assert resolve_precision("auto") == ("bfloat16" if fast_bfloat16("cpu") else "float32")
+    assert resolve_precision("auto", "meta") == "float32"  # nothing native there
+    with pytest.raises(ValueError, match="precision must be one of"):
+        resolve_precision("float16")
+    with pytest.raises(ValueError, match="precision must be one of"):
+        NetworkPredictor(network.VIPoseNet(network.lite_config(in_h=48, in_w=64)),
+                         precision="half")
+
+
+def test_the_evaluator_defaults_to_the_service_precision():
+    from vipose.service.node.config import ConfigError, ModelsConfig, parse_config
+    from vipose.service.offline.eval_cli import build_parser
+
+    args = build_parser().parse_args(["x.mcap"])
+    assert args.precision == ModelsConfig().precision
+    assert parse_config({"models": {"precision": "auto"}}).models.precision == "auto"
+    with pytest.raises(ConfigError, match="models.precision"):
+        parse_config({"models": {"precision": "fp8"}})
