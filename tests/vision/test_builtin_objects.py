@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -33,11 +32,6 @@ def _pose(rotvec=(0.0, 0.0, 0.0), z: float = 0.5) -> np.ndarray:
     T[:3, 3] = (0.0, 0.0, z)
     return T
 
-
-@pytest.fixture(scope="module")
-def renderer() -> Iterator[Renderer]:
-    with Renderer() as r:
-        yield r
 
 
 def test_the_paper_five() -> None:

@@ -14,17 +14,11 @@ from vipose.service.vision.geometry import apply_relative, pose_distance, relati
 from vipose.service.vision.imu_window import gravity_aligned, imu_window
 from vipose.service.vision.pairs import DEFAULT_INTRINSICS, PairSampler, augment
 from vipose.service.vision.recorded_pairs import RecordedPairs
-from vipose.service.vision.renderer import Renderer
 
 pytestmark = pytest.mark.render
 
 HW = (120, 160)
 
-
-@pytest.fixture(scope="module")
-def renderer():
-    with Renderer() as r:
-        yield r
 
 
 @pytest.fixture(scope="module")

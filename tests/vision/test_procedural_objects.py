@@ -3,15 +3,13 @@ use by vipose-synth and vipose-train."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
-import cv2
 import numpy as np
 import pytest
 
 from vipose.service.offline.train_cli import main as train_main
 from vipose.service.offline.train_cli import scene_objects
 from vipose.service.vision.builtin_objects import builtin_model
+from vipose.service.vision.geometry import axis_angle_to_matrix, make_pose
 from vipose.service.vision.meshes import load_mesh
 from vipose.service.vision.network import load_checkpoint
 from vipose.service.vision.procedural_objects import (
@@ -34,16 +32,7 @@ SEEDS = range(30)
 
 
 def _pose(rotvec, z: float = 0.45) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(np.asarray(rotvec, dtype=np.float64))[0]
-    T[:3, 3] = (0.0, 0.0, z)
-    return T
-
-
-@pytest.fixture(scope="module")
-def renderer() -> Iterator[Renderer]:
-    with Renderer() as r:
-        yield r
+    return make_pose(axis_angle_to_matrix(np.asarray(rotvec, float)), np.array([0.0, 0.0, z]))
 
 
 def test_same_seed_same_bytes_other_seed_other_object() -> None:

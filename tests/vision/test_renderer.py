@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import resource
 import threading
-from collections.abc import Iterator
 
 import cv2
 import numpy as np
@@ -38,11 +37,6 @@ def _project(points: np.ndarray, T: np.ndarray, K: np.ndarray = K) -> np.ndarray
     uv = cam @ K.T
     return uv[:, :2] / uv[:, 2:]
 
-
-@pytest.fixture(scope="module")
-def renderer() -> Iterator[Renderer]:
-    with Renderer() as r:
-        yield r
 
 
 @pytest.fixture(scope="module")
