@@ -33,6 +33,19 @@ def test_bench_reports_every_stage_for_each_object_count(tmp_path, capsys):
     assert "[lite] model:" in table and "obj-fps" in table
 
 
+def test_bench_precision_both_measures_each_and_the_ratio(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    rc = bench_all.main(["--preset", "lite", "--objects", "1", "--frames", "2",
+                         "--precision", "both", "--no-service",
+                         "--cache", str(tmp_path / "cache"), "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert sorted(res["presets"]) == ["lite/bfloat16", "lite/float32"]
+    assert res["presets"]["lite/bfloat16"]["precision"] == "bfloat16"
+    assert res["presets"]["lite/float32"]["precision"] == "float32"
+    assert "bfloat16 / lite/float32 step time: 1 obj" in capsys.readouterr().out
+
+
 def test_bench_refuses_bad_arguments():
     with pytest.raises(SystemExit) as e:
         bench_all.main(["--objects", "0"])
