@@ -13,7 +13,10 @@ load average is recorded before and after: on a shared 2-core machine other
 jobs can slow 2-thread torch down by 10x or more (OpenMP threads spin-waiting
 on each other), so a run under load is not a measurement of the network.
 
-Usage: ``vipose-bench-network [--json OUT] [--threads 2] [--batch 1 5]``
+``--profile`` adds a torch.profiler breakdown of a fused batch-1 forward, in
+float32 and in bfloat16 (autocast), per preset: the top ops by self time.
+
+Usage: ``vipose-bench-network [--json OUT] [--threads 2] [--batch 1 5] [--profile]``
 (or ``python -m vipose.service.vision.bench_network``).
 """
 
@@ -158,6 +161,50 @@ def bench_preset(
     return out
 
 
+def profile_forward(name: str, device: torch.device, precision: str, reps: int = 10,
+                    top: int = 12) -> list[dict[str, Any]]:
+    """Where a fused batch-1 forward of the BN-folded inference model spends its time:
+    torch.profiler over ``reps`` forwards, ops grouped by name and input shapes
+    (which names the layer: a conv's input shape is its place in the net), the
+    ``top`` by self time, in ms per forward. ``precision``: float32 or bfloat16
+    (autocast, as :class:`~vipose.service.vision.refiner.NetworkPredictor`)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cfg = _PRESETS[name]()
+    torch.manual_seed(0)
+    model = fold_batchnorm(VIPoseNet(cfg).to(device).eval())
+    img_t, img_r, imu, _ = _inputs(cfg, 1, device)
+
+    def fwd() -> object:
+        with torch.autocast(device.type, dtype=torch.bfloat16,
+                            enabled=precision == "bfloat16"):
+            return model(img_t, img_r, imu)
+
+    with torch.inference_mode():
+        for _ in range(3):
+            fwd()
+        _sync(device)
+        with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+            for _ in range(reps):
+                fwd()
+            _sync(device)
+    rows = sorted(prof.key_averages(group_by_input_shape=True),
+                  key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in rows) / reps / 1e3
+    out = [{"op": e.key, "input_shapes": str(e.input_shapes)[:80],
+            "self_ms": round(e.self_cpu_time_total / reps / 1e3, 3),
+            "share": round(e.self_cpu_time_total / reps / 1e3 / total, 3)} for e in rows[:top]]
+    return [{"op": "(all ops)", "input_shapes": "", "self_ms": round(total, 3), "share": 1.0},
+            *out]
+
+
+def _print_profile(name: str, precision: str, rows: list[dict[str, Any]]) -> None:
+    print(f"\n== profile: {name}, {precision}, fused forward, batch 1 (self time per forward)")
+    for r in rows:
+        print(f"{r['self_ms']:8.2f} ms {100 * r['share']:5.1f} %  {r['op']:<28} "
+              f"{r['input_shapes']}")
+
+
 def _print_result(r: dict[str, Any]) -> None:
     p = r["params"]
     print(
@@ -195,6 +242,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--train-batch", type=int, default=8)
     ap.add_argument("--train-reps", type=int, default=5, help="timed training steps; 0 = skip")
+    ap.add_argument("--profile", action="store_true",
+                    help="also profile a fused batch-1 forward per preset, float32 and "
+                    "bfloat16 (top ops by self time: what limits the next step)")
     ap.add_argument(
         "--device",
         choices=("auto", "cpu", "cuda"),
@@ -239,6 +289,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 name, dev, args.batch, args.reps, args.warmup, args.train_batch, args.train_reps
             )
             _print_result(r)
+            if args.profile:
+                r["profile"] = {}
+                for precision in ("float32", "bfloat16"):
+                    rows = profile_forward(name, dev, precision, reps=max(3, args.reps // 2))
+                    _print_profile(name, precision, rows)
+                    r["profile"][precision] = rows
             results.append(r)
     env["loadavg_after"] = round(os.getloadavg()[0], 2)
     print(f"\nload average after: {env['loadavg_after']}")
