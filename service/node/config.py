@@ -111,8 +111,8 @@ class ModelsConfig:
             same outputs).
         trace: run a frozen TorchScript trace of the network (same outputs; one C++
             call per forward, so Python threads beside it cannot stall it on the GIL).
-        precision: ``float32``, ``bfloat16`` (convolutions and matrix products in
-            bf16 under autocast) or ``auto`` (bfloat16 where it is native: CPUs with
+        precision: ``float32``, ``bfloat16`` (the visual branch's convolutions and
+            correlation in bf16, under autocast) or ``auto`` (bf16 where native: CPUs with
             AMX, CUDA; else float32). See the README for its measured speed and
             accuracy.
     """

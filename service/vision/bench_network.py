@@ -166,19 +166,20 @@ def profile_forward(name: str, device: torch.device, precision: str, reps: int =
     """Where a fused batch-1 forward of the BN-folded inference model spends its time:
     torch.profiler over ``reps`` forwards, ops grouped by name and input shapes
     (which names the layer: a conv's input shape is its place in the net), the
-    ``top`` by self time, in ms per forward. ``precision``: float32 or bfloat16
-    (autocast, as :class:`~vipose.service.vision.refiner.NetworkPredictor`)."""
+    ``top`` by self time, in ms per forward. ``precision``: float32 or bfloat16,
+    the eager module of :class:`~vipose.service.vision.refiner.NetworkPredictor`."""
     from torch.profiler import ProfilerActivity, profile
+
+    from vipose.service.vision.refiner import NetworkPredictor
 
     cfg = _PRESETS[name]()
     torch.manual_seed(0)
-    model = fold_batchnorm(VIPoseNet(cfg).to(device).eval())
+    module = NetworkPredictor(fold_batchnorm(VIPoseNet(cfg).eval()), device=device,
+                              trace=False, precision=precision).module
     img_t, img_r, imu, _ = _inputs(cfg, 1, device)
 
     def fwd() -> object:
-        with torch.autocast(device.type, dtype=torch.bfloat16,
-                            enabled=precision == "bfloat16"):
-            return model(img_t, img_r, imu)
+        return module(img_t, img_r, imu)
 
     with torch.inference_mode():
         for _ in range(3):

@@ -549,15 +549,21 @@ class VIPoseNet(nn.Module):
                 f"images must be (B, {expect[0]}, {expect[1]}, {expect[2]}), "
                 f"got {tuple(img_t.shape)} and {tuple(img_r.shape)}"
             )
-        feat = self.visual(img_t, img_r)
+        if imu is not None and tuple(imu.shape) != (img_t.shape[0], 6, cfg.imu_len):
+            raise ValueError(
+                f"imu must be (B, 6, {cfg.imu_len}) with B={img_t.shape[0]}, "
+                f"got {tuple(imu.shape)}"
+            )
+        return self.from_features(self.visual(img_t, img_r), imu)
+
+    def from_features(self, feat: Tensor, imu: Tensor | None = None) -> Tensor:
+        """The rest of :meth:`forward` after the visual branch: ``feat`` is its
+        ``(B, visual_dim)`` output; inertial branch and head, output in metres /
+        radians. (Split so that the visual branch alone can run in another
+        precision: :class:`~vipose.service.vision.refiner.NetworkPredictor`.)"""
         if imu is None:
             out = self.head_visual(feat)
         else:
-            if tuple(imu.shape) != (img_t.shape[0], 6, cfg.imu_len):
-                raise ValueError(
-                    f"imu must be (B, 6, {cfg.imu_len}) with B={img_t.shape[0]}, "
-                    f"got {tuple(imu.shape)}"
-                )
             out = self.head_fused(torch.cat([feat, self.inertial(imu)], dim=1))
         return out * self.out_scale
 

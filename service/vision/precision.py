@@ -7,8 +7,8 @@ from typing import Any
 
 __all__ = ["PRECISIONS", "fast_bfloat16", "resolve_precision"]
 
-#: ``float32``; ``bfloat16`` (autocast: convolutions, matrix products and linear
-#: layers in bf16); ``auto``: bfloat16 where it is native, else float32.
+#: ``float32``; ``bfloat16`` (autocast over the visual branch: its convolutions and
+#: correlation product in bf16); ``auto``: bfloat16 where it is native, else float32.
 PRECISIONS = ("float32", "bfloat16", "auto")
 
 

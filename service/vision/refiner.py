@@ -23,8 +23,10 @@ _TRACE_TOL = 1e-3
 _BF16_TOL = 5e-2
 
 class _Autocast(torch.nn.Module):
-    """The model under autocast to bfloat16 (convolutions, matrix products and
-    linear layers in bf16; the rest, and the output, in float32)."""
+    """The model with its visual branch under autocast to bfloat16 (its
+    convolutions and the correlation's matrix product in bf16: nearly all of the
+    compute); the inertial branch and the heads stay float32, which keeps the
+    output closer to float32's (measured: README, "precision")."""
 
     def __init__(self, model: VIPoseNet, device_type: str) -> None:
         super().__init__()
@@ -34,7 +36,8 @@ class _Autocast(torch.nn.Module):
     def forward(self, img_t: torch.Tensor, img_r: torch.Tensor,
                 imu: torch.Tensor | None = None) -> torch.Tensor:
         with torch.autocast(self.device_type, dtype=torch.bfloat16):
-            return self.model(img_t, img_r, imu).float()
+            feat = self.model.visual(img_t, img_r)
+        return self.model.from_features(feat.float(), imu)
 
 
 class NetworkPredictor:
@@ -52,7 +55,7 @@ class NetworkPredictor:
     whole switch interval (5 ms) for a thread that holds it (measured: 6 ms
     alone, 480 ms beside a busy Python thread; traced 4.8 and 23 ms).
 
-    ``precision="bfloat16"`` runs convolutions, matrix products and linear layers
+    ``precision="bfloat16"`` runs the visual branch (convolutions, correlation)
     in bfloat16 under autocast (``"auto"``: where that is native, see
     :func:`.precision.fast_bfloat16`); the weights stay float32.
     """
@@ -74,6 +77,12 @@ class NetworkPredictor:
         """Whether the head in use runs traced (False before :meth:`prepare` or the
         first call, or when tracing failed)."""
         return self._traced.get(self.use_imu) is not None
+
+    @property
+    def module(self) -> torch.nn.Module:
+        """The eager module a forward runs (the model, or it under the bf16 autocast
+        of the visual branch): what the trace is made of."""
+        return self._run
 
     @property
     def input_hw(self) -> tuple[int, int]:
