@@ -63,7 +63,10 @@ class NetworkPredictor:
     def __init__(self, model: VIPoseNet, use_imu: bool = True,
                  device: str | torch.device = "cpu", trace: bool = True,
                  precision: str = "float32") -> None:
-        self.model = model.to(device).eval()
+        # channels-last weights: the camera crops arrive as NHWC arrays (permuted
+        # to NCHW views with channels-last strides), and oneDNN's convolutions run
+        # channels-last without reordering every layer's input (measured: README).
+        self.model = model.to(device).eval().to(memory_format=torch.channels_last)
         self.use_imu = use_imu
         self.device = torch.device(device)
         self.trace = trace
