@@ -16,7 +16,11 @@ on each other), so a run under load is not a measurement of the network.
 ``--profile`` adds a torch.profiler breakdown of a fused batch-1 forward, in
 float32 and in bfloat16 (autocast), per preset: the top ops by self time.
 
-Usage: ``vipose-bench-network [--json OUT] [--threads 2] [--batch 1 5] [--profile]``
+``--predictor`` times the tracker's own forward (numpy in, traced) in float32
+and bfloat16, with channels-last and contiguous weights, interleaved.
+
+Usage: ``vipose-bench-network [--json OUT] [--threads 2] [--batch 1 5] [--profile]
+[--predictor]``
 (or ``python -m vipose.service.vision.bench_network``).
 """
 
@@ -199,6 +203,47 @@ def profile_forward(name: str, device: torch.device, precision: str, reps: int =
             *out]
 
 
+def bench_predictor(name: str, device: torch.device, batches: Sequence[int], reps: int,
+                    warmup: int) -> dict[str, dict[str, float]]:
+    """The tracker's forward (:class:`~vipose.service.vision.refiner.NetworkPredictor`:
+    numpy crops in, BN folded, traced) in float32 and bfloat16, each with the
+    weights channels-last (what it uses) and contiguous (before that change),
+    interleaved rep by rep so that a change in the machine's speed hits all four
+    alike. Median ms per forward, fused head, per batch size."""
+    import numpy as np
+
+    from vipose.service.vision.refiner import NetworkPredictor
+
+    cfg = _PRESETS[name]()
+    out: dict[str, dict[str, float]] = {}
+    for b in batches:
+        rng = np.random.default_rng(b)
+        img = rng.integers(0, 256, (b, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
+        ren = rng.integers(0, 256, (b, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
+        imu = rng.standard_normal((b, 6, cfg.imu_len)).astype(np.float32)
+        preds = {}
+        for precision in ("float32", "bfloat16"):
+            for layout in ("contiguous", "channels_last"):
+                torch.manual_seed(0)
+                p = NetworkPredictor(fold_batchnorm(VIPoseNet(cfg).eval()), device=device,
+                                     precision=precision)
+                if layout == "contiguous":
+                    p.model.to(memory_format=torch.contiguous_format)
+                p.prepare()
+                for _ in range(warmup):
+                    p(img, ren, imu)
+                preds[f"{precision}/{layout}"] = p
+        times: dict[str, list[float]] = {k: [] for k in preds}
+        for _ in range(reps):
+            for k, p in preds.items():
+                t0 = time.perf_counter()
+                p(img, ren, imu)
+                _sync(device)
+                times[k].append((time.perf_counter() - t0) * 1e3)
+        out[f"b{b}"] = {k: round(statistics.median(v), 3) for k, v in times.items()}
+    return out
+
+
 def _print_profile(name: str, precision: str, rows: list[dict[str, Any]]) -> None:
     print(f"\n== profile: {name}, {precision}, fused forward, batch 1 (self time per forward)")
     for r in rows:
@@ -243,6 +288,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--train-batch", type=int, default=8)
     ap.add_argument("--train-reps", type=int, default=5, help="timed training steps; 0 = skip")
+    ap.add_argument("--predictor", action="store_true",
+                    help="also time the tracker's traced forward: float32 / bfloat16 x "
+                    "contiguous / channels-last weights, interleaved, with ratios")
     ap.add_argument("--profile", action="store_true",
                     help="also profile a fused batch-1 forward per preset, float32 and "
                     "bfloat16 (top ops by self time: what limits the next step)")
@@ -290,6 +338,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 name, dev, args.batch, args.reps, args.warmup, args.train_batch, args.train_reps
             )
             _print_result(r)
+            if args.predictor:
+                r["predictor"] = bench_predictor(name, dev, args.batch, args.reps, args.warmup)
+                for bk, row in r["predictor"].items():
+                    base = row["float32/contiguous"]
+                    print(f"predictor {bk}: " + ", ".join(
+                        f"{k} {v:.2f} ms ({v / base:.2f}x)" for k, v in row.items()))
             if args.profile:
                 r["profile"] = {}
                 for precision in ("float32", "bfloat16"):
