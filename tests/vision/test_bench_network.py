@@ -1,0 +1,26 @@
+"""vipose-bench-network runs and reports every figure it promises (no timing
+assertions: figures depend on the machine)."""
+
+from __future__ import annotations
+
+import json
+
+from vipose.service.vision import bench_network
+
+
+def test_network_bench_with_predictor_and_profile(tmp_path, capsys):
+    out = tmp_path / "net.json"
+    rc = bench_network.main(["--presets", "lite", "--batch", "1", "--reps", "1", "--warmup",
+                             "0", "--train-reps", "0", "--threads", "1", "--predictor",
+                             "--profile", "--json", str(out)])
+    assert rc == 0
+    (r,) = json.loads(out.read_text())["results"]
+    assert set(r["predictor"]["b1"]) == {"float32/contiguous", "float32/channels_last",
+                                         "bfloat16/contiguous", "bfloat16/channels_last"}
+    assert all(v > 0 for v in r["predictor"]["b1"].values())
+    for precision in ("float32", "bfloat16"):
+        rows = r["profile"][precision]
+        assert rows[0]["op"] == "(all ops)" and rows[0]["self_ms"] > 0
+        assert any("convolution" in row["op"] for row in rows[1:])
+    text = capsys.readouterr().out
+    assert "predictor b1:" in text and "== profile: lite, bfloat16" in text
