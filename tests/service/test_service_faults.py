@@ -219,6 +219,9 @@ def test_rig_stops_and_comes_back(tmp_path, still_model):
         wait_poses(poses, 3, 10, "poses")
         assert pose_status(s, "rig0", "box").status == "tracking"
         assert list_statuses(s, "rig0") == {"box": "tracking"}
+        # From here on. (The rig's very first frame may beat its first camera info:
+        # two keys, no order between them; that drop is right, and not this test's.)
+        c0 = svc.stats_snapshot().counters
 
         rig.stop()  # the rig goes away mid-stream
 
@@ -253,7 +256,8 @@ def test_rig_stops_and_comes_back(tmp_path, still_model):
         assert stamps[n_before] > last.stamp_ns
         c = svc.stats_snapshot().counters
         for bad in ("out_of_order", "error", "decode", "no_camera_info"):
-            assert c.get(f"frames_dropped_{bad}--rig0", 0) == 0, bad
+            key = f"frames_dropped_{bad}--rig0"
+            assert c.get(key, 0) == c0.get(key, 0), bad
         assert c.get("clock_resets", 0) == 0
 
 
