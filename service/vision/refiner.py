@@ -18,9 +18,11 @@ log = logging.getLogger(__name__)
 # A traced forward may differ from the eager one by float rounding only (fused
 # ops, folded constants); anything larger means the trace is wrong.
 _TRACE_TOL = 1e-3
-# bfloat16 keeps 8 bits of mantissa: the forward differs from float32 by ~1e-3 of
-# the normalised outputs; the accuracy that matters is the evaluator's (README).
+# bfloat16 keeps 8 bits of mantissa: on the trace's random inputs the output
+# (metres, radians) differs from float32's by ~1e-3; this bound only catches a
+# broken trace. The accuracy that matters is the evaluator's (README).
 _BF16_TOL = 5e-2
+
 
 class _Autocast(torch.nn.Module):
     """The model with its visual branch under autocast to bfloat16 (its
