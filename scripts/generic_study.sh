@@ -1,15 +1,17 @@
 #!/usr/bin/env bash
 # Generic vs per-object models (issue 4, "beyond the paper"): trains, if missing,
-#   - a per-object model of cracker_box (the paper's way), and
-#   - a generic model over 64 procedural objects (procedural:0-63, no built-in),
-# with the same budget (80k stage-1 pairs, 35k stage-2 pairs, lite preset, CPU),
+#   - a per-object model of cracker_box (the paper's way),
+#   - a generic model over 64 procedural objects (procedural:0-63, no built-in), and
+#   - a generic model over those and four built-ins (sugar_box held out, unseen),
+# all with the same budget (80k stage-1 pairs, 35k stage-2 pairs, lite preset, CPU),
 # then evaluates them and the shipped lite weights (generic over the five built-ins)
 # with vipose-eval on three fixed test sets that no training run saw (seeds < 1000):
 #   builtin        the five built-ins        data/test/test_heavy_{calm,aggressive}.mcap
 #   proc_seen      procedural:0-4 (in the generic model's training set)
 #   proc_unseen    procedural:900-904 (in no training set)
-# Output: a table on stdout and out/study/study.json. Training takes ~1 h per model
-# on 2 cores (both at once: ~1.5 h); the evaluations ~10 min.
+# Output: a table on stdout and out/study/study.json. Training takes 25-55 min per
+# model on 2 cores (synthesis of the training recordings included); the
+# evaluations ~3 min on an idle machine.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
@@ -26,6 +28,8 @@ train() {  # name data-dir synth-recordings objects...
 }
 train per_object_cracker_box data/train_cracker_box 4 cracker_box
 train generic_procedural data/train_procedural 8 procedural:0-63
+train generic_holdout_sugar_box data/train_holdout 8 cracker_box tomato_soup_can \
+  mustard_bottle large_clamp procedural:0-63
 synth() {  # out seed motion objects...
   local out=$1 seed=$2 motion=$3; shift 3
   [ -f "$out" ] || .venv/bin/vipose-synth --out "$out" --seed "$seed" --occlusion heavy \
@@ -48,6 +52,7 @@ declare -A MODELS=(
   [shipped_generic5]=service/weights/lite.pt
   [per_object_cracker_box]=$OUT/per_object_cracker_box.pt
   [generic_procedural]=$OUT/generic_procedural.pt
+  [generic_holdout_sugar_box]=$OUT/generic_holdout_sugar_box.pt
 )
 for m in "${!MODELS[@]}"; do
   for s in builtin proc_seen proc_unseen; do
