@@ -35,6 +35,8 @@ from typing import Any
 
 import numpy as np
 
+from vipose.service.vision.precision import PRECISIONS
+
 __all__ = ["main", "run_once"]
 
 
@@ -264,7 +266,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--trace", choices=("on", "off", "both"), default="on",
                    help="TorchScript-traced network (models.trace); both: each object "
                         "count off then on, with the ratio")
-    p.add_argument("--precision", choices=("float32", "bfloat16", "auto"), default=None,
+    p.add_argument("--precision", choices=PRECISIONS, default=None,
                    help="models.precision (default: the config's)")
     p.add_argument("--frame-queue", type=int, default=None, metavar="N",
                    help="tracking.frame_queue: frames waiting per rig (default: the config's)")

@@ -41,6 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from vipose.service.vision.precision import PRECISIONS
+
 __all__ = ["main", "offline_run"]
 
 _STAGES = ("decode", "imu", "render", "crop", "network", "update", "encode", "publish")
@@ -226,7 +228,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1, the service's default)")
     p.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
-    p.add_argument("--precision", choices=("float32", "bfloat16", "auto", "both"),
+    p.add_argument("--precision", choices=(*PRECISIONS, "both"),
                    default=None, help="network precision (default: the service's "
                    "models.precision); both: float32 then bfloat16, with the ratio")
     p.add_argument("--no-service", action="store_true", help="skip the end-to-end run")

@@ -28,7 +28,7 @@ examples:
   vipose-train --out weights/lite.pt --preset lite --optimizer adam \\
       --synth-recordings 4 --stage1-minutes 40 --stage2-minutes 15
   # a generic model over 64 procedural objects, for objects it never saw:
-  vipose-train --out generic.pt --objects procedural:0-63 --optimizer adam \
+  vipose-train --out generic.pt --objects procedural:0-63 --optimizer adam \\
       --synth-recordings 8 --data-dir data/train_procedural
   # one object, the paper's schedule (long on CPU), from your own recordings:
   vipose-train --out my_part.pt --objects ./my_part.ply --recordings rec1.mcap rec2.mcap
