@@ -319,11 +319,12 @@ def _atlas_for_faces(
 
 
 def _box_object(
-    size: tuple[float, float, float], painters: dict[str, Painter], seed: int
+    size: tuple[float, float, float], painters: dict[str, Painter], seed: int,
+    px: Callable[[float], int] = _px,
 ) -> trimesh.Trimesh:
     sizes = _box_face_sizes(size)
     atlas, rects = _atlas_for_faces(
-        sizes, painters, seed, [["front", "top"], ["back", "bottom"], ["right"], ["left"]]
+        sizes, painters, seed, [["front", "top"], ["back", "bottom"], ["right"], ["left"]], px
     )
     half = np.asarray(size) / 2
     v, f, uv = _box_part(tuple(-half), tuple(half), rects, atlas.size)

@@ -186,13 +186,8 @@ def _tile(size: tuple[int, int], rng: np.random.Generator) -> Image.Image:
 def _box(rng: np.random.Generator) -> trimesh.Trimesh:
     size = tuple(float(s) for s in rng.uniform([0.05, 0.03, 0.02], [0.22, 0.22, 0.12]))
     size = tuple(rng.permutation(size))
-    sizes = kit._box_face_sizes(size)
-    atlas, rects = kit._atlas_for_faces(
-        sizes, {face: _paint for face in sizes}, int(rng.integers(2**31)),
-        [["front", "top"], ["back", "bottom"], ["right"], ["left"]], px=_px)
-    half = np.asarray(size) / 2
-    v, f, uv = kit._box_part(tuple(-half), tuple(half), rects, atlas.size)
-    return kit._textured(v, f, uv, atlas)
+    return kit._box_object(size, dict.fromkeys(kit._BOX_FACES, _paint),
+                           int(rng.integers(2**31)), px=_px)
 
 
 def _revolved(rng: np.random.Generator) -> trimesh.Trimesh:
