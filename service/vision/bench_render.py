@@ -20,6 +20,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from .builtin_objects import BUILTIN_OBJECTS, builtin_model
+from .camera import Intrinsics, crop_intrinsics, enlarged_box
 from .renderer import Renderer
 
 # VIPose's camera: 640x480; fx = fy = 600 is close to the YCB-Video cameras.
@@ -49,6 +50,21 @@ def scene(n_objects: int) -> list[tuple[object, np.ndarray]]:
         T[:3, 3] = (x, 0.02 * (i % 2), 0.6 + 0.05 * i)
         objects.append((builtin_model(name), T))
     return objects
+
+
+def crop_views(n_objects: int, width: int, height: int
+               ) -> list[tuple[object, np.ndarray, np.ndarray]]:
+    """The tracker's renders for :func:`scene`'s objects (5 at most, repeated beyond):
+    (model, T_co, K of the object's enlarged crop window at width x height)."""
+    intr = Intrinsics(width=640, height=480, fx=FRAME_K[0, 0], fy=FRAME_K[1, 1],
+                      cx=FRAME_K[0, 2], cy=FRAME_K[1, 2])
+    objects = scene(min(n_objects, len(BUILTIN_OBJECTS)))
+    views = []
+    for i in range(n_objects):
+        model, T = objects[i % len(objects)]
+        box = enlarged_box(intr, T, model.bbox_corners, model.centre, 1.4)
+        views.append((model, T, crop_intrinsics(intr, box, width, height).K))
+    return views
 
 
 def time_calls(fn: Callable[[], object], repeats: int, warmup: int) -> np.ndarray:
@@ -86,6 +102,7 @@ def run(repeats: int, warmup: int) -> tuple[list[dict], dict]:
                             "p90_ms": float(np.percentile(ms, 90)),
                             "repeats": repeats,
                         })
+        rows.extend(_crop_rows(renderer, repeats, warmup))
     meta = {
         "gl": info, "python": sys.version.split()[0], "machine": platform.machine(),
         "cpus": os.cpu_count(), "faces": {m.name: m.n_faces for m, _ in scene(5)},
@@ -93,15 +110,45 @@ def run(repeats: int, warmup: int) -> tuple[list[dict], dict]:
     return rows, meta
 
 
+def _crop_rows(renderer: Renderer, repeats: int, warmup: int) -> list[dict]:
+    """The tracker's per-object crops: one ``render`` per crop against one
+    ``render_crops`` pass, timed in alternating blocks so drift hits both alike."""
+    rows = []
+    for width, height, _ in SIZES[1:]:
+        for n in (1, 5, 8):
+            views = crop_views(n, width, height)
+            calls = {
+                "render x N": lambda v=views, w=width, h=height: [
+                    renderer.render([(m, T)], Kc, w, h).rgb for m, T, Kc in v],
+                "render_crops": lambda v=views, w=width, h=height: renderer.render_crops(v, w, h),
+            }
+            times: dict[str, list[np.ndarray]] = {k: [] for k in calls}
+            block = max(1, repeats // 5)
+            for _ in range(0, repeats, block):
+                for mode, fn in calls.items():
+                    times[mode].append(time_calls(fn, block, warmup))
+            per_crop = float(np.median(np.concatenate(times["render x N"])))
+            for mode, blocks in times.items():
+                ms = np.concatenate(blocks)
+                rows.append({
+                    "size": f"{width}x{height}", "kind": "crops", "objects": n, "mode": mode,
+                    "visibility": False, "median_ms": float(np.median(ms)),
+                    "p90_ms": float(np.percentile(ms, 90)), "repeats": len(ms),
+                    "ratio": float(np.median(ms)) / per_crop,
+                })
+    return rows
+
+
 def format_table(rows: Sequence[dict]) -> str:
     header = f"{'size':>8} {'kind':>5} {'obj':>3} {'mode':>12} {'vis':>3} " \
-             f"{'median ms':>9} {'p90 ms':>7} {'calls/s':>7}"
+             f"{'median ms':>9} {'p90 ms':>7} {'calls/s':>7} {'ratio':>5}"
     lines = [header, "-" * len(header)]
     for r in rows:
         lines.append(
             f"{r['size']:>8} {r['kind']:>5} {r['objects']:>3} {r['mode']:>12} "
             f"{'yes' if r['visibility'] else 'no':>3} {r['median_ms']:9.2f} {r['p90_ms']:7.2f} "
             f"{1000.0 / r['median_ms']:7.0f}"
+            + (f" {r['ratio']:5.2f}" if "ratio" in r else "")
         )
     return "\n".join(lines)
 
@@ -110,7 +157,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="vipose-bench-render",
         description="Time the renderer on built-in objects: frame and crop sizes, "
-        "1 and 5 objects, shaded or masks only, with and without visibility.",
+        "1 and 5 objects, shaded or masks only, with and without visibility; then the "
+        "tracker's crops (kind 'crops': 1, 5, 8 objects, each in its own crop window), "
+        "one render per crop against one render_crops pass (ratio = to one per crop).",
     )
     parser.add_argument("--repeats", type=int, default=50, help="timed calls per row")
     parser.add_argument("--warmup", type=int, default=5, help="untimed calls per row first")

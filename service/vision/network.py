@@ -539,7 +539,9 @@ class VIPoseNet(nn.Module):
             img_r: same shape, render ``I^R_{t-1}`` of the previous estimate.
             imu: ``(B, 6, imu_len)`` raw ``[gyro rad/s, accel m/s^2]``
                 (``imu_window.CHANNELS``) in the
-                gravity-aligned frame, oldest sample first; ``None`` uses the
+                gravity-aligned frame, oldest sample first, or ``(1, 6, imu_len)``:
+                one window shared by all B crops (the objects of one rig), whose
+                inertial features are then computed once; ``None`` uses the
                 visual-only head (stage 1 / the visual-only baseline).
         """
         cfg = self.cfg
@@ -549,10 +551,11 @@ class VIPoseNet(nn.Module):
                 f"images must be (B, {expect[0]}, {expect[1]}, {expect[2]}), "
                 f"got {tuple(img_t.shape)} and {tuple(img_r.shape)}"
             )
-        if imu is not None and tuple(imu.shape) != (img_t.shape[0], 6, cfg.imu_len):
+        if imu is not None and (imu.ndim != 3 or imu.shape[0] not in (1, img_t.shape[0])
+                                or tuple(imu.shape[1:]) != (6, cfg.imu_len)):
             raise ValueError(
-                f"imu must be (B, 6, {cfg.imu_len}) with B={img_t.shape[0]}, "
-                f"got {tuple(imu.shape)}"
+                f"imu must be (B, 6, {cfg.imu_len}) with B={img_t.shape[0]}, or "
+                f"(1, 6, {cfg.imu_len}) shared, got {tuple(imu.shape)}"
             )
         return self.from_features(self.visual(img_t, img_r), imu)
 
@@ -560,11 +563,15 @@ class VIPoseNet(nn.Module):
         """The rest of :meth:`forward` after the visual branch: ``feat`` is its
         ``(B, visual_dim)`` output; inertial branch and head, output in metres /
         radians. (Split so that the visual branch alone can run in another
-        precision: :class:`~vipose.service.vision.refiner.NetworkPredictor`.)"""
+        precision: :class:`~vipose.service.vision.refiner.NetworkPredictor`.)
+        ``imu`` may be one window shared by all (batch 1): broadcast after the
+        inertial branch, which is per sample in eval mode, so that is exact."""
         if imu is None:
             out = self.head_visual(feat)
         else:
-            out = self.head_fused(torch.cat([feat, self.inertial(imu)], dim=1))
+            # expand, not a branch on the batch size: a trace keeps both cases.
+            inertial = self.inertial(imu).expand(feat.shape[0], -1)
+            out = self.head_fused(torch.cat([feat, inertial], dim=1))
         return out * self.out_scale
 
 

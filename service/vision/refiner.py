@@ -113,12 +113,16 @@ class NetworkPredictor:
                 warnings.simplefilter("ignore")  # TracerWarnings about constant sizes
                 traced = torch.jit.freeze(torch.jit.trace(self._run, inputs, check_trace=False))
                 tol = _TRACE_TOL if self.precision == "float32" else _BF16_TOL
-                for n in (1, 2, 3):  # batch sizes other than the traced one too
-                    x = tuple(t[:1].expand(n, *t.shape[1:]).contiguous() for t in inputs)
+                checks = [tuple(t[:1].expand(n, *t.shape[1:]).contiguous() for t in inputs)
+                          for n in (1, 2, 3)]  # batch sizes other than the traced one too
+                if with_imu:  # and one IMU window shared by a batch
+                    checks.append((inputs[0], inputs[1], inputs[2][:1]))
+                for x in checks:
                     # against the float32 eager forward: a trace in bf16 must stay close
                     err = (traced(*x) - self.model(*x)).abs().max().item()
                     if not err <= tol:
-                        raise RuntimeError(f"traced output differs by {err:.3g} at batch {n}")
+                        raise RuntimeError(f"traced output differs by {err:.3g} for inputs "
+                                           f"{[tuple(t.shape) for t in x]}")
         except Exception as e:  # tracing is an optimisation: never fatal
             log.warning("network trace failed (%s); using the eager forward", e)
             return None
@@ -138,7 +142,8 @@ class NetworkPredictor:
 
     def __call__(self, img_t: np.ndarray, img_r: np.ndarray, imu: np.ndarray | None
                  ) -> np.ndarray:
-        """img_t, img_r: (B, H, W, 3) uint8 RGB; imu: (B, 6, K) float32 or None."""
+        """img_t, img_r: (B, H, W, 3) uint8 RGB; imu: (B, 6, K) float32, (1, 6, K)
+        (one window for all B crops: the inertial branch runs once), or None."""
         cfg = self.model.cfg
         expect = (cfg.in_h, cfg.in_w, 3)
         if img_t.ndim != 4 or tuple(img_t.shape[1:]) != expect or img_r.shape != img_t.shape:
@@ -147,9 +152,11 @@ class NetworkPredictor:
                              f"got {img_t.shape} and {img_r.shape}")
         m = None
         if self.use_imu and imu is not None:
-            if tuple(np.shape(imu)) != (img_t.shape[0], 6, cfg.imu_len):
+            shape = tuple(np.shape(imu))
+            if len(shape) != 3 or shape[0] not in (1, img_t.shape[0]) \
+                    or shape[1:] != (6, cfg.imu_len):
                 raise ValueError(f"imu must be (B, 6, {cfg.imu_len}) with B={img_t.shape[0]}, "
-                                 f"got {np.shape(imu)}")
+                                 f"or (1, 6, {cfg.imu_len}) shared, got {shape}")
         with torch.inference_mode():
             a = torch.from_numpy(np.ascontiguousarray(img_t)).to(self.device)
             b = torch.from_numpy(np.ascontiguousarray(img_r)).to(self.device)

@@ -57,7 +57,7 @@ from dataclasses import dataclass  # noqa: E402
 import numpy as np  # noqa: E402
 import pyrender  # noqa: E402
 from OpenGL import EGL, GL  # noqa: E402
-from pyrender.constants import RenderFlags  # noqa: E402
+from pyrender.constants import ProgramFlags, RenderFlags  # noqa: E402
 
 from .meshes import ObjectModel, render_arrays  # noqa: E402
 
@@ -186,6 +186,9 @@ class _GLRenderer(pyrender.Renderer):
         # Union pass: no depth test and colour logic op OR, so that with SEG colours
         # 1 << k every pixel collects the bits of all objects that cover it.
         self.union = False
+        # Crops pass (``Renderer.render_crops``): (node, P) per image, each drawn
+        # alone; None for a normal pass.
+        self.crops: list[tuple[pyrender.Node, np.ndarray]] | None = None
 
     def _configure_forward_pass_viewport(self, flags) -> None:
         super()._configure_forward_pass_viewport(flags)
@@ -193,6 +196,55 @@ class _GLRenderer(pyrender.Renderer):
             GL.glDisable(GL.GL_DEPTH_TEST)
             GL.glEnable(GL.GL_COLOR_LOGIC_OP)
             GL.glLogicOp(GL.GL_OR)
+
+    def _forward_pass(self, scene, flags, seg_node_map=None):
+        if self.crops is None:
+            return super()._forward_pass(scene, flags, seg_node_map)
+        return self._crops_forward_pass(scene, flags)
+
+    def _crops_forward_pass(self, scene, flags):
+        """pyrender 0.1.45's shaded forward pass, once per (node, P), each alone.
+
+        Returns (N, H, W, 3) uint8 RGB, top row first. Every object is drawn at the
+        framebuffer's origin, cleared in between, and read straight into its slot:
+        drawn at other offsets of one big framebuffer (one read for all), llvmpipe
+        rounds a few pixels per image differently from a lone render (measured:
+        up to 21 pixels by one level at 160x120, growing with the offset), and the
+        renders must stay the ones the network was trained and evaluated on.
+        (Those few pixels moved the evaluator's visual-only ADD AUC by 2.8 points.)
+        """
+        self._configure_forward_pass_viewport(flags)
+        GL.glClearColor(*scene.bg_color)
+        GL.glDisable(GL.GL_MULTISAMPLE)
+        GL.glBindFramebuffer(GL.GL_READ_FRAMEBUFFER, self._main_fb)
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+        width, height = self.viewport_width, self.viewport_height
+        out = np.empty((len(self.crops), height, width, 3), np.uint8)
+        cam_pose = scene.get_pose(scene.main_camera_node)
+        V, cam_pos = np.linalg.inv(cam_pose), cam_pose[:3, 3]
+        program = None
+        try:
+            for i, (node, P) in enumerate(self.crops):
+                GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+                for primitive in node.mesh.primitives:
+                    program = self._get_primitive_program(
+                        primitive, flags, ProgramFlags.USE_MATERIAL
+                    )
+                    program._bind()
+                    program.set_uniform("V", V)
+                    program.set_uniform("P", P)
+                    program.set_uniform("cam_pos", cam_pos)
+                    self._bind_lighting(scene, program, node, flags)
+                    self._bind_and_draw_primitive(
+                        primitive=primitive, pose=scene.get_pose(node), program=program,
+                        flags=flags,
+                    )
+                    self._reset_active_textures()
+                GL.glReadPixels(0, 0, width, height, GL.GL_RGB, GL.GL_UNSIGNED_BYTE, out[i])
+        finally:
+            if program is not None:
+                program._unbind()
+        return np.ascontiguousarray(out[:, ::-1])  # GL rows are bottom first
 
     def _sorted_mesh_nodes(self, scene):
         """Visible mesh nodes, nearest first.
@@ -408,6 +460,54 @@ class Renderer:
         and with ``visibility`` the unoccluded masks and visible fractions."""
         return self._run(objects, K, width, height, None, False, visibility)
 
+    def render_crops(
+        self,
+        views: Sequence[tuple[ObjectModel, np.ndarray, np.ndarray]],
+        width: int,
+        height: int,
+        *,
+        light: Light | None = None,
+    ) -> np.ndarray:
+        """Render each (model, ``T_co``, ``K``) alone into its own ``width`` x ``height``
+        image, shaded, black background: (N, height, width, 3) uint8 RGB.
+
+        The same images, bit for bit, as one ``render([(model, T_co)], K, width,
+        height).rgb`` per view, for one call: the tracker's per-object crops (one
+        intrinsics matrix each) share one context switch, scene update, light and
+        program set-up, and read only RGB (no depth, no masks).
+        """
+        checked = [_check_inputs([(model, T)], K, width, height) for model, T, K in views]
+        width, height = int(width), int(height)
+        if not checked:
+            return np.zeros((0, height, width, 3), np.uint8)
+        with self._lock:
+            if self._closed:
+                raise RenderError("renderer is closed")
+            if self._ctx is None:
+                self._ctx = _Context(width, height, self._size_cache)
+            ctx = self._ctx
+            ctx.acquire()
+            try:
+                self._set_light(light or Light())
+                gl = ctx.gl
+                projections, gl_poses = [], []
+                cam = self._camera
+                for K, (T,), _, _ in checked:
+                    intrinsics, (gl_pose,) = _to_pyrender(K, [T])
+                    cam.fx, cam.fy, cam.cx, cam.cy = intrinsics
+                    projections.append(cam.get_projection_matrix(width=width, height=height))
+                    gl_poses.append(gl_pose)
+                nodes = self._place_nodes([v[0] for v in views], gl_poses)
+                gl.viewport_width, gl.viewport_height = width, height
+                gl.crops = list(zip(nodes, projections, strict=True))
+                try:
+                    return gl.render(self._scene, RenderFlags.OFFSCREEN)
+                finally:
+                    gl.crops = None
+            finally:
+                self._release_extra_nodes()
+                ctx.release()
+
     def close(self) -> None:
         """Free the GL context and every uploaded mesh. Idempotent."""
         with self._lock:
@@ -567,6 +667,12 @@ class Renderer:
         cam.fx, cam.fy, cam.cx, cam.cy = intrinsics
         gl = self._ctx.gl
         gl.viewport_width, gl.viewport_height = width, height
+        return self._place_nodes(models, gl_poses)
+
+    def _place_nodes(
+        self, models: list[ObjectModel], gl_poses: list[np.ndarray]
+    ) -> list[pyrender.Node]:
+        """One scene node per model at its (OpenGL camera frame) pose; the others hidden."""
         used: dict[str, int] = {}
         nodes = []
         for model, gl_pose in zip(models, gl_poses, strict=True):

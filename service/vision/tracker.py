@@ -38,8 +38,9 @@ from .renderer import Light, Renderer
 
 __all__ = ["Predictor", "StepTimings", "Track", "TrackStatus", "Tracker", "TrackerConfig"]
 
-#: img_t (B,H,W,3) uint8 RGB, img_r (B,H,W,3) uint8, imu (B,6,K) float32 or None
-#: -> (B, 6) float64 relative poses [t (m), w (rad)].
+#: img_t (B,H,W,3) uint8 RGB, img_r (B,H,W,3) uint8, imu (1,6,K) float32 (the rig's
+#: window, shared by all B objects) or None -> (B, 6) float64 relative poses
+#: [t (m), w (rad)].
 Predictor = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], np.ndarray]
 
 
@@ -137,9 +138,9 @@ class Tracker:
         ok: list[Track] = []
         boxes: list[CropBox] = []
         img_t: list[np.ndarray] = []
-        img_r: list[np.ndarray] = []
+        views = []
+        t0 = time.perf_counter()
         for tr in tracks:
-            t0 = time.perf_counter()
             try:
                 box = enlarged_box(self.intr, tr.T_co, tr.model.bbox_corners, tr.model.centre,
                                    self.config.lam)
@@ -148,20 +149,19 @@ class Tracker:
                 continue
             sbox = box if image_scale == 1.0 else _scale_box(box, image_scale)
             img_t.append(crop_image(image, sbox, w, h))
-            t1 = time.perf_counter()
-            ci = crop_intrinsics(self.intr, box, w, h)
-            res = self.renderer.render([(tr.model, tr.T_co)], ci.K, w, h,
-                                       light=self.config.light)
-            img_r.append(res.rgb)
-            t2 = time.perf_counter()
-            tm.crop_s += t1 - t0
-            tm.render_s += t2 - t1
+            views.append((tr.model, tr.T_co, crop_intrinsics(self.intr, box, w, h).K))
             ok.append(tr)
             boxes.append(box)
+        t1 = time.perf_counter()
         if not ok:
             empty = np.zeros((0, h, w, 3), np.uint8)
+            tm.crop_s = t1 - t0
             return ok, empty, empty, boxes, tm
-        return ok, np.stack(img_t), np.stack(img_r), boxes, tm
+        # Every object's render in one pass (tiles of one framebuffer).
+        img_r = self.renderer.render_crops(views, w, h, light=self.config.light)
+        tm.crop_s = t1 - t0
+        tm.render_s = time.perf_counter() - t1
+        return ok, np.stack(img_t), img_r, boxes, tm
 
     def step(self, image: np.ndarray, stamp_ns: int, imu: np.ndarray | None = None,
              objects: Iterable[str] | None = None, image_scale: float = 1.0
@@ -178,8 +178,9 @@ class Tracker:
         if not ok:
             return tm
         t0 = time.perf_counter()
-        imu_b = None if imu is None else np.repeat(np.asarray(imu, np.float32)[None], len(ok), 0)
-        deltas = np.asarray(self.predict(img_t, img_r, imu_b), dtype=np.float64)
+        # One window for the whole rig: the network's inertial branch runs once.
+        imu_1 = None if imu is None else np.asarray(imu, np.float32)[None]
+        deltas = np.asarray(self.predict(img_t, img_r, imu_1), dtype=np.float64)
         t1 = time.perf_counter()
         for tr, d in zip(ok, deltas, strict=True):
             self._update(tr, d, stamp_ns)

@@ -46,7 +46,21 @@ def test_shapes_are_checked_before_the_traced_graph(model):
     with pytest.raises(ValueError, match="images must be"):
         p(img[:, :-1], ren[:, :-1], imu)
     with pytest.raises(ValueError, match="imu must be"):
-        p(img, ren, imu[:1])
+        p(img, ren, np.concatenate([imu, imu])[:3])  # neither 1 nor B windows
+    with pytest.raises(ValueError, match="imu must be"):
+        p(img, ren, imu[:, :, :-1])
+    with pytest.raises(ValueError, match="imu must be"):
+        p(img, ren, imu[0])
+
+
+@pytest.mark.parametrize("trace", [True, False])
+def test_one_shared_imu_window_equals_it_repeated(model, trace):
+    # The tracker passes the rig's one window for all its objects (1, 6, K).
+    p = NetworkPredictor(model, trace=trace)
+    img, ren, imu = _inputs(model.cfg, 5, seed=7)
+    shared = p(img, ren, imu[:1])
+    np.testing.assert_allclose(shared, p(img, ren, np.repeat(imu[:1], 5, 0)), atol=1e-6)
+    assert not np.allclose(shared, p(img, ren, imu), atol=1e-4)  # the window matters
 
 
 def test_a_trace_that_fails_falls_back_to_eager(model, monkeypatch, caplog):

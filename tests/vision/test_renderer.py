@@ -285,3 +285,53 @@ def test_closing_one_renderer_keeps_others_working(renderer: Renderer, box: Obje
     gc.collect()  # EGL's display is shared: tearing one context down must not end it
     np.testing.assert_array_equal(renderer.render_masks([(box, _pose())], K, 64, 48).masks[0],
                                   before)
+
+
+# ---------------------------------------------------------------------------- crops in one call
+
+
+def _crop_views(n: int) -> list[tuple[ObjectModel, np.ndarray, np.ndarray]]:
+    """Built-in (textured) objects, each with the intrinsics of its own crop window."""
+    from vipose.service.vision.bench_render import crop_views
+
+    return crop_views(n, 160, 120)
+
+
+def test_render_crops_equal_one_render_per_crop(renderer: Renderer) -> None:
+    views = _crop_views(5)
+    want = np.stack([renderer.render([(m, T)], Kc, 160, 120).rgb for m, T, Kc in views])
+    got = renderer.render_crops(views, 160, 120)
+    assert got.shape == (5, 120, 160, 3) and got.dtype == np.uint8
+    for tile in got:
+        assert np.count_nonzero(tile.any(axis=2)) > 2000  # each object is in its image
+    np.testing.assert_array_equal(got, want)
+    # Fewer objects after more: every image is cleared before it is drawn.
+    np.testing.assert_array_equal(renderer.render_crops(views[3:], 160, 120), want[3:])
+
+
+def test_render_crops_same_model_twice_light_and_empty(renderer: Renderer,
+                                                       box: ObjectModel) -> None:
+    poses = [_pose((0.0, 0.0, 0.5)), _pose((0.01, 0.0, 0.4), (0.3, 0.2, 0.0))]
+    light = Light(intensity=1.0, direction=(0.3, 0.2, 1.0), ambient=0.1)
+    Kq = np.array([[150.0, 0.0, 39.5], [0.0, 150.0, 29.5], [0.0, 0.0, 1.0]])
+    got = renderer.render_crops([(box, T, Kq) for T in poses], 80, 60, light=light)
+    for tile, T in zip(got, poses, strict=True):
+        assert np.count_nonzero(tile.any(axis=2)) > 500
+        want = renderer.render([(box, T)], Kq, 80, 60, light=light).rgb
+        np.testing.assert_array_equal(tile, want)
+    assert not np.array_equal(got[0], got[1])
+    assert renderer.render_crops([], 160, 120).shape == (0, 120, 160, 3)
+
+
+def test_render_crops_bad_inputs(box: ObjectModel) -> None:
+    with Renderer() as r:
+        with pytest.raises(RenderError, match="K"):
+            r.render_crops([(box, _pose(), K), (box, _pose(), np.eye(2))], 64, 48)
+        with pytest.raises(RenderError, match="pose"):
+            r.render_crops([(box, np.full((4, 4), np.inf), K)], 64, 48)
+        with pytest.raises(RenderError, match="width"):
+            r.render_crops([(box, _pose(), K)], 64, 0)
+        Ks = np.array([[150.0, 0.0, 31.5], [0.0, 150.0, 23.5], [0.0, 0.0, 1.0]])
+        assert r.render_crops([(box, _pose(), Ks)], 64, 48).any()
+    with pytest.raises(RenderError, match="closed"):
+        r.render_crops([(box, _pose(), K)], 64, 48)
