@@ -19,6 +19,12 @@ float32 and in bfloat16 (autocast), per preset: the top ops by self time.
 ``--predictor`` times the tracker's own forward (numpy in, traced) in float32
 and bfloat16, with channels-last and contiguous weights, interleaved.
 
+Compute: the fused batch-1 forward's floating-point operations (counted by
+``torch.utils.flop_counter``, 2 per multiply-add) and the rate the BN-folded
+forward achieves, against a large matrix product's rate (``gemm``, float32 and
+bfloat16) on the same device and threads: how far the network is from the
+machine's roofline.
+
 Usage: ``vipose-bench-network [--json OUT] [--threads 2] [--batch 1 5] [--profile]
 [--predictor]``
 (or ``python -m vipose.service.vision.bench_network``).
@@ -80,6 +86,26 @@ def time_call(
     }
 
 
+def forward_flops(model: VIPoseNet, cfg: NetConfig, device: torch.device) -> int:
+    """Floating-point operations of one fused batch-1 forward (2 per multiply-add:
+    convolutions, matrix products; elementwise ops are not counted)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    img_t, img_r, imu, _ = _inputs(cfg, 1, device)
+    with torch.inference_mode(), FlopCounterMode(display=False) as counter:
+        model(img_t, img_r, imu)
+    return int(counter.get_total_flops())
+
+
+def gemm_gflops(device: torch.device, dtype: torch.dtype, n: int = 2048, reps: int = 5
+                ) -> float:
+    """GFLOP/s of an n x n x n matrix product: the rate dense compute reaches here."""
+    a = torch.randn(n, n, device=device).to(dtype)
+    b = torch.randn(n, n, device=device).to(dtype)
+    r = time_call(lambda: a @ b, device, reps, 2)
+    return round(2 * n**3 / (r["median_ms"] * 1e-3) / 1e9, 1)
+
+
 def _inputs(cfg: NetConfig, b: int, device: torch.device) -> tuple[torch.Tensor, ...]:
     gen = torch.Generator().manual_seed(b)
     img_t = torch.randint(0, 256, (b, 3, cfg.in_h, cfg.in_w), generator=gen).float()
@@ -118,6 +144,7 @@ def bench_preset(
         "forward": {},
     }
     folded = fold_batchnorm(model)
+    out["fused_b1_gflop"] = round(forward_flops(folded, cfg, device) / 1e9, 3)
     for b in batches:
         img_t, img_r, imu, _ = _inputs(cfg, b, device)
         with torch.inference_mode():
@@ -131,6 +158,8 @@ def bench_preset(
             out["forward"][f"inertial_b{b}"] = time_call(
                 lambda u=imu: model.inertial(u), device, reps, warmup
             )
+        fused = out["forward"][f"fused_b{b}_bnfold"]
+        fused["gflops"] = round(out["fused_b1_gflop"] * b / (fused["median_ms"] * 1e-3), 1)
     if train_reps > 0:
         model.train()
         img_t, img_r, imu, target = _inputs(cfg, train_batch, device)
@@ -261,10 +290,12 @@ def _print_result(r: dict[str, Any]) -> None:
         f"params total {p['total']:,} = visual {p['visual']:,} + inertial {p['inertial']:,}"
         f" + head_visual {p['head_visual']:,} + head_fused {p['head_fused']:,}"
     )
-    print(f"{'forward':<20}{'median ms':>11}{'p10 ms':>9}{'per pair':>10}")
+    print(f"fused forward, batch 1: {r['fused_b1_gflop']:.2f} GFLOP")
+    print(f"{'forward':<20}{'median ms':>11}{'p10 ms':>9}{'per pair':>10}{'GFLOP/s':>9}")
     for k, v in r["forward"].items():
         per = f"{v['per_pair_ms']:>10.2f}" if "per_pair_ms" in v else ""
-        print(f"{k:<20}{v['median_ms']:>11.2f}{v['p10_ms']:>9.2f}{per}")
+        rate = f"{v['gflops']:>9.1f}" if "gflops" in v else ""
+        print(f"{k:<20}{v['median_ms']:>11.2f}{v['p10_ms']:>9.2f}{per}{rate}")
     if "train_step_fused" in r:
         t = r["train_step_fused"]
         print(
@@ -332,7 +363,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{env['loadavg_before']}); CPU times below may be inflated several-fold"
         )
     results = []
+    env["gemm_gflops"] = {}
     for dev in devices:
+        env["gemm_gflops"][str(dev)] = rates = {
+            str(dt).removeprefix("torch."): gemm_gflops(dev, dt)
+            for dt in (torch.float32, torch.bfloat16)
+        }
+        print(f"{dev}: 2048^3 matrix product {rates['float32']:.0f} GFLOP/s float32, "
+              f"{rates['bfloat16']:.0f} GFLOP/s bfloat16 ({env['threads']} threads)")
         for name in args.presets:
             r = bench_preset(
                 name, dev, args.batch, args.reps, args.warmup, args.train_batch, args.train_reps

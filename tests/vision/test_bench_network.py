@@ -24,3 +24,9 @@ def test_network_bench_with_predictor_and_profile(tmp_path, capsys):
         assert any("convolution" in row["op"] for row in rows[1:])
     text = capsys.readouterr().out
     assert "predictor b1:" in text and "== profile: lite, bfloat16" in text
+    # compute: lite's fused forward is ~0.4 GFLOP; both GEMM rates measured
+    assert 0.1 < r["fused_b1_gflop"] < 2.0
+    assert r["forward"]["fused_b1_bnfold"]["gflops"] > 0
+    env = json.loads(out.read_text())["env"]
+    assert set(env["gemm_gflops"]["cpu"]) == {"float32", "bfloat16"}
+    assert min(env["gemm_gflops"]["cpu"].values()) > 0
