@@ -170,7 +170,8 @@ class RigWorker(threading.Thread):
                 if self._renderer is None:
                     self._renderer = Renderer()
                 ci = crop_intrinsics(intr, box, w, h)
-                self._renderer.render([(model, T)], ci.K, w, h)
+                # the tracker's own call: uploads the mesh, compiles the program
+                self._renderer.render_crops([(model, T, ci.K)], w, h)
                 self._warmed.add(model.render_key)
             if net.path not in self._warmed:
                 z = np.zeros((1, h, w, 3), np.uint8)

@@ -6,8 +6,10 @@ For each new frame I_t and each tracked object (pose xi_{t-1}):
 2. crop I_t with it, resampled to the network size (e.g. 120 x 160);
 3. render the object at xi_{t-1} straight into the same window at the same size
    (the crop's intrinsics: no full-size render, no second crop), black background;
+   all objects' renders in one :meth:`Renderer.render_crops` call;
 4. one batched network pass over every object of the frame (with the IMU window
-   ending at the frame's stamp, or without it for the visual-only model);
+   ending at the frame's stamp, one for the whole rig, so the inertial branch
+   runs once; or without it for the visual-only model);
 5. xi_t = Delta (x) xi_{t-1} (:func:`geometry.apply_relative`);
 6. the paper's loss criterion: the mean predicted motion over the last
    ``loss_window`` frames above 10 deg or 1 cm -> the object is *lost* and stops
