@@ -49,9 +49,10 @@ import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
+import contextlib  # noqa: E402
 import threading  # noqa: E402
 from collections import OrderedDict  # noqa: E402
-from collections.abc import Sequence  # noqa: E402
+from collections.abc import Iterator, Sequence  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -480,33 +481,23 @@ class Renderer:
         width, height = int(width), int(height)
         if not checked:
             return np.zeros((0, height, width, 3), np.uint8)
-        with self._lock:
-            if self._closed:
-                raise RenderError("renderer is closed")
-            if self._ctx is None:
-                self._ctx = _Context(width, height, self._size_cache)
-            ctx = self._ctx
-            ctx.acquire()
+        with self._current(width, height) as ctx:
+            self._set_light(light or Light())
+            gl = ctx.gl
+            projections, gl_poses = [], []
+            cam = self._camera
+            for K, (T,), _, _ in checked:
+                intrinsics, (gl_pose,) = _to_pyrender(K, [T])
+                cam.fx, cam.fy, cam.cx, cam.cy = intrinsics
+                projections.append(cam.get_projection_matrix(width=width, height=height))
+                gl_poses.append(gl_pose)
+            nodes = self._place_nodes([v[0] for v in views], gl_poses)
+            gl.viewport_width, gl.viewport_height = width, height
+            gl.crops = list(zip(nodes, projections, strict=True))
             try:
-                self._set_light(light or Light())
-                gl = ctx.gl
-                projections, gl_poses = [], []
-                cam = self._camera
-                for K, (T,), _, _ in checked:
-                    intrinsics, (gl_pose,) = _to_pyrender(K, [T])
-                    cam.fx, cam.fy, cam.cx, cam.cy = intrinsics
-                    projections.append(cam.get_projection_matrix(width=width, height=height))
-                    gl_poses.append(gl_pose)
-                nodes = self._place_nodes([v[0] for v in views], gl_poses)
-                gl.viewport_width, gl.viewport_height = width, height
-                gl.crops = list(zip(nodes, projections, strict=True))
-                try:
-                    return gl.render(self._scene, RenderFlags.OFFSCREEN)
-                finally:
-                    gl.crops = None
+                return gl.render(self._scene, RenderFlags.OFFSCREEN)
             finally:
-                self._release_extra_nodes()
-                ctx.release()
+                gl.crops = None
 
     def close(self) -> None:
         """Free the GL context and every uploaded mesh. Idempotent."""
@@ -525,20 +516,12 @@ class Renderer:
 
     def gl_info(self) -> dict[str, str]:
         """GL vendor, renderer and version strings (e.g. Mesa llvmpipe without a GPU)."""
-        with self._lock:
-            if self._closed:
-                raise RenderError("renderer is closed")
-            if self._ctx is None:
-                self._ctx = _Context(1, 1, self._size_cache)
-            self._ctx.acquire()
-            try:
-                return {
-                    key: GL.glGetString(name).decode(errors="replace")
-                    for key, name in (("vendor", GL.GL_VENDOR), ("renderer", GL.GL_RENDERER),
-                                      ("version", GL.GL_VERSION))
-                }
-            finally:
-                self._ctx.release()
+        with self._current(1, 1):
+            return {
+                key: GL.glGetString(name).decode(errors="replace")
+                for key, name in (("vendor", GL.GL_VENDOR), ("renderer", GL.GL_RENDERER),
+                                  ("version", GL.GL_VERSION))
+            }
 
     @property
     def cached_meshes(self) -> int:
@@ -558,6 +541,16 @@ class Renderer:
         visibility: bool,
     ) -> RenderResult:
         K, poses, width, height = _check_inputs(objects, K, width, height)
+        with self._current(width, height) as ctx:
+            nodes = self._prepare_scene([m for m, _ in objects], K, poses, width, height)
+            if light is not None:
+                self._set_light(light)
+            return self._passes(ctx.gl, nodes, shaded, visibility)
+
+    @contextlib.contextmanager
+    def _current(self, width: int, height: int) -> Iterator[_Context]:
+        """The lock held and the GL context current (made on first use, at this
+        size); the scene nodes one call added for repeated models removed after."""
         with self._lock:
             if self._closed:
                 raise RenderError("renderer is closed")
@@ -566,10 +559,7 @@ class Renderer:
             ctx = self._ctx
             ctx.acquire()
             try:
-                nodes = self._prepare_scene([m for m, _ in objects], K, poses, width, height)
-                if light is not None:
-                    self._set_light(light)
-                return self._passes(ctx.gl, nodes, shaded, visibility)
+                yield ctx
             finally:
                 self._release_extra_nodes()
                 ctx.release()
