@@ -85,15 +85,16 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> di
         n = min(frames, seq.n_frames - 1)
         for i in range(1, n + 1):
             stamp = int(seq.frame_stamps[i])
+            scale = tracker.decode_reduction()  # as the service: 1/2, 1/4 where crops allow
             t0 = time.perf_counter()
-            image = seq.image(i)
+            image = seq.image(i, reduced=scale)
             t1 = time.perf_counter()
             sel = (seq.imu_stamps > prev) & (seq.imu_stamps <= stamp)
             imu.add(seq.imu_stamps[sel], seq.imu_accel[sel], seq.imu_gyro[sel],
                     seq.imu_orientation[sel])
             window, _ = imu.window(stamp)
             t2 = time.perf_counter()
-            tm = tracker.step(image, stamp, window)
+            tm = tracker.step(image, stamp, window, image_scale=scale)
             t3 = time.perf_counter()
             payloads = [(o, codec.encode(pose_message("bench", o, tracker.tracks[o].T_co,
                                                       stamp, "cam", "tracking", 1.0)))

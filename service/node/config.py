@@ -180,6 +180,9 @@ class TrackingConfig:
         frame_queue: frames waiting per rig at most (1 = latest-frame-wins; 2
             also absorbs a burst of two frames within one step); a new frame
             into a full queue drops the oldest waiting one (counted ``stale``).
+        reduced_decode: decode a JPEG frame at 1/2 or 1/4 size when every
+            tracked object's crop window is at least that many times the
+            network's input (the crops lose nothing; the decode takes ~0.6x).
     """
 
     imu_window: int = 200
@@ -191,6 +194,7 @@ class TrackingConfig:
     rig_idle_s: float = 60.0
     clock_reset_s: float = 5.0
     frame_queue: int = 2
+    reduced_decode: bool = True
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,12 @@ from vipose.service.vision import imu_window as imuw
 from vipose.service.vision.camera import crop_intrinsics, enlarged_box
 from vipose.service.vision.renderer import Renderer
 from vipose.service.vision.sequence import decode_image, encoded_size
-from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus
+from vipose.service.vision.tracker import (
+    Tracker,
+    TrackerConfig,
+    TrackStatus,
+    frame_decode_reduction,
+)
 
 from .config import ServiceConfig
 from .heap import settle
@@ -241,9 +246,10 @@ class RigWorker(threading.Thread):
         # may move the rig's clock: a garbage frame stamped ahead must not turn the
         # camera's real frames into out_of_order drops.
         t0 = time.perf_counter()
+        scale = self._decode_reduction(snaps, intr, msg.encoding)
         try:
             if snaps:
-                image = decode_image(msg.data, msg.encoding, msg.width, msg.height)
+                image = decode_image(msg.data, msg.encoding, msg.width, msg.height, scale)
             elif msg.encoding in ("jpeg", "png") and \
                     encoded_size(msg.data, msg.encoding) != (msg.width, msg.height):
                 raise ValueError("header size differs from the frame's width x height")
@@ -265,6 +271,8 @@ class RigWorker(threading.Thread):
             self._finish(frame, t_start, [])
             return
         self.stats.observe("decode", t1 - t0)
+        if scale > 1:
+            self.stats.inc("frames_decoded_reduced", rig=rig_id)
         trk = self.config.tracking
         n = int(np.searchsorted(imu_st, stamp, side="right"))
         window, winfo = imuw.imu_window(imu_st[:n], imu_six[:n], stamp, trk.imu_window,
@@ -282,11 +290,20 @@ class RigWorker(threading.Thread):
                       if tr.status is TrackStatus.TRACKING and tr.stamp_ns < stamp]
             if not active:
                 continue
-            tm = tracker.step(image, stamp, window, objects=active)
+            tm = tracker.step(image, stamp, window, objects=active, image_scale=scale)
             for stage in ("crop_s", "render_s", "network_s", "update_s"):
                 self.stats.observe(stage[:-2], getattr(tm, stage))
             self.stats.observe("track", tm.total())
         self._finish(frame, t_start, snaps, msg.frame_id or info.frame_id)
+
+    def _decode_reduction(self, snaps: list[_Snap], intr, encoding: str) -> int:
+        """1, 2 or 4: how far this frame's JPEG may be reduced at decode for the
+        crops of every object that will be tracked in it (``tracking.reduced_decode``)."""
+        if not self.config.tracking.reduced_decode or encoding != "jpeg" or intr is None:
+            return 1
+        return frame_decode_reduction(
+            intr, [(s.entry.mesh.model, s.T_co, s.net.net_hw)
+                   for s in snaps if s.state == "tracking"])
 
     def _tracker(self, net: LoadedNet, intr) -> Tracker:
         tracker = self._trackers.get(net.path)

@@ -54,6 +54,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=PRECISIONS, default="float32",
                    help="network precision, as the service's models.precision (default "
                    "float32, the service's default); auto = bfloat16 where native (AMX)")
+    p.add_argument("--full-decode", action="store_true",
+                   help="decode every JPEG frame at full size (default: at 1/2 or 1/4 where "
+                   "every crop allows, as the service's tracking.reduced_decode does)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--json", metavar="OUT", help="write every figure as JSON ('-' = stdout)")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
@@ -119,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
                file=sys.stderr)
     t0 = time.perf_counter()
     with Renderer() as renderer:
-        results = evaluate(seqs, args.methods, predictors, renderer, TrackerConfig(net_hw=net_hw),
+        config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode)
+        results = evaluate(seqs, args.methods, predictors, renderer, config,
                            progress=bar.update, keep_poses=bool(args.plots))
     bar.close()
     summary = summarize(results)
@@ -128,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
            "model_meta": {k: model_meta.get(k) for k in ("preset", "object_mesh_hash",
                                                          "training_command", "stage")},
            "precision": predictors["vipose"].precision if predictors else None,
+           "reduced_decode": config.reduced_decode,
            "wall_s": round(time.perf_counter() - t0, 2), "methods": summary}
     print(format_table(summary))
     if args.json:

@@ -12,7 +12,7 @@ that window, :func:`crop_image` resamples a real image into it, and both map a
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,8 +20,10 @@ import cv2
 import numpy as np
 
 __all__ = [
+    "JPEG_REDUCTIONS",
     "CropBox",
     "Intrinsics",
+    "decode_reduction",
     "crop_affine",
     "crop_image",
     "crop_intrinsics",
@@ -166,6 +168,31 @@ def enlarged_box(
     h = max(lam * max(x_size / r, y_size), min_size)
     w = max(lam * max(x_size, y_size * r), min_size * r)
     return CropBox(float(c[0]), float(c[1]), w, h)
+
+
+#: JPEG decode reductions (libjpeg's DCT scaling: OpenCV's IMREAD_REDUCED_COLOR_4
+#: and _2), largest first.
+JPEG_REDUCTIONS: tuple[int, ...] = (4, 2)
+
+
+def decode_reduction(windows: Iterable[tuple[CropBox, int, int]],
+                     choices: Sequence[int] = JPEG_REDUCTIONS) -> int:
+    """The largest reduction ``r`` of ``choices`` at which every crop still shrinks.
+
+    ``windows`` are (box in full-resolution pixels, out_w, out_h) of the crops a
+    frame will give. A frame decoded at 1/r still has at least one pixel per crop
+    pixel in every window when ``box.w >= r * out_w`` and ``box.h >= r * out_h``
+    for all of them: the crops lose nothing a full decode would have given them,
+    and a 640x480 JPEG decodes in about 0.6x the time at 1/2 (measured: README).
+    1 when no reduction qualifies, or there are no crops.
+    """
+    windows = list(windows)
+    if not windows:
+        return 1
+    for r in sorted(choices, reverse=True):
+        if all(box.w >= r * w and box.h >= r * h for box, w, h in windows):
+            return int(r)
+    return 1
 
 
 def crop_affine(box: CropBox, out_w: int, out_h: int) -> np.ndarray:

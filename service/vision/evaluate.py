@@ -68,6 +68,7 @@ class MethodResult:
     object_frames: int = 0
     decode_s: float = 0.0
     frames: int = 0
+    reduced_frames: int = 0  # frames decoded at 1/2 or 1/4 size (crops allowed it)
 
 
 def evaluate(
@@ -108,12 +109,6 @@ def _run(seq: Sequence, method: str, predict: Predictor | None, renderer: Render
     started: set[str] = set()
     for f in range(seq.n_frames):
         stamp = int(seq.frame_stamps[f])
-        need_image = method in ("vipose", "visual")
-        image = None
-        if need_image:
-            t0 = time.perf_counter()
-            image = seq.image(f)
-            res.decode_s += time.perf_counter() - t0
         # objects without a pose yet start from their ground truth
         for oid in ids:
             T_gt = seq.gt[oid][f]
@@ -121,6 +116,15 @@ def _run(seq: Sequence, method: str, predict: Predictor | None, renderer: Render
                 tracker.init(oid, seq.models[oid], T_gt, stamp)
                 started.add(oid)
         active = [o for o in ids if o in started and tracker.tracks[o].stamp_ns < stamp]
+        need_image = method in ("vipose", "visual")
+        image, scale = None, 1
+        if need_image:
+            # as the service: at 1/2 or 1/4 size when every crop allows
+            scale = tracker.decode_reduction(active) if active else 1
+            t0 = time.perf_counter()
+            image = seq.image(f, reduced=scale)
+            res.decode_s += time.perf_counter() - t0
+            res.reduced_frames += scale > 1
         if active:
             if method in ("vipose", "visual"):
                 win = None
@@ -128,7 +132,7 @@ def _run(seq: Sequence, method: str, predict: Predictor | None, renderer: Render
                     # causal: only samples stamped at or before the frame, as live
                     n = int(np.searchsorted(seq.imu_stamps, stamp, side="right"))
                     win, _ = imuw.imu_window(seq.imu_stamps[:n], samples6[:n], stamp, imu_len)
-                tm = tracker.step(image, stamp, win, objects=active)
+                tm = tracker.step(image, stamp, win, objects=active, image_scale=scale)
             else:
                 tm = _step_without_network(tracker, seq, method, active, stamp)
             for k in ("crop_s", "render_s", "network_s", "update_s"):
@@ -208,5 +212,6 @@ def summarize(results: dict[str, MethodResult]) -> dict[str, dict]:
             "ms_per_object_frame": {k: 1e3 * getattr(r.timings, k) / max(r.object_frames, 1)
                                     for k in ("crop_s", "render_s", "network_s", "update_s")},
             "decode_ms_per_frame": 1e3 * r.decode_s / max(r.frames, 1),
+            "reduced_decode_frames": r.reduced_frames,
         }
     return out

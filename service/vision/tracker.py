@@ -33,12 +33,21 @@ from enum import Enum
 
 import numpy as np
 
-from .camera import CropBox, Intrinsics, crop_image, crop_intrinsics, enlarged_box
+from .camera import (
+    PAPER_LAMBDA,
+    CropBox,
+    Intrinsics,
+    crop_image,
+    crop_intrinsics,
+    decode_reduction,
+    enlarged_box,
+)
 from .geometry import apply_relative, mean_motion
 from .meshes import ObjectModel
 from .renderer import Light, Renderer
 
-__all__ = ["Predictor", "StepTimings", "Track", "TrackStatus", "Tracker", "TrackerConfig"]
+__all__ = ["Predictor", "StepTimings", "Track", "TrackStatus", "Tracker", "TrackerConfig",
+           "frame_decode_reduction"]
 
 #: img_t (B,H,W,3) uint8 RGB, img_r (B,H,W,3) uint8, imu (1,6,K) float32 (the rig's
 #: window, shared by all B objects) or None -> (B, 6) float64 relative poses
@@ -59,7 +68,7 @@ class TrackerConfig:
     """Tracking parameters (the paper's unless noted)."""
 
     net_hw: tuple[int, int] = (120, 160)  # network input (height, width), pixels
-    lam: float = 1.4
+    lam: float = PAPER_LAMBDA
     loss_window: int = 10  # frames
     # Nominal camera period (s). When frames were skipped (a slow step drops stale
     # frames), a prediction spans several periods; the loss criterion judges motion
@@ -68,6 +77,9 @@ class TrackerConfig:
     rot_limit: float = float(np.deg2rad(10.0))  # rad
     trans_limit: float = 0.01  # m
     light: Light = field(default_factory=Light)
+    # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
+    # (camera.decode_reduction); beyond the paper, for speed.
+    reduced_decode: bool = True
 
 
 @dataclass
@@ -126,6 +138,22 @@ class Tracker:
         """Stop tracking ``obj_id`` (no error if unknown)."""
         self.tracks.pop(obj_id, None)
 
+    def decode_reduction(self, objects: Iterable[str] | None = None) -> int:
+        """How far the next frame's JPEG may be reduced at decode (1, 2 or 4) for the
+        crops :meth:`step` will take of these (or all) tracking objects; 1 when
+        ``config.reduced_decode`` is off. Pass the result to :meth:`step` as
+        ``image_scale``."""
+        if not self.config.reduced_decode:
+            return 1
+        return frame_decode_reduction(
+            self.intr, [(tr.model, tr.T_co, self.config.net_hw) for tr in self._active(objects)],
+            self.config.lam)
+
+    def _active(self, objects: Iterable[str] | None) -> list[Track]:
+        ids = list(self.tracks) if objects is None else list(objects)
+        return [self.tracks[i] for i in ids
+                if i in self.tracks and self.tracks[i].status is TrackStatus.TRACKING]
+
     def crops(self, image: np.ndarray, tracks: Iterable[Track], image_scale: float = 1.0
               ) -> tuple[list[Track], np.ndarray, np.ndarray, list[CropBox], StepTimings]:
         """Crop the frame and render each track's previous pose into the same window.
@@ -173,10 +201,7 @@ class Tracker:
         ``imu`` is the (6, K) gravity-aligned IMU window ending at ``stamp_ns``
         (shared by all objects of the rig), or None for the visual-only model.
         """
-        ids = list(self.tracks) if objects is None else list(objects)
-        active = [self.tracks[i] for i in ids
-                  if i in self.tracks and self.tracks[i].status is TrackStatus.TRACKING]
-        ok, img_t, img_r, _, tm = self.crops(image, active, image_scale)
+        ok, img_t, img_r, _, tm = self.crops(image, self._active(objects), image_scale)
         if not ok:
             return tm
         t0 = time.perf_counter()
@@ -214,6 +239,22 @@ class Tracker:
         tr.status = TrackStatus.LOST
         tr.confidence = 0.0
         tr.lost_reason = reason
+
+
+def frame_decode_reduction(intr: Intrinsics,
+                           crops: Iterable[tuple[ObjectModel, np.ndarray, tuple[int, int]]],
+                           lam: float = PAPER_LAMBDA) -> int:
+    """:func:`camera.decode_reduction` for the crops of (model, ``T_co``, network
+    (height, width)) each: 1, 2 or 4. An object with no crop box (behind the
+    camera) is left out: the step marks it lost without cropping."""
+    windows = []
+    for model, T_co, (h, w) in crops:
+        try:
+            box = enlarged_box(intr, T_co, model.bbox_corners, model.centre, lam)
+        except ValueError:
+            continue
+        windows.append((box, w, h))
+    return decode_reduction(windows)
 
 
 def _scale_box(box: CropBox, image_scale: float) -> CropBox:

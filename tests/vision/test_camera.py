@@ -135,3 +135,24 @@ def test_crop_leaving_the_image_fills_black_and_never_fails():
     assert crop_image(img, CropBox(320, 240, 0.5, 0.375), 160, 120).shape == (120, 160, 3)
     # grayscale works too
     assert crop_image(img[..., 0], CropBox(320, 240, 100, 75), 32, 24).shape == (24, 32)
+
+
+def test_decode_reduction_hand_cases():
+    from vipose.service.vision.camera import decode_reduction
+
+    def win(w, h, out=(160, 120)):
+        return (CropBox(320.0, 240.0, w, h), *out)
+
+    assert decode_reduction([]) == 1  # nothing to crop
+    assert decode_reduction([win(640, 480)]) == 4  # exactly 4x the network input
+    assert decode_reduction([win(639.9, 480)]) == 2
+    assert decode_reduction([win(320, 240)]) == 2
+    assert decode_reduction([win(320, 239.9)]) == 1
+    assert decode_reduction([win(100, 75)]) == 1
+    # every crop must allow it: the smallest window decides
+    assert decode_reduction([win(900, 700), win(330, 250)]) == 2
+    assert decode_reduction([win(900, 700), win(330, 250), win(200, 150)]) == 1
+    # per-crop output sizes (a paper-size network needs twice the window)
+    assert decode_reduction([win(640, 480, (320, 240))]) == 2
+    assert decode_reduction([win(640, 480)], choices=(2,)) == 2
+    assert decode_reduction([win(640, 480)], choices=()) == 1
