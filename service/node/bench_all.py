@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from vipose.service.vision.camera import JPEG_REDUCTIONS
 from vipose.service.vision.precision import PRECISIONS
 
 __all__ = ["main", "offline_run"]
@@ -76,7 +77,7 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> di
     pubs = {o: session.declare_publisher(pose_key("bench", o)) for o, _ in objs} if session \
         else {}
     imu = ImuBuffer(capacity_s=2.0)
-    reinits = 0
+    reinits = reduced = 0
     with Renderer() as renderer:
         tracker = Tracker(predictor, renderer, seq.intr, TrackerConfig(net_hw=predictor.input_hw))
         for obj, src in objs:
@@ -86,6 +87,7 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> di
         for i in range(1, n + 1):
             stamp = int(seq.frame_stamps[i])
             scale = tracker.decode_reduction()  # as the service: 1/2, 1/4 where crops allow
+            reduced += scale > 1
             t0 = time.perf_counter()
             image = seq.image(i, reduced=scale)
             t1 = time.perf_counter()
@@ -130,6 +132,7 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> di
         "track_ms": _median_ms(net_only),  # render + crop + network + update
         "track_object_fps": round(n_objects * 1e3 / _median_ms(net_only), 1),
         "reinits": reinits,
+        "reduced_decodes": reduced,
     }
 
 
@@ -179,6 +182,20 @@ def _e2e(preset: str, cache: Path, seconds: float, threads: int, precision: str
                               "dropped_by_reason", "frame_to_pose_ms", "cpu_cores")}
 
 
+def jpeg_decode_ms(seq: Any, frames: int = 50) -> dict[str, float]:
+    """Median ms to decode one of the recording's JPEG frames in full and at 1/2 and
+    1/4 (``tracking.reduced_decode``), over its first ``frames`` frames."""
+    out = {}
+    for r in (1, *sorted(JPEG_REDUCTIONS)):
+        times = []
+        for i in range(min(frames, seq.n_frames)):
+            t0 = time.perf_counter()
+            seq.image(i, reduced=r)
+            times.append(time.perf_counter() - t0)
+        out[str(r)] = _median_ms(times)
+    return out
+
+
 def _table(res: dict[str, Any]) -> str:
     lines = [f"vipose-bench: {res['env']['cpu_count']} CPUs, torch {res['env']['torch']} "
              f"({res['env']['threads']} threads), device {res['env']['device']}"]
@@ -203,6 +220,12 @@ def _table(res: dict[str, Any]) -> str:
                          f"{e['frames_dropped']} {e['dropped_by_reason'] or ''}; frame-to-pose "
                          f"p50 {f.get('p50')} / p95 {f.get('p95')} / p99 {f.get('p99')} ms; "
                          f"service CPU {e['cpu_cores']} cores")
+    d = res.get("jpeg_decode_ms")
+    if d:
+        lines.append(f"\nJPEG decode, one {res['frame_size']} frame: full {d['1']:.2f} ms, "
+                     + ", ".join(f"1/{r} {d[r]:.2f} ms ({d[r] / d['1']:.2f}x)"
+                                 for r in d if r != "1")
+                     + " (reduced where every crop window allows: tracking.reduced_decode)")
     for a, b in _precision_pairs(res["presets"]):
         ra, rb = res["presets"][a]["offline"], res["presets"][b]["offline"]
         lines.append(f"\n{b} / {a} step time: " + ", ".join(
@@ -301,6 +324,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         sub_session.close()
         pub_session.close()
     res["poses_received_by_subscriber"] = received[0]
+    res["frame_size"] = f"{seq.intr.width}x{seq.intr.height}"
+    res["jpeg_decode_ms"] = jpeg_decode_ms(seq)
     print(_table(res), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

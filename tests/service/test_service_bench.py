@@ -31,6 +31,11 @@ def test_bench_reports_every_stage_for_each_object_count(tmp_path, capsys):
     assert 0 < res["poses_received_by_subscriber"] <= 21
     table = capsys.readouterr().out
     assert "[lite] model:" in table and "obj-fps" in table
+    # JPEG decode in full and reduced; each row says how many frames were reduced
+    d = res["jpeg_decode_ms"]
+    assert set(d) == {"1", "2", "4"} and all(v > 0 for v in d.values())
+    assert res["frame_size"] == "640x480" and "JPEG decode, one 640x480 frame" in table
+    assert all(0 <= r["reduced_decodes"] <= r["frames"] for r in runs)
 
 
 def test_bench_precision_both_measures_each_and_the_ratio(tmp_path, capsys):
