@@ -232,7 +232,51 @@ def _table(res: dict[str, Any]) -> str:
             f"{x['objects']} obj {y['step_ms'] / x['step_ms']:.2f}x (network "
             f"{y['stages_ms']['network'] / x['stages_ms']['network']:.2f}x)"
             for x, y in zip(ra, rb, strict=True)))
+    if res.get("targets"):
+        lines.append("\ntargets (2 CPU cores; on this machine, this run):")
+        for t in res["targets"]:
+            v = t["value"]
+            shown = " / ".join(f"{x}" for x in v) if isinstance(v, list) else f"{v}"
+            lines.append(f"  {'met    ' if t['met'] else 'MISSED '} {t['target']}: "
+                         f"{t['preset']} {shown}")
     return "\n".join(lines)
+
+
+#: The targets of the performance issue (2 CPU cores): single object offline fps,
+#: 5 objects within a 25 Hz frame period, end-to-end p95 / p99 (1 object at 25 Hz),
+#: paper preset fps.
+TARGETS = {"single_fps": 100.0, "period_ms": 40.0, "e2e_p95_ms": 30.0, "e2e_p99_ms": 40.0,
+           "paper_fps": 15.0}
+
+
+def targets(presets: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each performance target against this run's figures: [{target, preset,
+    value, met}], for the rows the run measured (5 objects offline is the proxy
+    for "every frame at 25 Hz": ``vipose-bench-service --objects 5`` is the test)."""
+    out = []
+    for key, r in presets.items():
+        rows = {o["objects"]: o for o in r["offline"]}
+        lite = key.startswith("lite")
+        if lite and 1 in rows:
+            out.append({"target": f"single object >= {TARGETS['single_fps']:.0f} fps",
+                        "preset": key, "value": rows[1]["fps"],
+                        "met": rows[1]["fps"] >= TARGETS["single_fps"]})
+        if lite and 5 in rows:
+            out.append({"target": f"5 objects: step <= {TARGETS['period_ms']:.0f} ms (25 Hz)",
+                        "preset": key, "value": rows[5]["step_ms"],
+                        "met": rows[5]["step_ms"] <= TARGETS["period_ms"]})
+        f = (r.get("e2e") or {}).get("frame_to_pose_ms") or {}
+        if lite and f.get("p95") is not None:
+            ok = f["p95"] <= TARGETS["e2e_p95_ms"] and f["p99"] <= TARGETS["e2e_p99_ms"]
+            ok = ok and r["e2e"]["frames_processed"] == r["e2e"]["frames_sent"]
+            out.append({"target": f"end to end p95 <= {TARGETS['e2e_p95_ms']:.0f} ms, p99 <= "
+                        f"{TARGETS['e2e_p99_ms']:.0f} ms, every frame",
+                        "preset": key, "value": [f["p95"], f["p99"]], "met": ok})
+        if not lite and 1 in rows:
+            out.append({"target": f"paper preset >= {TARGETS['paper_fps']:.0f} fps",
+                        "preset": key, "value": rows[1]["fps"],
+                        "met": rows[1]["fps"] >= TARGETS["paper_fps"]})
+    return out
 
 
 def _precision_pairs(presets: dict[str, Any]) -> list[tuple[str, str]]:
@@ -326,6 +370,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     res["poses_received_by_subscriber"] = received[0]
     res["frame_size"] = f"{seq.intr.width}x{seq.intr.height}"
     res["jpeg_decode_ms"] = jpeg_decode_ms(seq)
+    res["targets"] = targets(res["presets"])
     print(_table(res), flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=1))

@@ -36,6 +36,26 @@ def test_bench_reports_every_stage_for_each_object_count(tmp_path, capsys):
     assert set(d) == {"1", "2", "4"} and all(v > 0 for v in d.values())
     assert res["frame_size"] == "640x480" and "JPEG decode, one 640x480 frame" in table
     assert all(0 <= r["reduced_decodes"] <= r["frames"] for r in runs)
+    # the targets it measured, each met or not by its own figure
+    (t,) = res["targets"]  # 1 object offline (no 5-object row, no service, no paper)
+    assert t["preset"] == "lite" and t["value"] == runs[0]["fps"]
+    assert t["met"] == (runs[0]["fps"] >= 100) and "single object >= 100 fps" in table
+
+
+def test_targets_read_each_figure():
+    presets = {
+        "lite": {"offline": [{"objects": 1, "fps": 120.0, "step_ms": 8.3},
+                             {"objects": 5, "fps": 24.0, "step_ms": 41.0}],
+                 "e2e": {"frames_sent": 200, "frames_processed": 200,
+                         "frame_to_pose_ms": {"p95": 20.0, "p99": 41.0}}},
+        "paper": {"offline": [{"objects": 1, "fps": 16.0, "step_ms": 62.5}]},
+    }
+    met = [t["met"] for t in bench_all.targets(presets)]
+    assert met == [True, False, False, True]  # single, 5 objects, end to end, paper
+    presets["lite"]["e2e"]["frame_to_pose_ms"]["p99"] = 39.0
+    assert bench_all.targets(presets)[2]["met"]
+    presets["lite"]["e2e"]["frames_processed"] = 199  # a dropped frame misses it too
+    assert not bench_all.targets(presets)[2]["met"]
 
 
 def test_bench_precision_both_measures_each_and_the_ratio(tmp_path, capsys):
