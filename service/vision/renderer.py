@@ -3,7 +3,8 @@
 Headless on EGL (Mesa llvmpipe without a GPU, no display needed). One
 :class:`Renderer` owns one GL context and draws any image size into it; the
 tracker renders straight into a crop window at network resolution by passing
-the crop's intrinsics, the scene synthesizer renders whole frames.
+the crop's intrinsics (every object of a frame in one :meth:`Renderer.render_crops`
+call), the scene synthesizer renders whole frames.
 
 Conventions (the project's, see DESIGN.md):
 
