@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
 import msgpack
 import numpy as np
 import torch
@@ -204,11 +205,13 @@ class Collector:
 class FakeRig:
     """A live rig on its own thread: camera info once (and again every second), IMU
     at 200 Hz in batches of 4 (still, rotating about the camera's y axis at ``yaw_rate``),
-    raw rgb8 frames of a fixed random texture at ``fps``. Stamps: the monotonic clock
-    in ns (sensor clock). ``send_frames`` / ``send_imu`` = False pause a stream."""
+    raw rgb8 frames of a fixed random texture at ``fps`` (``encoding="jpeg"``: the
+    same texture as a JPEG). Stamps: the monotonic clock in ns (sensor clock).
+    ``send_frames`` / ``send_imu`` = False pause a stream."""
 
     def __init__(self, session: zenoh.Session, rig: str = "rig0", *, fps: float = 20.0,
-                 info: bool = True, yaw_rate: float = 0.0, prefix: str = "vipose") -> None:
+                 info: bool = True, yaw_rate: float = 0.0, prefix: str = "vipose",
+                 encoding: str = "rgb8") -> None:
         self.session = session
         self.rig = rig
         self.fps = fps
@@ -216,7 +219,14 @@ class FakeRig:
         self.yaw_rate = yaw_rate
         self.prefix = prefix
         rng = np.random.default_rng(1)
-        self.image = rng.integers(0, 255, (H, W, 3), dtype=np.uint8).tobytes()
+        texture = rng.integers(0, 255, (H, W, 3), dtype=np.uint8)
+        self.encoding = encoding
+        if encoding == "jpeg":
+            ok, jpeg = cv2.imencode(".jpg", texture[..., ::-1])
+            assert ok
+            self.image = jpeg.tobytes()
+        else:
+            self.image = texture.tobytes()
         self.frames_sent = 0
         self.last_frame_ns = 0
         # Set False to pause that stream (a sensor gap); the schedule runs on meanwhile.
@@ -256,7 +266,7 @@ class FakeRig:
     def publish_frame(self, stamp: int | None = None) -> int:
         stamp = self.now() if stamp is None else stamp
         self._img.put(codec.encode(CameraImage(stamp_ns=stamp, frame_id="cam",
-                                               encoding="rgb8", width=W, height=H,
+                                               encoding=self.encoding, width=W, height=H,
                                                data=self.image)))
         self.frames_sent += 1
         self.last_frame_ns = stamp

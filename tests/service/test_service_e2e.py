@@ -7,11 +7,21 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from service_testlib import Collector, client, get_one, running, service_config, wait_for
+from service_testlib import (
+    Collector,
+    FakeRig,
+    client,
+    get_one,
+    init_request,
+    running,
+    service_config,
+    wait_for,
+)
 
-from vipose.protocol.keys import pose_selector
+from vipose.protocol.keys import init_key, pose_selector
 from vipose.protocol.messages import ObjectPose, ServiceStats
 from vipose.replay.replayer import Replayer, open_source
+from vipose.service.node.config import TrackingConfig
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(60)]
 
@@ -90,3 +100,41 @@ def test_replay_poses_for_every_object_on_every_processed_frame(tmp_path, still_
         assert doc["v"] == 1 and doc["type"] == "ObjectPose" and doc["status"] == "tracking"
         pos = np.frombuffer(doc["position"]["data"], dtype=doc["position"]["dtype"])
         assert doc["position"]["shape"] == [3] and np.all(np.isfinite(pos)) and pos[2] > 0
+
+
+@pytest.mark.parametrize("reduced", [True, False])
+def test_jpeg_frames_decode_reduced_while_every_crop_allows(tmp_path, still_model, reduced):
+    """An object close enough that its crop window is over twice the network input:
+    its JPEG frames decode at 1/2 (or more) and it is tracked; with a second, far
+    object the frames decode in full again; tracking.reduced_decode = false never
+    reduces."""
+    cfg = service_config(tmp_path, still_model,
+                         tracking=TrackingConfig(reduced_decode=reduced))
+    with running(cfg) as (svc, ep), client(ep) as s, FakeRig(s, encoding="jpeg") as rig:
+        poses = Collector()
+        s.declare_subscriber("vipose/rig0/objects/*/pose", poses)
+        wait_for(lambda: svc.registry.known("rig0"), 5, "rig heard")
+        # the 160x120 fake camera (fx 150): a sugar box 0.12 m away fills a ~4x window
+        ok, rep = get_one(s, init_key("rig0", "near"),
+                          init_request("near", rig.now(), catalogue="sugar_box", z=0.12))
+        assert ok and rep.ok, rep
+
+        def counters():
+            return svc.stats_snapshot().counters
+
+        wait_for(lambda: len(poses.messages()) >= 5, 15, "poses of the near object")
+        near = counters().get("frames_decoded_reduced--rig0", 0)
+        assert (near > 0) == reduced, near
+        ok, rep = get_one(s, init_key("rig0", "far"),
+                          init_request("far", rig.now(), catalogue="sugar_box", z=0.6))
+        assert ok and rep.ok, rep
+        wait_for(lambda: len(poses.messages("far/pose")) >= 5, 15, "poses of the far object")
+        before = counters()
+        wait_for(lambda: counters()["frames_processed--rig0"]
+                 >= before["frames_processed--rig0"] + 5, 10, "more frames")
+        after = counters()
+        assert after.get("frames_decoded_reduced--rig0", 0) == \
+            before.get("frames_decoded_reduced--rig0", 0)  # the far crop needs it all
+        assert after.get("frames_dropped_decode", 0) == 0
+        statuses = {m.object: m.status for m in poses.messages()[-4:]}
+        assert set(statuses.values()) == {"tracking"}, statuses
