@@ -86,7 +86,8 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> di
         n = min(frames, seq.n_frames - 1)
         for i in range(1, n + 1):
             stamp = int(seq.frame_stamps[i])
-            scale = tracker.decode_reduction()  # as the service: 1/2, 1/4 where crops allow
+            # as the service: 1/2, 1/4 where every crop allows
+            scale = tracker.decode_reduction(seq.frame_encoding)
             reduced += scale > 1
             t0 = time.perf_counter()
             image = seq.image(i, reduced=scale)

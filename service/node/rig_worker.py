@@ -249,7 +249,7 @@ class RigWorker(threading.Thread):
         scale = self._decode_reduction(snaps, intr, msg.encoding)
         try:
             if snaps:
-                image = decode_image(msg.data, msg.encoding, msg.width, msg.height, scale)
+                image, scale = self._decode(msg, scale)
             elif msg.encoding in ("jpeg", "png") and \
                     encoded_size(msg.data, msg.encoding) != (msg.width, msg.height):
                 raise ValueError("header size differs from the frame's width x height")
@@ -296,14 +296,25 @@ class RigWorker(threading.Thread):
             self.stats.observe("track", tm.total())
         self._finish(frame, t_start, snaps, msg.frame_id or info.frame_id)
 
+    @staticmethod
+    def _decode(msg, scale: int) -> tuple[np.ndarray, int]:
+        """(the frame's image at 1/scale, scale); a JPEG that will not decode reduced
+        is decoded in full, scale 1 (the frame is not lost to the optimisation)."""
+        if scale > 1:
+            try:
+                return decode_image(msg.data, msg.encoding, msg.width, msg.height, scale), scale
+            except (ValueError, cv2.error):
+                log.debug("reduced decode failed; decoding in full", exc_info=True)
+        return decode_image(msg.data, msg.encoding, msg.width, msg.height), 1
+
     def _decode_reduction(self, snaps: list[_Snap], intr, encoding: str) -> int:
         """1, 2 or 4: how far this frame's JPEG may be reduced at decode for the
         crops of every object that will be tracked in it (``tracking.reduced_decode``)."""
-        if not self.config.tracking.reduced_decode or encoding != "jpeg" or intr is None:
+        if not self.config.tracking.reduced_decode:
             return 1
         return frame_decode_reduction(
             intr, [(s.entry.mesh.model, s.T_co, s.net.net_hw)
-                   for s in snaps if s.state == "tracking"])
+                   for s in snaps if s.state == "tracking"], encoding)
 
     def _tracker(self, net: LoadedNet, intr) -> Tracker:
         tracker = self._trackers.get(net.path)

@@ -120,7 +120,7 @@ def _run(seq: Sequence, method: str, predict: Predictor | None, renderer: Render
         image, scale = None, 1
         if need_image:
             # as the service: at 1/2 or 1/4 size when every crop allows
-            scale = tracker.decode_reduction(active) if active else 1
+            scale = tracker.decode_reduction(seq.frame_encoding, active) if active else 1
             t0 = time.perf_counter()
             image = seq.image(f, reduced=scale)
             res.decode_s += time.perf_counter() - t0

@@ -138,16 +138,16 @@ class Tracker:
         """Stop tracking ``obj_id`` (no error if unknown)."""
         self.tracks.pop(obj_id, None)
 
-    def decode_reduction(self, objects: Iterable[str] | None = None) -> int:
-        """How far the next frame's JPEG may be reduced at decode (1, 2 or 4) for the
-        crops :meth:`step` will take of these (or all) tracking objects; 1 when
-        ``config.reduced_decode`` is off. Pass the result to :meth:`step` as
-        ``image_scale``."""
+    def decode_reduction(self, encoding: str, objects: Iterable[str] | None = None) -> int:
+        """How far the next frame (``encoding``: a CameraImage encoding) may be
+        reduced at decode (1, 2 or 4) for the crops :meth:`step` will take of these
+        (or all) tracking objects; 1 when ``config.reduced_decode`` is off. Pass
+        the result to :meth:`step` as ``image_scale``."""
         if not self.config.reduced_decode:
             return 1
         return frame_decode_reduction(
             self.intr, [(tr.model, tr.T_co, self.config.net_hw) for tr in self._active(objects)],
-            self.config.lam)
+            encoding, self.config.lam)
 
     def _active(self, objects: Iterable[str] | None) -> list[Track]:
         ids = list(self.tracks) if objects is None else list(objects)
@@ -243,10 +243,14 @@ class Tracker:
 
 def frame_decode_reduction(intr: Intrinsics,
                            crops: Iterable[tuple[ObjectModel, np.ndarray, tuple[int, int]]],
-                           lam: float = PAPER_LAMBDA) -> int:
+                           encoding: str, lam: float = PAPER_LAMBDA) -> int:
     """:func:`camera.decode_reduction` for the crops of (model, ``T_co``, network
-    (height, width)) each: 1, 2 or 4. An object with no crop box (behind the
-    camera) is left out: the step marks it lost without cropping."""
+    (height, width)) each: 1, 2 or 4. Only a JPEG is reduced (by its decoder's DCT
+    scaling: a filtered downsample, and faster); raw and PNG frames give 1. An
+    object with no crop box (behind the camera) is left out: the step marks it
+    lost without cropping."""
+    if encoding != "jpeg":
+        return 1
     windows = []
     for model, T_co, (h, w) in crops:
         try:

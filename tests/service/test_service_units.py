@@ -250,3 +250,30 @@ def test_json_logs_and_rate_limit(capsys):
     finally:
         root.handlers[:] = saved[0]
         root.setLevel(saved[1])
+
+
+# --------------------------------------------------------------------------- decode
+
+
+def test_a_jpeg_that_will_not_decode_reduced_is_decoded_in_full(monkeypatch):
+    import cv2
+
+    from vipose.protocol.messages import CameraImage
+    from vipose.service.node import rig_worker
+
+    img = np.random.default_rng(0).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    ok, jpeg = cv2.imencode(".jpg", img)
+    msg = CameraImage(stamp_ns=1, frame_id="cam", encoding="jpeg", width=64, height=48,
+                      data=jpeg.tobytes())
+    small, scale = rig_worker.RigWorker._decode(msg, 2)
+    assert scale == 2 and small.shape == (24, 32, 3)
+    real = rig_worker.decode_image
+
+    def no_reduced(data, encoding, w, h, reduced=1):
+        if reduced > 1:
+            raise ValueError("this decoder cannot scale")
+        return real(data, encoding, w, h)
+
+    monkeypatch.setattr(rig_worker, "decode_image", no_reduced)
+    full, scale = rig_worker.RigWorker._decode(msg, 2)
+    assert scale == 1 and full.shape == (48, 64, 3)

@@ -75,13 +75,18 @@ def _pose(z: float) -> np.ndarray:
 def test_frame_decode_reduction_follows_distance_and_skips_objects_behind():
     m = _box_model()
     near, mid, far = _pose(0.25), _pose(0.5), _pose(2.0)
-    assert frame_decode_reduction(INTR, [(m, near, (120, 160))]) == 4
-    assert frame_decode_reduction(INTR, [(m, mid, (120, 160))]) == 2
-    assert frame_decode_reduction(INTR, [(m, far, (120, 160))]) == 1
-    assert frame_decode_reduction(INTR, [(m, near, (120, 160)), (m, far, (120, 160))]) == 1
-    assert frame_decode_reduction(INTR, [(m, mid, (240, 320))]) == 1  # the paper's size
-    behind = _pose(-1.0)
-    assert frame_decode_reduction(INTR, [(m, near, (120, 160)), (m, behind, (120, 160))]) == 4
+    def red(*crops, encoding="jpeg"):
+        return frame_decode_reduction(INTR, crops, encoding)
+
+    assert red((m, near, (120, 160))) == 4
+    assert red((m, mid, (120, 160))) == 2
+    assert red((m, far, (120, 160))) == 1
+    assert red((m, near, (120, 160)), (m, far, (120, 160))) == 1
+    assert red((m, mid, (240, 320))) == 1  # the paper's size needs twice the window
+    assert red((m, near, (120, 160)), (m, _pose(-1.0), (120, 160))) == 4  # behind: no crop
+    # raw and PNG frames are never reduced (striding a raw frame would alias)
+    assert red((m, near, (120, 160)), encoding="rgb8") == 1
+    assert red((m, near, (120, 160)), encoding="png") == 1
 
 
 def test_tracker_decode_reduction_uses_tracking_objects_and_can_be_off():
@@ -91,7 +96,8 @@ def test_tracker_decode_reduction_uses_tracking_objects_and_can_be_off():
         tr = Tracker(noop, renderer=None, intr=INTR, config=TrackerConfig(reduced_decode=on))
         tr.init("a", m, _pose(0.5), 0)
         tr.init("b", m, _pose(2.0), 0)
-        assert tr.decode_reduction(["a"]) == want
-        assert tr.decode_reduction() == 1  # b's crop needs the full frame
+        assert tr.decode_reduction("jpeg", ["a"]) == want
+        assert tr.decode_reduction("jpeg") == 1  # b's crop needs the full frame
         tr.tracks["b"].status = tr.tracks["b"].status.LOST
-        assert tr.decode_reduction() == want  # a lost object is not cropped
+        assert tr.decode_reduction("jpeg") == want  # a lost object is not cropped
+        assert tr.decode_reduction("bgr8") == 1
