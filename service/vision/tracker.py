@@ -187,7 +187,7 @@ class Tracker:
             empty = np.zeros((0, h, w, 3), np.uint8)
             tm.crop_s = t1 - t0
             return ok, empty, empty, boxes, tm
-        # Every object's render in one pass (tiles of one framebuffer).
+        # Every object's render in one call (each drawn alone: bit-identical images).
         img_r = self.renderer.render_crops(views, w, h, light=self.config.light)
         tm.crop_s = t1 - t0
         tm.render_s = time.perf_counter() - t1
