@@ -2,7 +2,10 @@
 
 Every payload is one msgpack map: the envelope ``"v"`` (schema version, an int,
 currently :data:`SCHEMA_VERSION`) and ``"type"`` (the message class name, e.g.
-``"ObjectPose"``), plus exactly the message's fields, each under its field name.
+``"ObjectPose"``), plus the message's fields, each under its field name.
+``encode`` writes every field. ``decode`` is forward-compatible within one ``v``:
+a field with a default may be absent (the default applies), a key that is not a
+field (added by a newer sender) is ignored and counted (:func:`unknown_fields`).
 Field values are msgpack nil/bool/int/float/str/bin, maps and lists; numpy
 arrays are maps ``{"dtype": "<f8", "shape": [N, 3], "data": <bin>}``
 (:mod:`vipose.protocol.arrays`).
@@ -23,14 +26,26 @@ from typing import Any, TypeVar, overload
 import msgpack
 
 from .errors import ProtocolError
-from .fields import record_from_wire, record_to_wire
+from .fields import UNKNOWN_FIELDS, record_from_wire, record_to_wire
 from .limits import DEFAULT_LIMITS, Limits
 from .messages import MESSAGE_TYPES, Message
 
-__all__ = ["MESSAGE_REGISTRY", "SCHEMA_VERSION", "decode", "encode", "message_type"]
+__all__ = [
+    "MESSAGE_REGISTRY",
+    "SCHEMA_VERSION",
+    "decode",
+    "encode",
+    "message_type",
+    "unknown_fields",
+]
 
 SCHEMA_VERSION = 1
-"""Version written into every payload's ``"v"``; decode accepts exactly this one."""
+"""Version written into every payload's ``"v"``; decode accepts exactly this one.
+
+Within one version, a newer sender may add fields (receivers ignore them) and
+new message types on new keys; a field only ever gets added with a default, so
+older senders stay valid. Removing or retyping a field, or a new enum value in
+an existing field, takes a new version."""
 
 MESSAGE_REGISTRY: dict[str, type[Message]] = {cls.__name__: cls for cls in MESSAGE_TYPES}
 """Wire ``type`` name -> message class."""
@@ -39,6 +54,15 @@ _ENVELOPE = ("v", "type")
 _BUG = "unexpected error while decoding (a bug in vipose.protocol)"
 
 M = TypeVar("M", bound=Message)
+
+
+def unknown_fields() -> dict[str, int]:
+    """``Type.field`` -> times that unknown field was ignored by :func:`decode`, this process.
+
+    Nested records count under their path (``ObjectList.objects[].extra``); at
+    most 64 distinct paths are kept, the rest under ``"<other>"``.
+    """
+    return UNKNOWN_FIELDS.snapshot()
 
 
 def message_type(name: str) -> type[Message]:

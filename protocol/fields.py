@@ -16,6 +16,7 @@ import dataclasses
 import functools
 import math
 import re
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -40,6 +41,9 @@ __all__ = [
     "Scalar",
     "Spec",
     "Str",
+    "UNKNOWN_FIELDS",
+    "UnknownFields",
+    "field_default",
     "field_docs",
     "record_from_wire",
     "record_schema",
@@ -450,21 +454,91 @@ def record_to_wire(record: Record) -> dict[str, Any]:
     return {n: spec.to_wire(getattr(record, n)) for n, spec in _specs(type(record))}
 
 
+@functools.cache
+def _names(cls: type) -> frozenset[str]:
+    """Names of ``cls``'s wire fields."""
+    return frozenset(n for n, _ in _specs(cls))
+
+
+@functools.cache
+def _required(cls: type) -> frozenset[str]:
+    """Fields without a default: the ones a wire map must carry."""
+    return frozenset(
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    )
+
+
+def field_default(cls: type, name: str) -> Any:
+    """The default of field ``name`` of ``cls`` (a fresh one for factories); KeyError if none."""
+    for f in dataclasses.fields(cls):
+        if f.name == name:
+            if f.default is not dataclasses.MISSING:
+                return f.default
+            if f.default_factory is not dataclasses.MISSING:
+                return f.default_factory()
+            break
+    raise KeyError(name)
+
+
+class UnknownFields:
+    """Thread-safe count of the wire fields that decoding ignored, by ``Type.field`` path.
+
+    At most ``max_paths`` distinct paths are kept (names cut to 64 characters), so a
+    sender inventing names cannot grow it; further ones count under ``"<other>"``.
+    """
+
+    def __init__(self, max_paths: int = 64) -> None:
+        self._lock = threading.Lock()
+        self._counts: dict[str, int] = {}
+        self._max_paths = max_paths
+
+    def add(self, path: str, names: list[str]) -> None:
+        """Count each of ``names`` (unknown keys of the map at ``path``) once."""
+        with self._lock:
+            path = _INDEX.sub("[]", path)  # list items share one path
+            for name in names:
+                key = f"{path}.{name[:64]}"
+                if key not in self._counts and len(self._counts) >= self._max_paths:
+                    key = "<other>"
+                self._counts[key] = self._counts.get(key, 0) + 1
+
+    def snapshot(self) -> dict[str, int]:
+        """Path -> times ignored, since start."""
+        with self._lock:
+            return dict(self._counts)
+
+    def total(self) -> int:
+        """Fields ignored in all, since start."""
+        with self._lock:
+            return sum(self._counts.values())
+
+
+_INDEX = re.compile(r"\[\d+\]")
+
+UNKNOWN_FIELDS = UnknownFields()
+"""Every unknown field :func:`record_from_wire` ignored in this process."""
+
+
 def record_from_wire(cls: type[Record], obj: Any, path: str, limits: Limits) -> Record:
-    """Build ``cls`` from its wire map: exactly its fields, each checked, then limits."""
+    """Build ``cls`` from its wire map, forward-compatibly, then check limits.
+
+    A field with a default may be absent (the default applies); a field without
+    one must be present. Keys that are not fields of ``cls`` (added by a newer
+    sender) are ignored and counted in :data:`UNKNOWN_FIELDS`. Every present
+    field is checked as strictly as ever (type, shape, dtype, size, finiteness).
+    """
     if not isinstance(obj, dict):
         raise ProtocolError(f"expected a map, got {_tname(obj)}", path)
     specs = _specs(cls)
-    names = {n for n, _ in specs}
-    keys = set(obj)
-    if keys != names:
-        problems = []
-        if names - keys:
-            problems.append(f"missing fields {sorted(names - keys)}")
-        if keys - names:
-            problems.append(f"unexpected fields [{', '.join(sorted(map(repr, keys - names)))}]")
-        raise ProtocolError("; ".join(problems), path)
-    values = {n: spec.from_wire(obj[n], f"{path}.{n}", limits) for n, spec in specs}
+    missing = _required(cls) - obj.keys()
+    if missing:
+        raise ProtocolError(f"missing fields {sorted(missing)}", path)
+    unknown = [str(k) for k in obj if k not in _names(cls)]
+    if unknown:
+        UNKNOWN_FIELDS.add(path, sorted(unknown))
+    values = {n: spec.from_wire(obj[n], f"{path}.{n}", limits) for n, spec in specs if n in obj}
     record = cls(**values)
     record._check_limits(limits)
     return record
@@ -506,7 +580,11 @@ def field_docs(cls: type) -> dict[str, str]:
 
 
 def record_schema(cls: type[Record]) -> dict[str, Any]:
-    """JSON Schema of ``cls``'s wire map (fields only, no envelope)."""
+    """JSON Schema of ``cls``'s wire map (fields only, no envelope).
+
+    Fields with a default are not required and carry it as ``"default"``; other
+    properties are allowed (and ignored by decoders), as in :func:`record_from_wire`.
+    """
     docs = field_docs(cls)
     props = {}
     for n, spec in _specs(cls):
@@ -516,13 +594,18 @@ def record_schema(cls: type[Record]) -> dict[str, Any]:
             extra = schema.pop("description", None)
             text = f"{docs[n]} ({extra})" if extra else docs[n]
             schema = {"description": text, **schema}
+        if n not in _required(cls):
+            default = spec.to_wire(field_default(cls, n))
+            if isinstance(default, tuple):
+                default = list(default)
+            schema["default"] = default
         props[n] = schema
     summary = (cls.__doc__ or cls.__name__).strip().splitlines()[0]
+    # No "additionalProperties": false: decoders ignore fields a newer sender adds.
     return {
         "title": cls.__name__,
         "description": summary,
         "type": "object",
         "properties": props,
-        "required": [n for n, _ in _specs(cls)],
-        "additionalProperties": False,
+        "required": [n for n, _ in _specs(cls) if n in _required(cls)],
     }

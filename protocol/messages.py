@@ -1,6 +1,6 @@
 """Message types of vipose: frozen dataclasses, validated when constructed.
 
-Conventions (DESIGN.md): SI units; ``stamp_ns`` is integer nanoseconds on the
+Conventions (docs/protocol.md): SI units; ``stamp_ns`` is integer nanoseconds on the
 sensor's clock; camera frames are OpenCV optical frames (x right, y down,
 z forward); a pose is ``T_co`` (object -> camera, ``x_cam = R @ x_obj + t``)
 carried as ``position`` [x, y, z] in metres and ``orientation`` [x, y, z, w], a

@@ -1,6 +1,6 @@
 """Light pose conversions every side of the wire needs (numpy only).
 
-Conventions (DESIGN.md):
+Conventions (docs/protocol.md):
 - A pose is ``T_co``, object -> camera: ``x_cam = R @ x_obj + t``, metres.
 - Quaternions are ``[x, y, z, w]`` (ROS / Foxglove order), unit norm.
 - Internally poses are 4x4 float64 homogeneous matrices.

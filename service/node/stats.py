@@ -15,6 +15,7 @@ from collections import defaultdict, deque
 
 import numpy as np
 
+from vipose.protocol.codec import unknown_fields
 from vipose.protocol.keys import is_valid_id
 from vipose.protocol.messages import ServiceStats
 
@@ -117,6 +118,8 @@ class Stats:
         if extra:
             counters.update(extra)
         counters["uptime_s"] = int(time.monotonic() - self.started)
+        # Wire fields decoding ignored (sent by a newer client), process-wide.
+        counters["unknown_fields"] = sum(unknown_fields().values())
         # A per-rig name longer than an id allows (64 characters: a long rig id) is
         # left out rather than making the whole message invalid.
         return ServiceStats(instance=self.instance, stamp_ns=time.time_ns(),

@@ -13,7 +13,7 @@ from protocol_strategies import STRATEGIES, examples
 
 from vipose.protocol import DEFAULT_LIMITS, Limits, ProtocolError, decode, encode
 from vipose.protocol import messages as m
-from vipose.protocol.codec import MESSAGE_REGISTRY, message_type
+from vipose.protocol.codec import MESSAGE_REGISTRY, message_type, unknown_fields
 
 EX = examples()
 
@@ -143,19 +143,75 @@ def test_bad_envelope(envelope: dict, text: str) -> None:
         decode(pack(body))
 
 
-def test_missing_and_extra_fields() -> None:
+def test_a_required_field_left_out_is_refused() -> None:
     body = wire_map(EX[m.ObjectPose])
     del body["confidence"]
     with pytest.raises(ProtocolError, match=r"ObjectPose: missing fields \['confidence'\]"):
         decode(pack(body))
+    body = wire_map(EX[m.ObjectList])
+    del body["objects"][0]["status"]
+    with pytest.raises(ProtocolError, match=r"ObjectList.objects\[0\]: missing fields"):
+        decode(pack(body))
+
+
+def test_a_defaulted_field_left_out_gets_its_default() -> None:
+    # An init by catalogue name written from the docs: no mesh_bytes, mesh_format,
+    # mesh_scale or model.
+    body = {"v": 1, "type": "InitRequest", "object": "mug", "stamp_ns": 5,
+            "position": {"dtype": "<f8", "shape": [3], "data": struct.pack("<3d", 0, 0, 0.5)},
+            "orientation": {"dtype": "<f8", "shape": [4], "data": struct.pack("<4d", 0, 0, 0, 1)},
+            "catalogue": "mug"}
+    init = decode(pack(body), m.InitRequest)
+    assert (init.mesh_bytes, init.mesh_format, init.mesh_scale, init.model) == (
+        None, None, 1.0, None)
+    assert decode(pack({"v": 1, "type": "Reply", "ok": True}), m.Reply) == m.Reply(ok=True)
+    info = wire_map(EX[m.CameraInfo])
+    del info["T_cam_imu"]
+    assert decode(pack(info), m.CameraInfo).T_cam_imu is None
+    listing = decode(pack({"v": 1, "type": "ObjectList", "rig": "r",
+                           "objects": [{"object": "a", "status": "lost"}]}), m.ObjectList)
+    assert listing.objects == (m.ObjectStatus(object="a", status="lost", stamp_ns=None),)
+
+
+def test_an_unknown_field_is_ignored_and_counted() -> None:
+    before = unknown_fields()
     body = wire_map(EX[m.ObjectPose])
     body["speed"] = 1.0
-    with pytest.raises(ProtocolError, match=r"unexpected fields \['speed'\]"):
-        decode(pack(body))
+    body["service"] = {"instance": "a", "nested": [1, 2]}
+    assert decode(pack(body), m.ObjectPose) == EX[m.ObjectPose]
     body = wire_map(EX[m.ObjectList])
-    body["objects"][0]["extra"] = 1
-    with pytest.raises(ProtocolError, match=r"ObjectList.objects\[0\]: unexpected fields"):
+    for item in body["objects"]:
+        item["extra"] = 1
+    assert decode(pack(body)) == EX[m.ObjectList]
+    after = unknown_fields()
+
+    def grew(path: str) -> int:
+        return after.get(path, 0) - before.get(path, 0)
+
+    assert grew("ObjectPose.speed") == 1 and grew("ObjectPose.service") == 1
+    assert grew("ObjectList.objects[].extra") == len(body["objects"])
+
+
+def test_unknown_fields_never_excuse_a_bad_known_one() -> None:
+    body = wire_map(EX[m.ObjectPose])
+    body["extra"] = 1
+    body["position"]["dtype"] = "<f4"
+    with pytest.raises(ProtocolError, match="ObjectPose.position.dtype"):
         decode(pack(body))
+    body = wire_map(EX[m.ObjectPose])
+    body["confidence"] = None  # present: checked, even though a default would not apply
+    with pytest.raises(ProtocolError, match="ObjectPose.confidence"):
+        decode(pack(body))
+
+
+def test_unknown_field_count_is_bounded() -> None:
+    from vipose.protocol.fields import UnknownFields
+
+    counter = UnknownFields(max_paths=2)
+    counter.add("A", ["x", "y", "z", "x" * 100])
+    counter.add("B[3]", ["q"])
+    assert counter.snapshot() == {"A.x": 1, "A.y": 1, "<other>": 3}
+    assert counter.total() == 5
 
 
 def test_optional_fields_travel_as_nil() -> None:

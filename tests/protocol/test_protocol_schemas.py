@@ -22,9 +22,14 @@ def test_every_field_is_in_the_schema_and_documented(cls: type[m.Message]) -> No
     names = [f.name for f in dataclasses.fields(cls)]
     assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
     assert schema["title"] == cls.__name__
-    assert schema["type"] == "object" and schema["additionalProperties"] is False
+    # Extra properties allowed (decoders ignore them); fields with a default optional.
+    assert schema["type"] == "object" and "additionalProperties" not in schema
     assert list(schema["properties"]) == ["v", "type", *names]
-    assert schema["required"] == ["v", "type", *names]
+    required = [f.name for f in dataclasses.fields(cls)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    assert schema["required"] == ["v", "type", *required]
+    for name in set(names) - set(required):
+        assert "default" in schema["properties"][name], name
     assert schema["properties"]["v"] == {"const": SCHEMA_VERSION, "description": "schema version"}
     assert schema["properties"]["type"]["const"] == cls.__name__
     # Every field's units / frame are written in the class docstring, and reach the schema.
@@ -92,7 +97,6 @@ def test_schemas_reject_what_decode_rejects() -> None:
         {"confidence": 2.0},
         {"rig": "a/b"},
         {"stamp_ns": -1},
-        {"extra": 1},
         {"v": 2},
     ]:
         bad = {**copy.deepcopy(good), **change}
@@ -103,3 +107,9 @@ def test_schemas_reject_what_decode_rejects() -> None:
     bad = copy.deepcopy(good)
     del bad["frame_id"]
     assert not validator.is_valid(bad)
+    # what decode accepts, the schema accepts: an unknown field, a defaulted one left out
+    assert validator.is_valid({**copy.deepcopy(good), "extra": 1})
+    init = schemas.json_view(examples()[m.InitRequest])
+    for name in ("mesh_scale", "model"):
+        del init[name]
+    assert _validator(m.InitRequest).is_valid(init)

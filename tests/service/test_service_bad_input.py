@@ -332,7 +332,6 @@ def test_requests_with_bad_fields(env):
         ("long object id", {"object": "x" * 65}),
         ("object id not a string", {"object": 7}),
         ("another object than the key", {"object": "someone_else"}),
-        ("unknown field", {"extra": 1}),
         ("wrong version", {"v": 99}),
         ("wrong type name", {"type": "ImuBatch"}),
     ]
