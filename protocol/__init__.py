@@ -4,7 +4,9 @@ Modules: :mod:`.keys` (key expressions and the key table), :mod:`.messages`
 (message dataclasses), :mod:`.codec` (msgpack ``encode``/``decode``),
 :mod:`.schemas` (JSON Schemas for MCAP), :mod:`.session_options` (common Zenoh
 command-line options), :mod:`.poses` (quaternion / matrix conversions),
-:mod:`.errors` (:class:`ProtocolError`, the only error raised on bad input).
+:mod:`.errors` (:class:`ProtocolError`, the only error raised on bad input),
+:mod:`.cli` (``vipose-protocol``: schemas, payload check). The contract for
+other languages is docs/protocol.md.
 """
 
 from .codec import SCHEMA_VERSION, decode, encode
