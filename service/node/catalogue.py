@@ -15,9 +15,15 @@ regular file (a FIFO would block the reader, a device never end). Files are read
 at most ``max_bytes`` (+1, to tell that a file grew past the limit after its size
 was checked).
 
+Before a mesh is parsed, what its file states (faces, vertices, texture pixels:
+:func:`.budgets.mesh_counts`) is checked against the limits, so a 4-million-face
+OBJ is refused in milliseconds instead of parsed into gigabytes; after parsing
+the counts and the bounding box (a plausible size in metres) are checked again.
+
 Loaded models are kept in a bounded LRU keyed by (sha256 of the file bytes,
-format, scale, face budget): the same mesh sent by two clients, or for two rigs,
-is parsed and simplified once. Thread-safe.
+format, scale, face budget), bounded in count and in bytes (:func:`model_bytes`):
+the same mesh sent by two clients, or for two rigs, is parsed and simplified
+once. Thread-safe.
 """
 
 from __future__ import annotations
@@ -29,11 +35,15 @@ from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from vipose.protocol.keys import is_valid_id
 from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_glb
 from vipose.service.vision.meshes import MeshError, ObjectModel, load_mesh
 
-__all__ = ["CATALOGUE_SUFFIXES", "CatalogueError", "LoadedMesh", "MeshCatalogue"]
+from .budgets import mesh_counts, mesh_problem
+
+__all__ = ["CATALOGUE_SUFFIXES", "CatalogueError", "LoadedMesh", "MeshCatalogue", "model_bytes"]
 
 log = logging.getLogger(__name__)
 
@@ -66,6 +76,20 @@ class LoadedMesh:
     data: bytes
 
 
+def model_bytes(model: ObjectModel) -> int:
+    """Memory an object model holds, bytes (estimate): the full and render meshes'
+    vertex and face arrays, their texture images (RGBA), the surface sample."""
+    total = int(np.asarray(model.points).nbytes)
+    for mesh in {id(m): m for m in (model.mesh, model.render_mesh)}.values():
+        total += int(np.asarray(mesh.vertices).nbytes) + int(np.asarray(mesh.faces).nbytes)
+        material = getattr(getattr(mesh, "visual", None), "material", None)
+        for attr in ("image", "baseColorTexture"):  # simple and PBR materials
+            size = getattr(getattr(material, attr, None), "size", None)
+            if isinstance(size, tuple) and len(size) == 2:
+                total += 4 * int(size[0]) * int(size[1])
+    return total
+
+
 class MeshCatalogue:
     """Mesh lookup and loading with a bounded cache (see the module docstring).
 
@@ -75,11 +99,17 @@ class MeshCatalogue:
         max_bytes: largest mesh file accepted, bytes.
         max_faces: most faces of a mesh accepted.
         cache_size: loaded meshes kept (LRU).
+        max_vertices: most vertices of a mesh accepted.
+        max_texture_pixels: largest texture accepted, pixels.
+        max_extent_m: largest bounding-box side accepted, metres (after scaling).
+        max_cache_bytes: most memory the cached models may hold (:func:`model_bytes`).
     """
 
     def __init__(self, directory: str | Path | None, *, face_budget: int = 4000,
                  max_bytes: int = 32 * 1024 * 1024, max_faces: int = 500_000,
-                 cache_size: int = 32) -> None:
+                 cache_size: int = 32, max_vertices: int = 1_000_000,
+                 max_texture_pixels: int = 4096 * 4096, max_extent_m: float = 10.0,
+                 max_cache_bytes: int = 512 * 1024 * 1024) -> None:
         self.directory = Path(directory).expanduser().resolve() if directory else None
         if self.directory is not None and not self.directory.is_dir():
             log.warning("catalogue_dir %s is not a directory: only the built-in objects "
@@ -88,7 +118,12 @@ class MeshCatalogue:
         self.max_bytes = int(max_bytes)
         self.max_faces = int(max_faces)
         self.cache_size = int(cache_size)
-        self._cache: OrderedDict[tuple, ObjectModel] = OrderedDict()
+        self.max_vertices = int(max_vertices)
+        self.max_texture_pixels = int(max_texture_pixels)
+        self.max_extent_m = float(max_extent_m)
+        self.max_cache_bytes = int(max_cache_bytes)
+        self._cache: OrderedDict[tuple, tuple[ObjectModel, int]] = OrderedDict()
+        self._cache_bytes = 0
         self._lock = threading.Lock()
         self.loads = 0  # cache misses (meshes parsed), for stats and tests
         self.hits = 0
@@ -168,7 +203,8 @@ class MeshCatalogue:
                    name: str | None = None, catalogue: str | None = None) -> LoadedMesh:
         """Load (or fetch from the cache) a mesh file's bytes.
 
-        Raises :class:`CatalogueError` for oversized data and
+        Raises :class:`CatalogueError` for oversized data or a mesh over a limit
+        (checked before parsing where the file states it) and
         :class:`~vipose.service.vision.meshes.MeshError` for a mesh that does not load.
         """
         if len(data) > self.max_bytes:
@@ -179,28 +215,64 @@ class MeshCatalogue:
         sha = hashlib.sha256(data).hexdigest()
         key = (sha, file_type, float(scale), self.face_budget)
         with self._lock:
-            model = self._cache.get(key)
-            if model is not None:
+            hit = self._cache.get(key)
+            if hit is not None:
                 self._cache.move_to_end(key)
                 self.hits += 1
-        if model is None:
-            # Parsing and simplifying take milliseconds to seconds: not under the lock
-            # (a rare concurrent load of the same mesh just loads it twice).
-            model = load_mesh(data, file_type=file_type, name=name, scale=float(scale),
-                              face_budget=self.face_budget, max_faces=self.max_faces)
-            with self._lock:
-                self.loads += 1
-                self._cache[key] = model
-                self._cache.move_to_end(key)
-                while len(self._cache) > self.cache_size:
-                    self._cache.popitem(last=False)
+        if hit is not None:
+            return LoadedMesh(hit[0], sha, file_type, float(scale), catalogue, data)
+        self._check_counts(data, file_type)
+        # Parsing and simplifying take milliseconds to seconds: not under the lock
+        # (a rare concurrent load of the same mesh just loads it twice).
+        model = load_mesh(data, file_type=file_type, name=name, scale=float(scale),
+                          face_budget=self.face_budget, max_faces=self.max_faces)
+        self._check_model(model)
+        size = model_bytes(model)
+        with self._lock:
+            self.loads += 1
+            old = self._cache.pop(key, None)
+            self._cache_bytes += size - (old[1] if old else 0)
+            self._cache[key] = (model, size)
+            while len(self._cache) > 1 and (len(self._cache) > self.cache_size
+                                            or self._cache_bytes > self.max_cache_bytes):
+                self._cache_bytes -= self._cache.popitem(last=False)[1][1]
         return LoadedMesh(model, sha, file_type, float(scale), catalogue, data)
+
+    def _check_counts(self, data: bytes, file_type: str) -> None:
+        """Refuse, before parsing, a mesh whose file states more than the limits."""
+        try:
+            counts = mesh_counts(data, file_type)
+        except ValueError as e:
+            raise MeshError(str(e)) from None
+        problem = mesh_problem(counts, max_faces=self.max_faces, max_vertices=self.max_vertices,
+                               max_texture_pixels=self.max_texture_pixels)
+        if problem is not None:
+            raise CatalogueError(f"mesh refused before parsing: {problem}; send a simplified "
+                                 f"mesh (the service renders at most {self.face_budget} faces)")
+
+    def _check_model(self, model: ObjectModel) -> None:
+        """Refuse a parsed mesh over the vertex limit or of implausible size."""
+        n = len(model.mesh.vertices)
+        if n > self.max_vertices:
+            raise CatalogueError(f"mesh has {n} vertices, above limits.max_mesh_vertices="
+                                 f"{self.max_vertices}")
+        side = float(np.max(model.extent))
+        if not side <= self.max_extent_m:
+            raise CatalogueError(f"mesh is {side:.4g} m across, above limits.max_mesh_extent_m="
+                                 f"{self.max_extent_m} (is it in millimetres? send mesh_scale "
+                                 "= 0.001)")
 
     @property
     def cached(self) -> int:
         """Meshes currently held in the cache."""
         with self._lock:
             return len(self._cache)
+
+    @property
+    def cached_bytes(self) -> int:
+        """Memory of the cached models (:func:`model_bytes`), bytes."""
+        with self._lock:
+            return self._cache_bytes
 
 
 __all__ += ["MeshError"]

@@ -149,6 +149,24 @@ class LimitsConfig:
         mesh_cache_size: loaded meshes kept in memory (LRU by content hash).
         query_queue: pending queries per queue (control: init/reset; read:
             pose/objects/stats) before new ones are dropped and counted.
+        max_frame_pixels: width x height of a frame and of a CameraInfo, pixels
+            (checked before any decode: a decoded frame is 3 bytes a pixel).
+        max_mesh_vertices: vertices of a mesh (counted from its header or lines
+            before it is parsed, and again after).
+        max_texture_pixels: pixels of a mesh's texture (read from the image header
+            before it is decoded).
+        max_mesh_cache_bytes: memory of the cached meshes (their arrays and file
+            bytes), bytes; least recently used ones are dropped beyond it.
+        max_state_bytes: mesh files in the state directory, bytes; an init whose
+            mesh would not fit is refused.
+        rig_release_s: a rig with no object registered and no message for this
+            long is forgotten (its slot, counters and logs freed), seconds.
+        max_gyro_rad_s, max_accel_m_s2: largest plausible IMU reading per axis
+            (a MEMS gyro's and accelerometer's full scale); samples beyond are
+            dropped and counted.
+        max_distance_m: largest plausible object distance from the camera, metres
+            (init / reset poses beyond it are refused; a track that leaves it is lost).
+        max_mesh_extent_m: largest plausible side of a mesh's bounding box, metres.
     """
 
     max_payload_bytes: int = 64 * 1024 * 1024
@@ -159,6 +177,16 @@ class LimitsConfig:
     max_predict_s: float = 0.5
     mesh_cache_size: int = 32
     query_queue: int = 64
+    max_frame_pixels: int = 4096 * 4096
+    max_mesh_vertices: int = 1_000_000
+    max_texture_pixels: int = 4096 * 4096
+    max_mesh_cache_bytes: int = 512 * 1024 * 1024
+    max_state_bytes: int = 256 * 1024 * 1024
+    rig_release_s: float = 30.0
+    max_gyro_rad_s: float = 35.0
+    max_accel_m_s2: float = 160.0
+    max_distance_m: float = 100.0
+    max_mesh_extent_m: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -183,6 +211,13 @@ class TrackingConfig:
         reduced_decode: decode a JPEG frame at 1/2 or 1/4 size when every
             tracked object's crop window is at least that many times the
             network's input (the crops lose nothing; the decode takes ~0.6x).
+        max_frame_lead_s: a frame stamped further than this ahead of the rig's
+            sensor clock (its newest IMU sample or last processed frame, carried
+            forward by the time since it arrived) is dropped (``ahead``) without
+            moving the rig's clock, seconds.
+        revalidate_frames: after a gap of more than ``stale_after_s`` between a
+            track's last pose and a frame, the object reports ``stale`` until the
+            loss criterion has passed this many frames.
     """
 
     imu_window: int = 200
@@ -195,6 +230,8 @@ class TrackingConfig:
     clock_reset_s: float = 5.0
     frame_queue: int = 2
     reduced_decode: bool = True
+    max_frame_lead_s: float = 0.5
+    revalidate_frames: int = 10
 
 
 @dataclass(frozen=True)
@@ -333,7 +370,11 @@ def _validate(cfg: ServiceConfig) -> None:
     lim = cfg.limits
     _positive("limits", lim, ("max_payload_bytes", "max_mesh_bytes", "max_mesh_faces",
                               "max_objects_per_rig", "max_rigs", "max_predict_s",
-                              "mesh_cache_size", "query_queue"))
+                              "mesh_cache_size", "query_queue", "max_frame_pixels",
+                              "max_mesh_vertices", "max_texture_pixels",
+                              "max_mesh_cache_bytes", "max_state_bytes", "rig_release_s",
+                              "max_gyro_rad_s", "max_accel_m_s2", "max_distance_m",
+                              "max_mesh_extent_m"))
     if lim.max_mesh_bytes > lim.max_payload_bytes:
         raise ConfigError(f"limits.max_mesh_bytes ({lim.max_mesh_bytes}) exceeds "
                           f"limits.max_payload_bytes ({lim.max_payload_bytes}): an init "
@@ -341,7 +382,8 @@ def _validate(cfg: ServiceConfig) -> None:
     tr = cfg.tracking
     _positive("tracking", tr, ("imu_window", "imu_rate_hz", "imu_capacity_s", "imu_max_gap_s",
                                "face_budget", "stale_after_s", "rig_idle_s", "clock_reset_s",
-                               "frame_queue"))
+                               "frame_queue", "max_frame_lead_s"))
+    _positive("tracking", tr, ("revalidate_frames",), allow_zero=True)
     if tr.imu_capacity_s * tr.imu_rate_hz < tr.imu_window:
         raise ConfigError(
             f"tracking.imu_capacity_s: {tr.imu_capacity_s} s at {tr.imu_rate_hz} Hz holds fewer "
@@ -534,6 +576,16 @@ max_rigs = 16
 max_predict_s = 0.5            # furthest pose?at= from the object's last pose
 mesh_cache_size = 32           # meshes kept loaded (LRU by content hash)
 query_queue = 64               # pending queries per queue before new ones are dropped
+max_frame_pixels = 16777216    # width x height of a frame / CameraInfo (4096 x 4096)
+max_mesh_vertices = 1000000    # counted before parsing, and after
+max_texture_pixels = 16777216  # a mesh texture's pixels (from its header, before decoding)
+max_mesh_cache_bytes = 536870912  # memory of the cached meshes (512 MiB)
+max_state_bytes = 268435456    # mesh files in the state directory (256 MiB)
+rig_release_s = 30.0           # a rig without objects, silent this long, is forgotten
+max_gyro_rad_s = 35.0          # plausible IMU per axis (2000 deg/s); beyond: dropped, counted
+max_accel_m_s2 = 160.0         # (16 g)
+max_distance_m = 100.0         # plausible object distance (init / reset / tracked poses)
+max_mesh_extent_m = 10.0       # plausible mesh bounding-box side
 
 [tracking]
 imu_window = 200           # K samples per IMU window (the paper's 1 s at 200 Hz)
@@ -545,6 +597,8 @@ stale_after_s = 1.0        # no frame for this long: status "stale"
 rig_idle_s = 60.0          # no frame for this long: worker + GL context released
 clock_reset_s = 5.0        # a frame this much older = the sensor clock restarted
 frame_queue = 2            # frames waiting per rig (1 = latest-frame-wins); full: oldest dropped
+max_frame_lead_s = 0.5     # a frame this far ahead of the rig's clock is dropped ("ahead")
+revalidate_frames = 10     # after a gap: "stale" until the loss criterion passed this many
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

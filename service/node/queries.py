@@ -68,7 +68,7 @@ from .model_cache import ModelCache, ModelError
 from .registry import Registry
 from .replies import error_payload, pose_message, reply_payload
 from .rig_state import ObjectEntry, RigState
-from .state_store import StateStore
+from .state_store import QuotaError, StateStore
 from .stats import Stats
 
 __all__ = ["QueryHandlers", "Refused"]
@@ -231,8 +231,10 @@ class QueryHandlers:
         persisted = False
         if self.store is not None and mesh.catalogue is None:
             try:
-                self.store.save_mesh(mesh.sha256, mesh.file_type, mesh.data)
+                self._save_mesh(mesh)
                 persisted = True
+            except QuotaError as e:
+                raise Refused(f"{e}: remove objects, or raise the limit") from None
             except (OSError, ValueError) as e:
                 log.error("init %s/%s: mesh not persisted (%s): the object will not survive "
                           "a restart; check the state directory", rig, obj, e)
@@ -270,6 +272,18 @@ class QueryHandlers:
         return {"replaced": old is not None, "mesh_faces": mesh.model.n_faces,
                 "mesh_sha256": mesh.sha256, "model": net.preset, "mesh_persisted": persisted,
                 "catalogue": mesh.catalogue}
+
+    def _save_mesh(self, mesh: LoadedMesh) -> None:
+        """Persist an inline mesh within the state quota; over it, the files no
+        record refers to (meshes of replaced objects) are pruned and it is tried
+        once more. Raises QuotaError."""
+        assert self.store is not None
+        quota = self.config.limits.max_state_bytes
+        try:
+            self.store.save_mesh(mesh.sha256, mesh.file_type, mesh.data, quota=quota)
+        except QuotaError:
+            self.save_state(prune=True)
+            self.store.save_mesh(mesh.sha256, mesh.file_type, mesh.data, quota=quota)
 
     def _reset(self, query: zenoh.Query) -> None:
         p, req = self._object_request(query, KeyKind.RESET, ResetRequest)

@@ -42,7 +42,7 @@ from vipose.protocol.messages import ObjectEvent
 from vipose.service.vision import imu_window as imuw
 from vipose.service.vision.camera import crop_intrinsics, enlarged_box
 from vipose.service.vision.renderer import Renderer
-from vipose.service.vision.sequence import decode_image, encoded_size
+from vipose.service.vision.sequence import decode_image
 from vipose.service.vision.tracker import (
     Tracker,
     TrackerConfig,
@@ -242,17 +242,14 @@ class RigWorker(threading.Thread):
                             "frame %d (out of order or duplicated)", rig_id, stamp, last_stamp)
                 return
             clock_reset = True
-        # Decoded (or, with nothing to track, its header checked) before the frame
-        # may move the rig's clock: a garbage frame stamped ahead must not turn the
-        # camera's real frames into out_of_order drops.
+        # Decoded (with nothing to track, its header was checked by the callback)
+        # before the frame may move the rig's clock: a garbage frame stamped ahead
+        # must not turn the camera's real frames into out_of_order drops.
         t0 = time.perf_counter()
         scale = self._decode_reduction(snaps, intr, msg.encoding)
         try:
             if snaps:
                 image, scale = self._decode(msg, scale)
-            elif msg.encoding in ("jpeg", "png") and \
-                    encoded_size(msg.data, msg.encoding) != (msg.width, msg.height):
-                raise ValueError("header size differs from the frame's width x height")
         except (ValueError, cv2.error) as e:
             drop_frame(self.stats, rig_id, "decode")
             _rl.warning(f"decode-{rig_id}", "rig %s: frame %d dropped: %s image does not "

@@ -47,6 +47,7 @@ from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch, ObjectEv
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.renderer import rasterize_inline
 
+from .budgets import frame_problem, pixels_problem
 from .catalogue import MeshCatalogue
 from .config import ServiceConfig
 from .heap import settle
@@ -148,7 +149,9 @@ class Service:
         self.catalogue = MeshCatalogue(
             config.catalogue_dir, face_budget=config.tracking.face_budget,
             max_bytes=lim.max_mesh_bytes, max_faces=lim.max_mesh_faces,
-            cache_size=lim.mesh_cache_size)
+            cache_size=lim.mesh_cache_size, max_vertices=lim.max_mesh_vertices,
+            max_texture_pixels=lim.max_texture_pixels, max_extent_m=lim.max_mesh_extent_m,
+            max_cache_bytes=lim.max_mesh_cache_bytes)
         self.models = ModelCache(config.models)
         path = config.state_path
         self.store = StateStore(path) if path is not None else None
@@ -425,6 +428,16 @@ class Service:
                 _rl.warning(f"img-{rig}", "%s: camera image dropped: %s. Fix the publisher "
                             "(CameraImage, see the README's key table)", sample.key_expr, e)
                 return
+            problem = frame_problem(msg.encoding, msg.width, msg.height, msg.data,
+                                    self.config.limits.max_frame_pixels)
+            if problem is not None:
+                # Refused here, before the frame reaches the rig's slot: no decode, no
+                # header scan in the worker, no real frame pushed out by it.
+                drop_frame(self.stats, rig, problem[0])
+                _rl.warning(f"imgbudget-{rig}", "%s: camera image dropped before decoding: "
+                            "%s. Fix the publisher (the header must state the message's "
+                            "width x height)", sample.key_expr, problem[1])
+                return
             state = self._rig_state(rig) if rig is not None else None
             if state is None:
                 drop_frame(self.stats, rig, "rig_limit")
@@ -506,6 +519,10 @@ class Service:
         self.stats.inc("camera_info_in", rig=rig)
         try:
             msg = codec.decode(data, CameraInfo, limits=self._limits)
+            over = pixels_problem(msg.width, msg.height, self.config.limits.max_frame_pixels,
+                                  "the camera")
+            if over is not None:
+                raise ValueError(over)
             intr = Intrinsics.from_camera_info(msg)
         except (ProtocolError, ValueError) as e:
             self.stats.inc("camera_info_errors", rig=rig)

@@ -35,7 +35,8 @@ from typing import Any
 
 from vipose.protocol.keys import is_valid_id
 
-__all__ = ["STATE_VERSION", "ObjectRecord", "StateError", "StateStore", "atomic_write"]
+__all__ = ["STATE_VERSION", "ObjectRecord", "QuotaError", "StateError", "StateStore",
+           "atomic_write"]
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +47,10 @@ _FILE_TYPES = ("glb", "gltf", "ply", "obj", "stl", "zip")
 
 class StateError(RuntimeError):
     """The state directory cannot be used (locked by another service, not writable)."""
+
+
+class QuotaError(ValueError):
+    """A mesh file would take the state directory past its byte quota."""
 
 
 @dataclass
@@ -197,15 +202,39 @@ class StateStore:
             raise ValueError(f"bad mesh reference {sha256!r}.{file_type!r}")
         return self.meshes_dir / f"{sha256}.{file_type}"
 
-    def save_mesh(self, sha256: str, file_type: str, data: bytes) -> None:
-        """Store mesh bytes under their digest (no-op when already there)."""
+    def save_mesh(self, sha256: str, file_type: str, data: bytes,
+                  quota: int | None = None) -> None:
+        """Store mesh bytes under their digest (no-op when already there).
+
+        ``quota``: most bytes the mesh files may take together; a new file that
+        would pass it raises :class:`QuotaError` (nothing written).
+        """
         path = self.mesh_path(sha256, file_type)
         if hashlib.sha256(data).hexdigest() != sha256:
             raise ValueError("mesh bytes do not match their sha256")
         with self._lock:
-            if not path.exists():
-                atomic_write(path, data)
-                self.writes += 1
+            if path.exists():
+                return
+            if quota is not None:
+                used = self._mesh_bytes()
+                if used + len(data) > quota:
+                    raise QuotaError(f"the state directory's meshes take {used} bytes; "
+                                     f"{len(data)} more would pass limits.max_state_bytes="
+                                     f"{quota}")
+            atomic_write(path, data)
+            self.writes += 1
+
+    def _mesh_bytes(self) -> int:
+        total = 0
+        for p in self.meshes_dir.glob("*.*"):
+            with contextlib.suppress(OSError):
+                total += p.stat().st_size
+        return total
+
+    def mesh_bytes(self) -> int:
+        """Bytes the mesh files take together."""
+        with self._lock:
+            return self._mesh_bytes()
 
     def read_mesh(self, sha256: str, file_type: str) -> bytes:
         """Mesh bytes by digest; raises ValueError when missing or not matching."""

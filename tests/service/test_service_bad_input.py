@@ -479,7 +479,7 @@ def test_bad_meshes(env):
         ("inf vertex", _obj([(float("inf"), 0, 0)] + tri[1:] + [(0, 0, 0.05)],
                             [(1, 2, 3), (1, 2, 4), (2, 3, 4)]), "obj", None),
         ("face indices out of range", _obj(tri, [(1, 2, 99)]), "obj", None),
-        ("faces over max_mesh_faces", big.export(file_type="glb"), "glb", "max_faces"),
+        ("faces over max_mesh_faces", big.export(file_type="glb"), "glb", "max_mesh_faces"),
         ("bytes over max_mesh_bytes", b"\0" * 250_000, "stl", "max_mesh_bytes"),
         ("glb header only", b"glTF\x02\x00\x00\x00\x0c\x00\x00\x00", "glb", None),
         ("glb bytes as stl", cube.export(file_type="glb"), "stl", None),

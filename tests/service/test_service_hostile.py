@@ -1,0 +1,130 @@
+"""Hostile peers against a running service while a legitimate rig tracks.
+
+Real Zenoh peers on 127.0.0.1 (multicast scouting off). Rig ``legit`` is a
+FakeRig sending JPEG frames at 20 Hz with one object registered; every test
+sends something hostile (bomb frames on its own key, frames stamped ahead,
+oversized camera infos, churns of bogus rig ids, bad queries) and checks, by
+counters, that the attack was dropped and counted and that the legitimate rig
+went on being tracked. Bounded in count and time.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import zenoh
+from service_testlib import (
+    Collector,
+    FakeRig,
+    H,
+    W,
+    camera_info,
+    client,
+    get,
+    init_request,
+    running,
+    service_config,
+    wait_for,
+)
+
+from vipose.protocol import codec
+from vipose.protocol.keys import camera_image_key, camera_info_key, init_key
+from vipose.protocol.messages import CameraImage
+from vipose.service.node.service import Service
+
+pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(120)]
+
+LEGIT, OBJ = "legit", "sugar_box"
+SOI = b"\xff\xd8"
+EMPTY_COM = b"\xff\xfe\x00\x02"
+
+
+@dataclass
+class Env:
+    svc: Service
+    s: zenoh.Session
+    rig: FakeRig
+    poses: Collector
+
+    def counter(self, name: str) -> int:
+        return self.svc.stats.counter(name)
+
+    def processed(self) -> int:
+        return self.counter(f"frames_processed--{LEGIT}")
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory, still_model):
+    tmp = tmp_path_factory.mktemp("hostile")
+    cfg = service_config(tmp, still_model)
+    with running(cfg) as (svc, ep), client(ep) as s, \
+            FakeRig(s, LEGIT, fps=20, encoding="jpeg") as rig:
+        poses = Collector()
+        s.declare_subscriber(f"vipose/{LEGIT}/objects/*/pose", poses)
+        wait_for(lambda: svc.registry.known(LEGIT), 5, "the legit rig heard")
+        [(ok, rep)] = get(s, init_key(LEGIT, OBJ), init_request(OBJ, rig.now()))
+        assert ok and rep.ok, rep
+        e = Env(svc, s, rig, poses)
+        wait_for(lambda: e.processed() >= 5, 20, "the legit rig tracked")
+        yield e
+
+
+def still_tracked(env: Env, frames: int = 10, timeout: float = 20.0) -> None:
+    """The legit rig gets ``frames`` more frames processed and its object tracking."""
+    n = env.processed()
+    wait_for(lambda: env.processed() >= n + frames, timeout, f"{frames} more legit frames")
+    state = env.svc.registry.get(LEGIT)
+    with state.lock:
+        assert state.objects[OBJ].state == "tracking"
+
+
+def frame(stamp: int, data: bytes, w: int = W, h: int = H) -> bytes:
+    return codec.encode(CameraImage(stamp_ns=stamp, frame_id="cam", encoding="jpeg", width=w,
+                                    height=h, data=data))
+
+
+def test_comment_bomb_on_the_legit_key_is_dropped_at_once(env):
+    """SOI + 8 MiB (then 1 MiB) of empty comment segments, stamped 2 s ahead, on the
+    legit rig's own key: dropped before it reaches the rig's slot (over the byte
+    budget; no frame header in the first markers), counted, and the rig goes on."""
+    for reason, bomb in (("too_large", SOI + EMPTY_COM * (2 << 20)),  # 8 MiB: the bytes
+                         ("decode", SOI + EMPTY_COM * (1 << 18))):  # 1 MiB: the markers
+        n = env.counter(f"frames_dropped_{reason}--{LEGIT}")
+        env.s.put(camera_image_key(LEGIT), frame(env.rig.now() + 2 * 10**9, bomb))
+        wait_for(lambda r=reason, n=n: env.counter(f"frames_dropped_{r}--{LEGIT}") == n + 1,
+                 10, f"the bomb counted ({reason})")
+    still_tracked(env)
+
+
+def test_camera_info_beyond_the_pixel_budget_is_refused(env):
+    """A CameraInfo claiming 30000x30000: refused (camera_info_errors), no rig made;
+    a frame claiming it: dropped as too_large before any decode."""
+    errors = env.counter("camera_info_errors")
+    env.s.put(camera_info_key("bomber"), codec.encode(camera_info(1, w=30000, h=30000)))
+    wait_for(lambda: env.counter("camera_info_errors") == errors + 1, 10, "refused")
+    assert env.svc.registry.get("bomber") is None
+    big = env.counter("frames_dropped_too_large")
+    header = SOI + b"\xff\xc0" + bytes([0, 17, 8, 117, 48, 117, 48, 3]) + b"\x01\x11\x00" * 3
+    env.s.put(camera_image_key(LEGIT), frame(env.rig.now(), header, 30000, 30000))
+    wait_for(lambda: env.counter("frames_dropped_too_large") == big + 1, 10, "too large")
+    still_tracked(env)
+
+
+def test_legit_poses_keep_their_rate_through_bombs(env):
+    """Bombs at 10 Hz on the legit key for 2 s: the legit rig still processes most of
+    its 20 Hz frames (counted, not timed: at least 20 of the 40 sent)."""
+    bomb = SOI + EMPTY_COM * (1 << 18)
+    n = env.processed()
+    t_end = time.monotonic() + 2.0
+    sent = 0
+    while time.monotonic() < t_end:
+        env.s.put(camera_image_key(LEGIT), frame(env.rig.now() + 10**9, bomb))
+        sent += 1
+        time.sleep(0.1)
+    assert sent >= 10
+    wait_for(lambda: env.processed() >= n + 20, 10, "legit frames through the bombs")
+    with env.poses.lock:
+        assert np.isfinite(env.poses.items[-1][1].position).all()
