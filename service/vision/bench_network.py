@@ -97,13 +97,42 @@ def forward_flops(model: VIPoseNet, cfg: NetConfig, device: torch.device) -> int
     return int(counter.get_total_flops())
 
 
-def gemm_gflops(device: torch.device, dtype: torch.dtype, n: int = 2048, reps: int = 5
-                ) -> float:
-    """GFLOP/s of an n x n x n matrix product: the rate dense compute reaches here."""
+def gemm_size(seconds_per_product: Callable[[int], float], n_min: int = 256,
+              n_max: int = 2048, budget_s: float = 0.05) -> int:
+    """The matrix size to time: doubled from ``n_min`` while one n^3 product takes
+    under ``budget_s`` seconds, at most ``n_max``.
+
+    Where a dtype is emulated (bfloat16 without native support runs ~40x slower
+    than float32) a fixed large size would take minutes; this keeps the timing
+    short on every CPU and still large enough to reach the dense rate where the
+    dtype is fast."""
+    if not 0 < n_min <= n_max:
+        raise ValueError(f"need 0 < n_min <= n_max, got {n_min}, {n_max}")
+    n = n_min
+    while n * 2 <= n_max and seconds_per_product(n) < budget_s:
+        n *= 2
+    return n
+
+
+def gemm_gflops(device: torch.device, dtype: torch.dtype, n_max: int = 2048, reps: int = 5
+                ) -> dict[str, float]:
+    """GFLOP/s of an n x n x n matrix product (n from :func:`gemm_size`, at most
+    ``n_max``): the rate dense compute reaches here. Returns ``{"gflops", "n"}``."""
+    def once(n: int) -> float:
+        a = torch.randn(n, n, device=device).to(dtype)
+        b = torch.randn(n, n, device=device).to(dtype)
+        a @ b  # warm-up: kernel selection, first-touch allocation
+        _sync(device)
+        t0 = time.perf_counter()
+        a @ b
+        _sync(device)
+        return time.perf_counter() - t0
+
+    n = gemm_size(once, n_max=n_max)
     a = torch.randn(n, n, device=device).to(dtype)
     b = torch.randn(n, n, device=device).to(dtype)
-    r = time_call(lambda: a @ b, device, reps, 2)
-    return round(2 * n**3 / (r["median_ms"] * 1e-3) / 1e9, 1)
+    r = time_call(lambda: a @ b, device, reps, 1)
+    return {"gflops": round(2 * n**3 / (r["median_ms"] * 1e-3) / 1e9, 1), "n": n}
 
 
 def _inputs(cfg: NetConfig, b: int, device: torch.device) -> tuple[torch.Tensor, ...]:
@@ -319,6 +348,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--train-batch", type=int, default=8)
     ap.add_argument("--train-reps", type=int, default=5, help="timed training steps; 0 = skip")
+    ap.add_argument("--gemm-max", type=int, default=2048, metavar="N",
+                    help="largest n of the n^3 matrix product timed for the roofline; the "
+                         "size grows from 256 only while one product stays under 50 ms, so "
+                         "an emulated bfloat16 stays quick (default 2048)")
     ap.add_argument("--predictor", action="store_true",
                     help="also time the tracker's traced forward: float32 / bfloat16 x "
                     "contiguous / channels-last weights, interleaved, with ratios")
@@ -332,8 +365,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="auto: CPU, and CUDA too when available",
     )
     args = ap.parse_args(argv)
-    if args.threads < 1 or min(args.batch) < 1 or args.reps < 1:
-        ap.error("--threads, --batch and --reps must be positive")
+    if args.threads < 1 or min(args.batch) < 1 or args.reps < 1 or args.gemm_max < 256:
+        ap.error("--threads, --batch and --reps must be positive, --gemm-max at least 256")
     torch.set_num_threads(args.threads)
     devices = []
     if args.device in ("auto", "cpu"):
@@ -365,12 +398,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = []
     env["gemm_gflops"] = {}
     for dev in devices:
-        env["gemm_gflops"][str(dev)] = rates = {
-            str(dt).removeprefix("torch."): gemm_gflops(dev, dt)
-            for dt in (torch.float32, torch.bfloat16)
-        }
-        print(f"{dev}: 2048^3 matrix product {rates['float32']:.0f} GFLOP/s float32, "
-              f"{rates['bfloat16']:.0f} GFLOP/s bfloat16 ({env['threads']} threads)")
+        gemm = {str(dt).removeprefix("torch."): gemm_gflops(dev, dt, n_max=args.gemm_max)
+                for dt in (torch.float32, torch.bfloat16)}
+        env["gemm_gflops"][str(dev)] = {k: v["gflops"] for k, v in gemm.items()}
+        env.setdefault("gemm_n", {})[str(dev)] = {k: v["n"] for k, v in gemm.items()}
+        print(f"{dev}: matrix product {gemm['float32']['gflops']:.0f} GFLOP/s float32 "
+              f"(n={gemm['float32']['n']}), {gemm['bfloat16']['gflops']:.0f} GFLOP/s bfloat16 "
+              f"(n={gemm['bfloat16']['n']}), {env['threads']} threads, "
+              f"CPU kernels {torch.backends.cpu.get_cpu_capability()}")
         for name in args.presets:
             r = bench_preset(
                 name, dev, args.batch, args.reps, args.warmup, args.train_batch, args.train_reps
