@@ -27,7 +27,20 @@ first use, so ``import vipose.clients.sources`` does not pull in Zenoh.
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # what type checkers and IDEs see; at run time __getattr__ loads them
+    from .attitude import GravityAttitude
+    from .camera_info import load_camera_info
+    from .pose_client import (
+        NoServiceError,
+        PoseClient,
+        PoseClientError,
+        PoseWatch,
+        ServiceError,
+    )
+    from .sensor_publisher import SensorPublisher
+    from .streamer import stream
 
 _LAZY = {
     "PoseClient": "pose_client",
@@ -41,7 +54,17 @@ _LAZY = {
     "stream": "streamer",
 }
 
-__all__ = sorted(_LAZY)
+__all__ = [
+    "GravityAttitude",
+    "NoServiceError",
+    "PoseClient",
+    "PoseClientError",
+    "PoseWatch",
+    "SensorPublisher",
+    "ServiceError",
+    "load_camera_info",
+    "stream",
+]
 
 
 def __getattr__(name: str) -> Any:

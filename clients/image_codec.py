@@ -1,12 +1,14 @@
 """Turning a numpy frame into a CameraImage payload: JPEG, PNG or raw.
 
-OpenCV (``opencv-python-headless``) is imported lazily, on the first JPEG, so
-that ``import vipose.clients...`` works with the base install. Without it:
+The encoders are imported lazily, on the first compressed frame, so that
+``import vipose.clients...`` works with the base install:
 
 - ``raw`` (rgb8 / bgr8) needs nothing;
-- ``png`` falls back to a small zlib encoder here (lossless, slower and larger
-  than OpenCV's: fine for tests and low rates);
-- ``jpeg`` raises :class:`MissingDependency` naming the package to install.
+- ``png``: OpenCV if installed, else a small zlib encoder here (lossless, slower
+  and larger than OpenCV's: fine for tests and low rates);
+- ``jpeg``: OpenCV (``opencv-python-headless``, the service's) if installed,
+  else Pillow (the light ``jpeg`` extra: ``pip install 'vipose[jpeg]'``), else
+  :class:`MissingDependency` naming both.
 
 Channel order: OpenCV images are BGR, most other libraries give RGB. The
 caller says which it passes (``bgr=``); raw frames keep their order (encoding
@@ -16,6 +18,7 @@ needs, so a decoder always gets a correct colour image.
 
 from __future__ import annotations
 
+import io
 import struct
 import zlib
 from typing import Any
@@ -66,6 +69,17 @@ def to_color(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
+def _jpeg_pillow(rgb: np.ndarray, quality: int) -> bytes | None:
+    """JPEG bytes of an RGB frame with Pillow; None if Pillow is not installed."""
+    try:
+        from PIL import Image
+    except ImportError:
+        return None
+    buf = io.BytesIO()
+    Image.fromarray(rgb, "RGB").save(buf, format="JPEG", quality=int(quality))
+    return buf.getvalue()
+
+
 def _png_zlib(rgb: np.ndarray, level: int = 6) -> bytes:
     """A PNG (8-bit RGB, filter 0 on every row) with zlib only."""
     h, w, _ = rgb.shape
@@ -97,7 +111,8 @@ def encode_image(
         (wire encoding, data bytes, width, height).
 
     Raises:
-        ValueError: bad image or encoding. MissingDependency: jpeg without OpenCV.
+        ValueError: bad image or encoding. MissingDependency: jpeg without OpenCV
+        or Pillow.
     """
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {', '.join(ENCODINGS)}, got {encoding!r}")
@@ -118,7 +133,16 @@ def encode_image(
             return "png", _png_zlib(img[:, :, ::-1] if bgr else img), w, h
         ok, buf = cv2.imencode(".png", img if bgr else np.ascontiguousarray(img[:, :, ::-1]))
     else:
-        cv2 = import_cv2("jpeg encoding")
+        try:
+            cv2 = import_cv2("jpeg encoding")
+        except MissingDependency as exc:
+            data = _jpeg_pillow(np.ascontiguousarray(img[:, :, ::-1]) if bgr else img,
+                                jpeg_quality)
+            if data is None:
+                raise MissingDependency(
+                    "jpeg encoding needs Pillow or OpenCV: pip install 'vipose[jpeg]' "
+                    f"(Pillow), or opencv-python-headless ({exc})") from None
+            return "jpeg", data, w, h
         params = [int(cv2.IMWRITE_JPEG_QUALITY), int(jpeg_quality)]
         ok, buf = cv2.imencode(".jpg", img if bgr else np.ascontiguousarray(img[:, :, ::-1]),
                                params)

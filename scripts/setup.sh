@@ -2,8 +2,9 @@
 # One-time (and idempotent) set-up on a fresh Debian/Ubuntu machine:
 #   1. system packages for headless EGL rendering (Mesa llvmpipe; no GPU, no display)
 #   2. a virtual environment in .venv
-#   3. torch==2.13.0 *before* the project (a bare torch requirement would pull a
-#      multi-GB CUDA build; 2.13.0 resolves to a CPU wheel here)
+#   3. torch==2.13.0 *before* the project, the CPU build: where pip's own indexes
+#      offer only PyPI's (the CUDA build, several GB of nvidia-* wheels), from
+#      PyTorch's CPU index instead
 #   4. the project, editable, with its extras (default: service,replay,view,dev)
 # Re-running is quick: each step is skipped when already done.
 # Environment: VIPOSE_EXTRAS (comma list, default service,replay,view,dev),
@@ -59,8 +60,20 @@ pip=("$venv/bin/python" -m pip install -q --disable-pip-version-check)
 # 3. torch first, CPU build, only when the service extra is wanted.
 if [[ ",$extras," == *",service,"* ]]; then
   if ! "$venv/bin/python" -c 'import torch' >/dev/null 2>&1; then
-    log "installing torch==2.13.0 (CPU)"
-    "${pip[@]}" "torch==2.13.0"
+    # Which build would a plain install pick? A local wheel house or mirror may
+    # carry the CPU one (version 2.13.0+cpu); PyPI's has no "+cpu".
+    picked="$("$venv/bin/python" -m pip install --dry-run --no-deps --ignore-installed -q \
+      --disable-pip-version-check --report - "torch==2.13.0" 2>/dev/null \
+      | "$venv/bin/python" -c 'import json, sys; print(json.load(sys.stdin)["install"][0]["metadata"]["version"])' \
+      2>/dev/null || true)"
+    if [[ "$picked" == *+cpu ]]; then
+      log "installing torch==2.13.0 (CPU: $picked)"
+      "${pip[@]}" "torch==2.13.0"
+    else
+      log "installing torch==2.13.0 (CPU) from PyTorch's CPU index"
+      "${pip[@]}" "torch==2.13.0" --index-url https://download.pytorch.org/whl/cpu \
+        --extra-index-url https://pypi.org/simple
+    fi
   fi
 fi
 
