@@ -20,6 +20,7 @@ import numpy as np
 from vipose.service.vision.sequence import encoded_size
 
 __all__ = [
+    "LeadGuard",
     "MeshCounts",
     "frame_problem",
     "implausible_imu_rows",
@@ -88,6 +89,40 @@ def sensor_clock_ns(refs: list[tuple[int | None, float | None]], now: float) -> 
         t = int(stamp) + int(round(max(0.0, now - at) * 1e9))
         best = t if best is None else max(best, t)
     return best
+
+
+class LeadGuard:
+    """Frames stamped ahead of the rig's clock (:func:`sensor_clock_ns`).
+
+    A frame more than ``lead_s`` ahead is dropped, so one forged or broken frame
+    cannot move the rig's clock (and turn the camera's real frames into
+    out-of-order drops). ``confirm`` such frames in a row, each no further ahead
+    of the one before than the wall time between them allows, are a sensor clock
+    that really stepped forward: the last of them is accepted.
+    """
+
+    def __init__(self, lead_s: float, confirm: int = 3) -> None:
+        self.lead_ns = int(round(lead_s * 1e9))
+        self.confirm = int(confirm)
+        self._candidate: tuple[int, float, int] | None = None  # stamp, at, frames in a row
+
+    def check(self, stamp: int, clock_ns: int | None, now: float) -> str:
+        """``ok`` (not ahead), ``ahead`` (drop it) or ``jump`` (the clock stepped:
+        accept it) for a frame stamped ``stamp`` when the rig's clock reads
+        ``clock_ns`` (None: no reference yet) at monotonic time ``now``, s."""
+        if clock_ns is None or stamp - clock_ns <= self.lead_ns:
+            self._candidate = None
+            return "ok"
+        n = 1
+        if self._candidate is not None:
+            last, at, count = self._candidate
+            if 0 < stamp - last <= (now - at) * 1e9 + self.lead_ns:
+                n = count + 1
+        if n >= self.confirm:
+            self._candidate = None
+            return "jump"
+        self._candidate = (stamp, now, n)
+        return "ahead"
 
 
 def implausible_imu_rows(accel: np.ndarray, gyro: np.ndarray, max_accel: float,

@@ -305,6 +305,7 @@ class QueryHandlers:
             entry.confidence = 1.0
             entry.restored = False
             entry.lost_reason = ""
+            entry.unconfirmed = 0
             entry.updated = time.monotonic()
             entry.generation = self.registry.next_generation()
         self.save_state()

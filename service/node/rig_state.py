@@ -229,6 +229,8 @@ class ObjectEntry:
             reported as ``stale``.
         updated: ``time.monotonic()`` of the last fresh estimate (frame or init).
         lost_reason: why tracking was lost (the loss criterion's words).
+        unconfirmed: frames still to pass the loss criterion after a gap in the
+            track (``tracking.revalidate_frames``); reported ``stale`` meanwhile.
     """
 
     rig: str
@@ -245,11 +247,13 @@ class ObjectEntry:
     restored: bool = False
     updated: float = field(default_factory=time.monotonic)
     lost_reason: str = ""
+    unconfirmed: int = 0
 
     def reported_status(self, now: float, stale_after_s: float) -> str:
-        """The wire status: ``stale`` for a restored object and for a tracking
-        object without a frame for ``stale_after_s``; else the state."""
-        if self.restored:
+        """The wire status: ``stale`` for a restored object, for a tracking object
+        without a frame for ``stale_after_s`` and for one still re-validated after
+        a gap (``unconfirmed``); else the state."""
+        if self.restored or (self.state == "tracking" and self.unconfirmed > 0):
             return "stale"
         if self.state == "tracking" and now - self.updated > stale_after_s:
             return "stale"
@@ -275,6 +279,7 @@ class RigState:
         self.worker: threading.Thread | None = None
         self.last_frame: float | None = None  # time.monotonic() of the last processed frame
         self.last_stamp: int | None = None  # sensor stamp of the last processed frame
+        self.imu_heard: float | None = None  # time.monotonic() of the last IMU batch taken
         self.heard = False  # any message (image, info, IMU) received from this rig
         self.frames_without_info = 0
 

@@ -50,6 +50,7 @@ from vipose.service.vision.tracker import (
     frame_decode_reduction,
 )
 
+from .budgets import LeadGuard, sensor_clock_ns
 from .config import ServiceConfig
 from .heap import settle
 from .logs import RateLimitedLog
@@ -110,6 +111,7 @@ class RigWorker(threading.Thread):
         self._applied: dict[str, int] = {}  # obj -> generation the tracker was set up from
         self._info_seq = -1
         self._warmed: set[str] = set()  # render keys and net paths already used once
+        self._lead = LeadGuard(config.tracking.max_frame_lead_s)
 
     # ------------------------------------------------------------------ loop
 
@@ -215,6 +217,8 @@ class RigWorker(threading.Thread):
         with self.rig.lock:
             info, intr, info_seq = self.rig.info, self.rig.intr, self.rig.info_seq
             last_stamp = self.rig.last_stamp
+            clock = sensor_clock_ns([(self.rig.imu.newest_ns, self.rig.imu_heard),
+                                     (last_stamp, self.rig.last_frame)], time.monotonic())
             snaps = [_Snap(e, e.generation, e.net, e.T_co.copy(), e.stamp_ns, e.state,
                            e.confidence, e.restored) for e in self.rig.objects.values()]
             imu_st, imu_six = self.rig.imu.stamps_ns, self.rig.imu.samples
@@ -242,6 +246,17 @@ class RigWorker(threading.Thread):
                             "frame %d (out of order or duplicated)", rig_id, stamp, last_stamp)
                 return
             clock_reset = True
+        else:
+            verdict = self._lead.check(stamp, clock, time.monotonic())
+            if verdict == "ahead":
+                drop_frame(self.stats, rig_id, "ahead")
+                _rl.warning(f"ahead-{rig_id}",
+                            "rig %s: frame %d dropped: stamped %.3f s ahead of the rig's "
+                            "clock (its newest IMU sample or last frame); the rig's clock "
+                            "is not moved. Camera and IMU must share one clock", rig_id,
+                            stamp, (stamp - clock) / 1e9)
+                return
+            clock_reset = verdict == "jump"
         # Decoded (with nothing to track, its header was checked by the callback)
         # before the frame may move the rig's clock: a garbage frame stamped ahead
         # must not turn the camera's real frames into out_of_order drops.
@@ -258,9 +273,10 @@ class RigWorker(threading.Thread):
             return
         t1 = time.perf_counter()
         if clock_reset:
-            log.warning("rig %s: frame stamp went back %.1f s: taking it as a restarted "
+            log.warning("rig %s: frame stamp went %s %.1f s: taking it as a restarted "
                         "sensor clock; tracking goes on from the current poses", rig_id,
-                        (last_stamp - stamp) / 1e9)
+                        "back" if stamp < (last_stamp or 0) else "ahead",
+                        abs((last_stamp or 0) - stamp) / 1e9)
             self.stats.inc("clock_resets", rig=rig_id)
         with self.rig.lock:
             self.rig.last_stamp = stamp
@@ -281,6 +297,14 @@ class RigWorker(threading.Thread):
             self.stats.inc("imu_windows_partial", rig=rig_id)
         self.stats.observe("imu_window", time.perf_counter() - t1)
 
+        # Tracks that go on across a gap (frames missed, a clock step) are reported
+        # stale until the loss criterion has passed revalidate_frames frames again.
+        gap_ns = trk.stale_after_s * 1e9
+        # (A track stepped in the rig's last frame carries that frame's stamp; one
+        # (re)initialised since carries its init's.)
+        gapped = {s.entry.obj for s in snaps
+                  if s.stamp_ns == last_stamp and not s.restored and s.state == "tracking"
+                  and (clock_reset or stamp - s.stamp_ns > gap_ns)}
         self._sync_trackers(snaps, intr, info_seq, stamp, clock_reset)
         for tracker in self._trackers.values():
             active = [o for o, tr in tracker.tracks.items()
@@ -291,7 +315,7 @@ class RigWorker(threading.Thread):
             for stage in ("crop_s", "render_s", "network_s", "update_s"):
                 self.stats.observe(stage[:-2], getattr(tm, stage))
             self.stats.observe("track", tm.total())
-        self._finish(frame, t_start, snaps, msg.frame_id or info.frame_id)
+        self._finish(frame, t_start, snaps, msg.frame_id or info.frame_id, gapped)
 
     @staticmethod
     def _decode(msg, scale: int) -> tuple[np.ndarray, int]:
@@ -356,8 +380,10 @@ class RigWorker(threading.Thread):
                     tr.stamp_ns = min(tr.stamp_ns, stamp - 1)
 
     def _finish(self, frame: Frame, t_start: float, snaps: list[_Snap],
-                frame_id: str = "") -> None:
-        """Write results back, publish poses and loss events, count the frame."""
+                frame_id: str = "", gapped: frozenset[str] | set[str] = frozenset()) -> None:
+        """Write results back, publish poses and loss events, count the frame;
+        objects in ``gapped`` start a re-validation (reported stale meanwhile)."""
+        revalidate = self.config.tracking.revalidate_frames
         rig_id = self.rig.rig
         now = time.monotonic()
         results = []
@@ -377,6 +403,9 @@ class RigWorker(threading.Thread):
                     e.state = tr.status.value
                     e.confidence = float(tr.confidence)
                     e.updated = now
+                    if e.obj in gapped:
+                        e.unconfirmed = revalidate
+                    e.unconfirmed = max(0, e.unconfirmed - 1) if e.state == "tracking" else 0
                     if e.state == "lost" and was != "lost":
                         e.lost_reason = tr.lost_reason
                         events.append(ObjectEvent(rig=rig_id, object=e.obj,
@@ -388,7 +417,8 @@ class RigWorker(threading.Thread):
                 if frame_id:
                     e.frame_id = frame_id
                 results.append(pose_message(rig_id, e.obj, e.T_co, e.stamp_ns, e.frame_id,
-                                            e.state, e.confidence))
+                                            e.reported_status(now, float("inf")),
+                                            e.confidence))
         t_pub = time.perf_counter()
         for pose in results:
             self.outputs.pose(rig_id, pose.object, codec.encode(pose))

@@ -790,7 +790,7 @@ def test_image_bomb_is_not_decoded(env, monkeypatch):
 
 def test_undecodable_frame_does_not_move_the_clock(env):
     key = camera_image_key(HAND)
-    t = 10**12 + 2 * 10**9
+    t = 10**12 + 10**6  # just after the frames above (the rig's clock runs at wall rate)
     p, d = env.counter(f"frames_processed--{HAND}"), env.counter(f"frames_dropped--{HAND}")
     env.put(key, codec.encode(_frame(t)))
     settle(env, {f"frames_processed--{HAND}": p + 1})

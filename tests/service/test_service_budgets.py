@@ -16,6 +16,7 @@ import trimesh
 
 from vipose.service.node.budgets import (
     ENCODED_SLACK_BYTES,
+    LeadGuard,
     MeshCounts,
     frame_problem,
     implausible_imu_rows,
@@ -95,6 +96,22 @@ def test_sensor_clock_is_the_latest_reference_carried_forward():
     assert sensor_clock_ns(refs, now=100.5) == 10_500_000_000  # 10 + 0.5
     assert sensor_clock_ns([(None, None), (5, None)], now=1.0) is None
     assert sensor_clock_ns([(1_000, 2.0)], now=1.0) == 1_000  # never carried backwards
+
+
+def test_lead_guard_drops_one_frame_ahead_and_follows_a_real_step():
+    g = LeadGuard(lead_s=0.5, confirm=3)
+    s = 1_000_000_000  # 1 s, ns
+    assert g.check(10 * s, None, now=0.0) == "ok"  # no reference yet
+    assert g.check(10 * s + s // 2, 10 * s, now=0.0) == "ok"  # exactly 0.5 s ahead
+    assert g.check(12 * s, 10 * s, now=0.0) == "ahead"  # 2 s ahead: dropped
+    assert g.check(10 * s + 40_000_000, 10 * s, now=0.04) == "ok"  # the real next frame
+    # a clock that stepped 2 s: three frames in a row, 50 ms apart in both clocks
+    assert g.check(12 * s, 10 * s, now=1.0) == "ahead"
+    assert g.check(12 * s + 50_000_000, 10 * s, now=1.05) == "ahead"
+    assert g.check(12 * s + 100_000_000, 10 * s, now=1.10) == "jump"
+    # forged frames that disagree with each other (2 s, then 9 s ahead) never confirm
+    for i in range(6):
+        assert g.check((12 if i % 2 else 19) * s, 10 * s, now=2.0 + i / 100) == "ahead"
 
 
 def test_implausible_imu_rows():

@@ -251,7 +251,13 @@ def test_rig_stops_and_comes_back(tmp_path, still_model):
             wait_poses(poses, n_before + 3, 10, "poses after the return")
         finally:
             rig2.stop()
-        stamps = tracked_stamps(poses)
+        # after the gap the track is re-validated: stale until the loss criterion has
+        # passed tracking.revalidate_frames frames, then tracking
+        msgs = poses.messages()
+        assert {p.status for p in msgs[:n_before]} == {"tracking"}
+        assert msgs[n_before].status == "stale"
+        assert "tracking" in {p.status for p in msgs[n_before:]}
+        stamps = [p.stamp_ns for p in msgs]
         assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
         assert stamps[n_before] > last.stamp_ns
         c = svc.stats_snapshot().counters
@@ -344,7 +350,7 @@ def test_camera_pause(tmp_path, still_model):
     """Frames pause for longer than stale_after_s and rig_idle_s while the IMU goes on:
     the status turns stale, the rig's worker is released (its GL context freed), no
     pose is published meanwhile; the next frame starts a new worker and tracking goes
-    on from the last pose, with nothing counted as a fault."""
+    on from the last pose (stale until re-validated), with nothing counted as a fault."""
     cfg = service_config(tmp_path, still_model,
                          tracking=TrackingConfig(stale_after_s=0.4, rig_idle_s=0.6))
     with running(cfg) as (svc, ep), client(ep) as s, FakeRig(s) as rig:
@@ -382,7 +388,10 @@ def test_camera_pause(tmp_path, still_model):
         assert np.allclose(new.position, last.position, atol=1e-6)  # from the last pose
         assert pose.stamp_ns > last.stamp_ns
         assert list_statuses(s, "rig0") == {"box": "tracking"}
-        tracked_stamps(poses)
+        # re-validated after the pause: stale for revalidate_frames - 1 poses
+        msgs = poses.messages()
+        assert new.status == "stale" and "tracking" in {p.status for p in msgs[n_poses:]}
+        assert {p.status for p in msgs[:n_poses]} == {"tracking"}
         c = svc.stats_snapshot().counters
         for bad in ("out_of_order", "error", "decode"):
             assert c.get(f"frames_dropped_{bad}--rig0", 0) == 0, bad
@@ -432,7 +441,12 @@ def test_clock_jump_backwards(tmp_path, still_model):
         assert imu.oldest_ns >= t1 and imu.newest_ns == new[-1]
 
         wait_poses(poses, len(old) + len(new), 5, "a pose per accepted frame")
-        assert tracked_stamps(poses) == old + new
+        msgs = poses.messages()
+        assert [p.stamp_ns for p in msgs] == old + new
+        # the clock reset is a gap: the track is re-validated (stale) before tracking
+        revalidate = svc.config.tracking.revalidate_frames
+        assert [p.status for p in msgs] == (["tracking"] * len(old) + ["stale"] * (revalidate - 1)
+                                            + ["tracking"] * (len(new) - revalidate + 1))
         pose = pose_status(s, "hand", "box")
         assert pose.status == "tracking" and pose.stamp_ns == new[-1]
         assert list_statuses(s, "hand") == {"box": "tracking"}
@@ -696,9 +710,11 @@ def test_router_goes_away_and_returns(tmp_path, still_model, mode):
             poses = Collector()
             s.declare_subscriber("vipose/rig0/objects/*/pose", poses)
             with FakeRig(s):
-                wait_poses(poses, 3, 20, "poses again")
-            assert {p.status for p in poses.messages()} == {"tracking"}
-            assert pose_status(s, "rig0", "box").status == "tracking"
+                # after the gap, stale until re-validated (revalidate_frames), then tracking
+                wait_for(lambda: "tracking" in {p.status for p in poses.messages()}, 20,
+                         "tracking again", step=0.05)
+                assert pose_status(s, "rig0", "box").status == "tracking"
+            assert {p.status for p in poses.messages()} <= {"tracking", "stale"}
         assert time.monotonic() - t_back < 30
     finally:
         svc.stop()

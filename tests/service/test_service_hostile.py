@@ -128,3 +128,33 @@ def test_legit_poses_keep_their_rate_through_bombs(env):
     wait_for(lambda: env.processed() >= n + 20, 10, "legit frames through the bombs")
     with env.poses.lock:
         assert np.isfinite(env.poses.items[-1][1].position).all()
+
+
+def test_frame_stamped_ahead_does_not_move_the_clock(env):
+    """The rig's own (valid) image stamped 2 s ahead on its key: dropped as ahead,
+    the rig's clock unmoved, so none of the camera's next frames is out of order."""
+    ahead = env.counter(f"frames_dropped_ahead--{LEGIT}")
+    order = env.counter(f"frames_dropped_out_of_order--{LEGIT}")
+    env.s.put(camera_image_key(LEGIT), frame(env.rig.now() + 2 * 10**9, env.rig.image))
+    wait_for(lambda: env.counter(f"frames_dropped_ahead--{LEGIT}") == ahead + 1, 10, "ahead")
+    still_tracked(env)
+    assert env.counter(f"frames_dropped_out_of_order--{LEGIT}") == order
+    state = env.svc.registry.get(LEGIT)
+    with state.lock:
+        assert state.last_stamp <= env.rig.now()
+
+
+def test_after_a_gap_the_track_is_stale_until_revalidated(env):
+    """Frames pause 1.5 s (> stale_after_s): the first poses after the gap say stale,
+    then, once the loss criterion has passed revalidate_frames frames, tracking."""
+    env.rig.send_frames = False
+    time.sleep(1.5)
+    with env.poses.lock:
+        n = len(env.poses.items)
+    env.rig.send_frames = True
+    wait_for(lambda: len(env.poses.messages()) >= n + 15, 20, "poses after the gap")
+    statuses = [m.status for m in env.poses.messages()[n:]]
+    assert statuses[0] == "stale", statuses
+    first_ok = statuses.index("tracking")
+    assert first_ok == env.svc.config.tracking.revalidate_frames - 1, statuses
+    assert set(statuses[first_ok:]) == {"tracking"}, statuses
