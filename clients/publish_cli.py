@@ -47,6 +47,13 @@ Sources (exactly one):
                   integer nanoseconds (EuRoC style), else --start-ns + index / --fps
   --euroc DIR     EuRoC / ASL sequence (mav0/cam0/data.csv + data/*.png,
                   mav0/imu0/data.csv, mav0/cam0/sensor.yaml for intrinsics)
+  --ros2          live ROS 2 topics bridged into Zenoh (zenoh-bridge-ros2dds:
+                  topic /a/b on key a/b), CDR: sensor_msgs Image (--image-topic)
+                  or CompressedImage (--compressed-topic), Imu (--imu-topic),
+                  CameraInfo (--info-topic); stamps = the headers'; T_cam_imu
+                  from --camera-info (a Kalibr camchain), else none. Needs
+                  rosbags (pip install 'vipose[ros2]'). Runs until Ctrl-C,
+                  --max-frames or --duration.
 
 Files are published at the pace of their stamps (--speed), each frame after the
 IMU samples up to its stamp. IMU without an attitude (EuRoC) gets a
@@ -62,6 +69,8 @@ examples:
   vipose-publish cam0 --camera 0 --camera-info ost.yaml --jpeg-quality 85
   vipose-publish rig0 --images frames/ --fps 25 --imu-csv imu.csv --camera-info camchain.yaml
   vipose-publish rig0 --video clip.mp4 --camera-info cam.yaml --speed 0 --max-frames 100 --json
+  vipose-publish drone1 --ros2 --image-topic /camera/image_raw --imu-topic /imu/data
+      --info-topic /camera/camera_info --connect tcp/127.0.0.1:7447
 
 camera info files: ROS camera_info YAML (image_width, camera_matrix, ...),
 Kalibr camchain YAML (cam0: intrinsics, resolution, distortion_coeffs,
@@ -88,6 +97,14 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--video", metavar="FILE", help="video file")
     src.add_argument("--images", metavar="DIR", help="folder of images")
     src.add_argument("--euroc", metavar="DIR", help="EuRoC / ASL sequence folder")
+    src.add_argument("--ros2", action="store_true", help="relay bridged ROS 2 sensor topics")
+    ros = p.add_argument_group("--ros2 topics")
+    for kind, what in (("image", "sensor_msgs/Image"), ("compressed", "sensor_msgs/"
+                       "CompressedImage"), ("imu", "sensor_msgs/Imu"),
+                       ("info", "sensor_msgs/CameraInfo")):
+        ros.add_argument(f"--{kind}-topic", metavar="TOPIC", help=f"{what} topic")
+    ros.add_argument("--duration", metavar="S", type=positive(float), default=None,
+                     help="--ros2: stop after S seconds (default: until Ctrl-C)")
     p.add_argument("--imu-csv", metavar="FILE",
                    help="IMU samples (EuRoC CSV layout) on the frames' clock; "
                    "default for --euroc: mav0/imu0/data.csv")
@@ -168,11 +185,85 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED
 
 
-def _run(args: argparse.Namespace) -> int:
-    # zenoh is imported here, after argument parsing, so --help stays fast.
+def _ros2_topics(args: argparse.Namespace) -> dict[str, str]:
+    topics = {k: getattr(args, f"{k}_topic") for k in ("image", "compressed", "imu", "info")}
+    topics = {k: t for k, t in topics.items() if t}
+    if "image" in topics and "compressed" in topics:
+        raise SourceError("--image-topic and --compressed-topic: give one image topic")
+    if not topics:
+        raise SourceError("--ros2 needs topics: --image-topic or --compressed-topic, "
+                          "--imu-topic, --info-topic")
+    return topics
+
+
+def _open_publisher(args: argparse.Namespace) -> Any:
+    """The rig's SensorPublisher, or the exit code saying why it could not open."""
     import zenoh
 
     from .sensor_publisher import SensorPublisher
+
+    try:
+        return SensorPublisher(args, args.rig, jpeg_quality=args.jpeg_quality,
+                               info_period=args.info_period)
+    except ProtocolError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except zenoh.ZError as exc:
+        print(f"{PROG}: cannot open the Zenoh session: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+
+
+def _run_ros2(args: argparse.Namespace) -> int:
+    import time
+
+    from .ros2_bridge import Ros2SensorRelay
+
+    try:
+        topics = _ros2_topics(args)
+        extr = None
+        if args.camera_info:
+            extr = load_camera_info(args.camera_info, camera=args.camera_name).T_cam_imu
+    except (SourceError, CalibrationError) as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    pub = _open_publisher(args)
+    if isinstance(pub, int):
+        return pub
+    code = EXIT_OK
+    with pub:
+        try:
+            relay = Ros2SensorRelay(pub, topics, encoding="jpeg" if args.encoding == "jpeg"
+                                    else "raw", T_cam_imu=extr)
+        except (ValueError, MissingDependency) as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return EXIT_USAGE if isinstance(exc, ValueError) else EXIT_FAILURE
+        if not args.quiet:
+            print(f"{PROG}: ROS 2 {', '.join(topics.values())} -> {pub.image_key}",
+                  file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        try:
+            while not (args.max_frames and relay.frames >= args.max_frames) and not (
+                    args.duration and time.monotonic() - t0 >= args.duration):
+                time.sleep(0.05)
+        except KeyboardInterrupt:
+            code = EXIT_INTERRUPTED
+        relay.close()
+        summary = {"rig": args.rig, "topics": topics, "frames": relay.frames,
+                   "errors": relay.errors, "publisher": pub.stats.as_dict(),
+                   "wall_s": time.monotonic() - t0}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    if code == EXIT_INTERRUPTED:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+    return code
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.ros2:
+        return _run_ros2(args)
+    # zenoh is imported here, after argument parsing, so --help stays fast.
+    import zenoh
+
     from .streamer import stream
 
     try:
@@ -184,15 +275,9 @@ def _run(args: argparse.Namespace) -> int:
     if info is None:
         log.warning("no camera info (--camera-info): the service cannot track without "
                     "intrinsics from this rig")
-    try:
-        pub = SensorPublisher(args, args.rig, jpeg_quality=args.jpeg_quality,
-                              info_period=args.info_period)
-    except ProtocolError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
-    except zenoh.ZError as exc:
-        print(f"{PROG}: cannot open the Zenoh session: {exc}", file=sys.stderr)
-        return EXIT_FAILURE
+    pub = _open_publisher(args)
+    if isinstance(pub, int):
+        return pub
     with pub:
         try:
             if info is not None:

@@ -50,7 +50,6 @@ import itertools
 import logging
 import math
 import statistics
-import struct
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -62,12 +61,15 @@ import numpy as np
 import zenoh
 from mcap.reader import make_reader
 
+from vipose.clients.ros2 import (
+    camera_info_from_ros,
+    image_from_ros,
+    imu_batch_from_ros,
+    stamp_ns_from_ros,
+)
 from vipose.protocol import (
-    CameraImage,
-    CameraInfo,
     ErrorReply,
     GroundTruth,
-    ImuBatch,
     InitRequest,
     Message,
     ProtocolError,
@@ -85,7 +87,6 @@ from vipose.protocol.keys import (
     parse_key,
     validate_id,
 )
-from vipose.protocol.messages import DISTORTION_MODELS
 
 from .recording import RecordingError, RecordingReader
 
@@ -300,13 +301,6 @@ _ROS_TYPES = {
     "sensor_msgs/msg/Imu": "imu",
     "sensor_msgs/msg/CameraInfo": "info",
 }
-_DISTORTION_ALIASES = {
-    "": "none", "none": "none", "plumb_bob": "plumb_bob", "radtan": "plumb_bob",
-    "rational_polynomial": "rational_polynomial", "equidistant": "equidistant",
-    "fisheye": "equidistant", "kannala_brandt": "equidistant",
-}
-_IDENTITY_Q = (0.0, 0.0, 0.0, 1.0)
-_RAW_CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1, "rgba8": 4, "bgra8": 4}
 
 
 def is_ros2_file(path: str | Path) -> bool:
@@ -330,39 +324,6 @@ def is_ros2_file(path: str | Path) -> bool:
     return any(s.encoding == "ros2msg" for s in schemas)
 
 
-def _ros_stamp_ns(header: Any, fallback_ns: int) -> int:
-    """header.stamp (sec, nanosec) in integer ns; the MCAP log time if unset (0)."""
-    ns = int(header.stamp.sec) * _NS + int(header.stamp.nanosec)
-    return ns if ns > 0 else int(fallback_ns)
-
-
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a JPEG's SOF marker, without decoding it."""
-    i = 2
-    while i + 9 < len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        (length,) = struct.unpack(">H", data[i + 2:i + 4])
-        # SOF0..SOF15 except DHT (C4), JPG (C8), DAC (CC) carry the frame size.
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            height, width = struct.unpack(">HH", data[i + 5:i + 9])
-            return width, height
-        i += 2 + length
-    return None
-
-
-def _png_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a PNG's IHDR chunk."""
-    if len(data) < 24 or data[12:16] != b"IHDR":
-        return None
-    width, height = struct.unpack(">II", data[16:24])
-    return width, height
-
-
 class Ros2Source:
     """A ROS 2 MCAP bag as a replay source, converted to vipose messages of one rig.
 
@@ -372,21 +333,11 @@ class Ros2Source:
     from the only topic of a matching type, if there is exactly one (several
     candidates raise :class:`RecordingError` naming them).
 
-    Conversions (stamps from ``header.stamp``; the MCAP log time if it is 0):
-
-    - Image rgb8/bgr8/mono8/rgba8/bgra8 -> ``CameraImage`` JPEG (``image_encoding=
-      "jpeg"``, quality ``jpeg_quality``) or raw rgb8/bgr8 (``"raw"``; mono8 is
-      replicated to bgr8, alpha dropped). Other encodings are skipped (counted).
-    - CompressedImage: JPEG/PNG bytes passed through (recognised by their
-      signature; size read from the file header).
-    - Imu: one sample per message; ``imu_batch`` consecutive samples make one
-      ``ImuBatch``, and pending samples are flushed before each image so that a
-      frame never arrives before the IMU samples that precede it. Orientation is
-      the message's, normalised; identity when ``orientation_covariance[0] ==
-      -1`` (ROS: "no orientation estimate") or when it is not a unit quaternion.
-    - CameraInfo: k, d, width, height, distortion_model (plumb_bob/radtan,
-      rational_polynomial, equidistant/fisheye; coefficients padded with zeros
-      to the model's count). Uncalibrated infos (k all zero) are skipped.
+    Conversions: :mod:`vipose.clients.ros2` (the same as for live bridged topics),
+    stamps from ``header.stamp`` (the MCAP log time if it is 0); what does not
+    convert is skipped and counted. ``imu_batch`` consecutive Imu samples make
+    one ``ImuBatch``, and pending samples are flushed before each image so that
+    a frame never arrives before the IMU samples that precede it.
     """
 
     profile = "ros2"
@@ -526,7 +477,7 @@ class Ros2Source:
                 continue
             kind = self.topic_kinds[channel.topic]
             if kind == "imu":
-                stamp = _ros_stamp_ns(ros.header, mcap_msg.log_time)
+                stamp = stamp_ns_from_ros(ros.header, mcap_msg.log_time)
                 pending.append((mcap_msg.log_time, stamp, ros))
                 if len(pending) >= self.imu_batch:
                     yield from self._flush_imu(pending)
@@ -548,11 +499,10 @@ class Ros2Source:
     def _convert(self, kind: str, ros: Any, log_time: int, topic: str) -> SourceMessage | None:
         try:
             if kind == "info":
-                msg = self._camera_info(ros, log_time)
-            elif hasattr(ros, "format"):  # CompressedImage has format, Image has encoding
-                msg = self._compressed_image(ros, log_time)
+                msg: Message = camera_info_from_ros(ros, log_time)
             else:
-                msg = self._raw_image(ros, log_time)
+                msg = image_from_ros(ros, log_time, encoding=self.image_encoding,
+                                     jpeg_quality=self.jpeg_quality)
         except (ProtocolError, ValueError) as e:
             _count_skip(self.skipped, f"{kind}: {e}", topic)
             return None
@@ -562,103 +512,11 @@ class Ros2Source:
         samples = list(pending)
         pending.clear()
         try:
-            batch = _imu_batch([s[1] for s in samples], [s[2] for s in samples])
+            batch = imu_batch_from_ros([s[1] for s in samples], [s[2] for s in samples])
         except (ProtocolError, ValueError) as e:
             _count_skip(self.skipped, f"imu: {e}", "IMU batch")
             return
         yield self._make("imu", batch, samples[-1][0])
-
-    def _camera_info(self, ros: Any, log_time: int) -> CameraInfo | None:
-        K = np.asarray(ros.k, dtype=np.float64).reshape(3, 3)
-        if not K.any():
-            raise ValueError("uncalibrated camera (k all zero)")
-        model = _DISTORTION_ALIASES.get(str(ros.distortion_model).lower())
-        D = np.asarray(ros.d, dtype=np.float64)
-        if model is None:
-            raise ValueError(f"unsupported distortion model {ros.distortion_model!r}")
-        if model == "plumb_bob" and not D.size:
-            model = "none"
-        want = DISTORTION_MODELS[model]
-        if D.size > want and np.any(D[want:]):
-            raise ValueError(f"{D.size} distortion coefficients for {model} (expected {want})")
-        D = np.concatenate([D[:want], np.zeros(max(0, want - D.size))])
-        return CameraInfo(stamp_ns=_ros_stamp_ns(ros.header, log_time),
-                          frame_id=ros.header.frame_id or "camera", width=int(ros.width),
-                          height=int(ros.height), K=K, distortion_model=model, D=D)
-
-    def _compressed_image(self, ros: Any, log_time: int) -> CameraImage:
-        data = bytes(ros.data)
-        if data.startswith(b"\xff\xd8\xff"):
-            encoding, size = "jpeg", _jpeg_size(data)
-        elif data.startswith(b"\x89PNG\r\n\x1a\n"):
-            encoding, size = "png", _png_size(data)
-        else:
-            raise ValueError(f"compressed format {ros.format!r} is neither JPEG nor PNG")
-        if size is None:
-            size = _decoded_size(data)
-        return CameraImage(stamp_ns=_ros_stamp_ns(ros.header, log_time),
-                           frame_id=ros.header.frame_id or "camera", encoding=encoding,
-                           width=size[0], height=size[1], data=data)
-
-    def _raw_image(self, ros: Any, log_time: int) -> CameraImage:
-        import cv2  # only raw ROS images need OpenCV
-
-        enc = str(ros.encoding).lower()
-        ch = _RAW_CHANNELS.get(enc)
-        if ch is None:
-            raise ValueError(f"unsupported image encoding {ros.encoding!r}")
-        w, h, step = int(ros.width), int(ros.height), int(ros.step)
-        buf = np.frombuffer(bytes(ros.data), dtype=np.uint8)
-        if step < w * ch or buf.size < step * h:
-            raise ValueError(f"{buf.size} bytes do not hold {w}x{h} {enc} with step {step}")
-        px = buf[: step * h].reshape(h, step)[:, : w * ch].reshape(h, w, ch)
-        if self.image_encoding == "raw" and enc in ("rgb8", "bgr8"):
-            out_enc, data = enc, np.ascontiguousarray(px).tobytes()
-        else:
-            conv = {"rgb8": cv2.COLOR_RGB2BGR, "mono8": cv2.COLOR_GRAY2BGR,
-                    "rgba8": cv2.COLOR_RGBA2BGR, "bgra8": cv2.COLOR_BGRA2BGR}.get(enc)
-            bgr = px if conv is None else cv2.cvtColor(px, conv)
-            if self.image_encoding == "raw":
-                out_enc, data = "bgr8", np.ascontiguousarray(bgr).tobytes()
-            else:
-                ok, jpg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, self.jpeg_quality])
-                if not ok:
-                    raise ValueError("JPEG encoding failed")
-                out_enc, data = "jpeg", jpg.tobytes()
-        return CameraImage(stamp_ns=_ros_stamp_ns(ros.header, log_time),
-                           frame_id=ros.header.frame_id or "camera", encoding=out_enc,
-                           width=w, height=h, data=data)
-
-
-def _decoded_size(data: bytes) -> tuple[int, int]:
-    import cv2
-
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise ValueError("image bytes do not decode")
-    return int(img.shape[1]), int(img.shape[0])
-
-
-def _imu_orientation(ros: Any) -> tuple[float, float, float, float]:
-    """The Imu message's orientation [x, y, z, w]; identity if unknown (see Ros2Source)."""
-    if float(ros.orientation_covariance[0]) == -1.0:
-        return _IDENTITY_Q
-    o = ros.orientation
-    q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
-    norm = float(np.linalg.norm(q))
-    if not math.isfinite(norm) or abs(norm - 1.0) > 0.01:
-        return _IDENTITY_Q
-    return tuple(q / norm)
-
-
-def _imu_batch(stamps: Sequence[int], samples: Sequence[Any]) -> ImuBatch:
-    acc = [(s.linear_acceleration.x, s.linear_acceleration.y, s.linear_acceleration.z)
-           for s in samples]
-    gyro = [(s.angular_velocity.x, s.angular_velocity.y, s.angular_velocity.z) for s in samples]
-    return ImuBatch(frame_id=samples[0].header.frame_id or "imu",
-                    stamp_ns=np.asarray(stamps, dtype=np.int64),
-                    accel=np.asarray(acc, dtype=np.float64), gyro=np.asarray(gyro, np.float64),
-                    orientation=np.asarray([_imu_orientation(s) for s in samples], np.float64))
 
 
 def key_filter(text: str, what: str) -> zenoh.KeyExpr:

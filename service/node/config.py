@@ -38,6 +38,7 @@ __all__ = [
     "LimitsConfig",
     "ModelsConfig",
     "ServiceConfig",
+    "Ros2Config",
     "ThreadsConfig",
     "TrackingConfig",
     "ZenohConfig",
@@ -252,6 +253,28 @@ class ThreadsConfig:
     gil_switch_ms: float = 1.0
 
 
+ROS_NAMESPACE = re.compile(r"/?[A-Za-z][A-Za-z0-9_]*(/[A-Za-z][A-Za-z0-9_]*)*")
+"""A ROS 2 namespace: tokens of letters, digits and _ (not starting with a digit)."""
+
+
+@dataclass(frozen=True)
+class Ros2Config:
+    """ROS 2 output (docs/protocol.md, "ROS 2").
+
+    Attributes:
+        enabled: publish every tracking pose as a CDR ``geometry_msgs/msg/PoseStamped``
+            on ``<namespace>/<rig>/<obj>/pose`` (and ``/tf``), on the Zenoh keys
+            zenoh-bridge-ros2dds maps to those ROS 2 topics.
+        namespace: ROS 2 namespace of the pose topics.
+        tf: also a ``tf2_msgs/msg/TFMessage`` on ``/tf`` per pose (camera frame ->
+            ``<rig>/<obj>``).
+    """
+
+    enabled: bool = False
+    namespace: str = "/vipose_ros"
+    tf: bool = True
+
+
 @dataclass(frozen=True)
 class ServiceConfig:
     """The whole configuration (see ``docs/service.md``).
@@ -288,6 +311,7 @@ class ServiceConfig:
     limits: LimitsConfig = field(default_factory=LimitsConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     threads: ThreadsConfig = field(default_factory=ThreadsConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -392,6 +416,9 @@ def _validate(cfg: ServiceConfig) -> None:
     if tr.face_budget < 4:
         raise ConfigError(f"tracking.face_budget: expected >= 4, got {tr.face_budget}")
     _positive("threads", cfg.threads, ("torch", "opencv", "gil_switch_ms"), allow_zero=True)
+    if not ROS_NAMESPACE.fullmatch(cfg.ros2.namespace):
+        raise ConfigError(f"ros2.namespace: expected a ROS 2 namespace like /vipose_ros, got "
+                          f"{cfg.ros2.namespace!r}")
 
 
 # --------------------------------------------------------------------------- loading
@@ -401,6 +428,7 @@ _SECTIONS: dict[str, type] = {
     "limits": LimitsConfig,
     "tracking": TrackingConfig,
     "threads": ThreadsConfig,
+    "ros2": Ros2Config,
 }
 _TOP_PATHS = ("state_dir", "catalogue_dir")
 _TYPES: dict[type, tuple[type, ...]] = {int: (int,), float: (int, float), bool: (bool,),
@@ -604,5 +632,10 @@ revalidate_frames = 10     # after a gap: "stale" until the loss criterion passe
 torch = 1                  # torch.set_num_threads; 0 = torch's default
 opencv = 1                 # cv2.setNumThreads; 0 = OpenCV's default
 gil_switch_ms = 1.0        # sys.setswitchinterval, ms (query threads wait less); 0 = Python's 5
+
+[ros2]                     # poses as ROS 2 topics in CDR, on zenoh-bridge-ros2dds keys
+enabled = false            # PoseStamped on <namespace>/<rig>/<obj>/pose (tracking poses only)
+namespace = "/vipose_ros"
+tf = true                  # and a TFMessage on /tf: camera frame -> <rig>/<obj>
 '''
 """The default configuration, commented: what ``vipose-service config`` prints."""

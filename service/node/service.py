@@ -30,6 +30,7 @@ import cv2
 import torch
 import zenoh
 
+from vipose.clients.ros2_bridge import Ros2PoseOutput
 from vipose.protocol import codec
 from vipose.protocol.errors import ProtocolError
 from vipose.protocol.keys import (
@@ -163,6 +164,7 @@ class Service:
         self._publishers: _Publishers | None = None
         self._declared: list = []
         self._token = None
+        self._ros2: Ros2PoseOutput | None = None
         self._control: queue.Queue = queue.Queue(maxsize=lim.query_queue)
         self._read: queue.Queue = queue.Queue(maxsize=lim.query_queue)
         self._threads: list[threading.Thread] = []
@@ -212,6 +214,10 @@ class Service:
                                            self.save_state, self.stats_snapshot,
                                            self._wake)
             self._declare()
+            if cfg.ros2.enabled:  # the poses this instance publishes, as ROS 2 topics
+                self._ros2 = Ros2PoseOutput(self._session, prefix=self.prefix,
+                                            namespace=cfg.ros2.namespace, tf=cfg.ros2.tf,
+                                            local_only=True)
         except BaseException:
             self._teardown()
             raise
@@ -332,6 +338,9 @@ class Service:
         log.info("vipose-service %s stopped", self.instance)
 
     def _teardown(self) -> None:
+        if self._ros2 is not None:
+            self._ros2.close()
+            self._ros2 = None
         if self._publishers is not None:
             self._publishers.close()
         if self._token is not None:
