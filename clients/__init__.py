@@ -9,6 +9,8 @@ AR / robot side:
   (nobody answered) and :class:`~vipose.clients.pose_client.ServiceError` (the
   service refused or failed).
 - ``vipose-pose`` (:mod:`vipose.clients.pose_cli`).
+- :mod:`vipose.clients.ar`: ``T_co`` in OpenGL / ARKit / WebXR / Unity
+  conventions, and gravity-aligned (z up) from the IMU attitude.
 
 Drone side:
 
@@ -30,6 +32,13 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # what type checkers and IDEs see; at run time __getattr__ loads them
+    from .ar import (
+        arkit_world_transform,
+        gravity_aligned,
+        opengl_model_view,
+        unity_local_pose,
+        webxr_reference_transform,
+    )
     from .attitude import GravityAttitude
     from .camera_info import load_camera_info
     from .pose_client import (
@@ -52,6 +61,11 @@ _LAZY = {
     "GravityAttitude": "attitude",
     "load_camera_info": "camera_info",
     "stream": "streamer",
+    "arkit_world_transform": "ar",
+    "gravity_aligned": "ar",
+    "opengl_model_view": "ar",
+    "unity_local_pose": "ar",
+    "webxr_reference_transform": "ar",
 }
 
 __all__ = [
@@ -62,8 +76,13 @@ __all__ = [
     "PoseWatch",
     "SensorPublisher",
     "ServiceError",
+    "arkit_world_transform",
+    "gravity_aligned",
     "load_camera_info",
+    "opengl_model_view",
     "stream",
+    "unity_local_pose",
+    "webxr_reference_transform",
 ]
 
 
