@@ -42,18 +42,41 @@ def setup_logging(level: str = "INFO", fmt: str = "text") -> None:
 
 
 class RateLimitedLog:
-    """Log a message at most once per ``interval_s`` per key. Thread-safe."""
+    """Log a message at most once per ``interval_s`` per key. Thread-safe.
 
-    def __init__(self, logger: logging.Logger, interval_s: float = 10.0) -> None:
+    At most ``max_keys`` keys are remembered (keys made of peer-chosen ids must not
+    grow without bound): when full, keys not logged within the interval are
+    forgotten, and if none is, new keys share one overflow key.
+    """
+
+    OVERFLOW = "(too many keys)"
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 10.0,
+                 max_keys: int = 1024) -> None:
         self.logger = logger
         self.interval_s = interval_s
+        self.max_keys = max_keys
         self._last: dict[str, tuple[float, int]] = {}
         self._lock = threading.Lock()
+
+    def _key(self, key: str, now: float) -> str:
+        """``key``, or the overflow key when the table is full (call under the lock)."""
+        if key in self._last or len(self._last) < self.max_keys:
+            return key
+        for k in [k for k, (t, _) in self._last.items() if now - t >= self.interval_s]:
+            del self._last[k]
+        return key if len(self._last) < self.max_keys else self.OVERFLOW
+
+    def keys(self) -> int:
+        """Keys remembered now."""
+        with self._lock:
+            return len(self._last)
 
     def log(self, level: int, key: str, msg: str, *args: object) -> None:
         """Log ``msg % args`` unless ``key`` was logged less than interval_s ago."""
         now = time.monotonic()
         with self._lock:
+            key = self._key(key, now)
             last, suppressed = self._last.get(key, (-1e18, 0))
             if now - last < self.interval_s:
                 self._last[key] = (last, suppressed + 1)

@@ -216,6 +216,13 @@ class QueryHandlers:
                           f"({type(e).__name__}: {e})") from None
 
     def _register(self, rig: str, obj: str, req: InitRequest) -> dict[str, object]:
+        if self.registry.get(rig) is None and self.registry.full():
+            lim = self.config.limits
+            raise Refused(
+                f"rig {rig!r} refused: this instance holds limits.max_rigs={lim.max_rigs} rigs "
+                f"already (rigs without objects are released after limits.rig_release_s="
+                f"{lim.rig_release_s:g} s without a message: retry then, or give the rig to "
+                "another instance)")
         if not self.registry.known(rig):
             raise Refused(
                 f"unknown rig {rig!r}: nothing received from it yet (camera info, images or IMU "

@@ -5,6 +5,11 @@ for a rig listed in ``rigs``, or when restored; at most ``limits.max_rigs``. A r
 counts as *known* (an init for it is accepted) once it has been heard from, was
 restored, or is listed explicitly in ``rigs``: an init for a mistyped rig id is
 refused instead of silently waiting forever.
+
+Slots free again: a rig with no object registered, no worker running and no
+message for ``limits.rig_release_s`` is released (:meth:`Registry.release_idle`,
+from the housekeeping thread): its state, per-rig counters and fps meter go, so a
+churn of thousands of bogus rig ids leaves room for a real rig afterwards.
 """
 
 from __future__ import annotations
@@ -63,13 +68,46 @@ class Registry:
             else:
                 full = False
                 state = self._rigs[rig] = RigState(rig, self.config.tracking)
+                self.stats.track_rig(rig)
         if full:
-            _rl.warning(f"rigs-full-{rig}", "rig %s ignored: this instance already tracks "
-                        "limits.max_rigs=%d rigs; raise the limit or give the rig to another "
-                        "instance (rigs = [...])", rig, limit)
+            self.stats.inc("rigs_refused")
+            _rl.warning("rigs-full", "rig %s ignored: this instance already tracks "
+                        "limits.max_rigs=%d rigs; raise the limit, give the rig to another "
+                        "instance (rigs = [...]), or wait: rigs without objects are released "
+                        "after limits.rig_release_s=%g s without a message", rig, limit,
+                        self.config.limits.rig_release_s)
             return None
-        log.info("rig %s: new rig", rig)
+        _rl.log(logging.INFO, "new-rig", "rig %s: new rig", rig)
         return state
+
+    def full(self) -> bool:
+        """Whether ``limits.max_rigs`` rigs are held."""
+        with self._lock:
+            return len(self._rigs) >= self.config.limits.max_rigs
+
+    def release_idle(self, idle_s: float, now: float | None = None) -> list[str]:
+        """Release rigs with no object, no live worker and no message for ``idle_s``
+        seconds (see the module docstring); returns their ids."""
+        now = time.monotonic() if now is None else now
+        released = []
+        with self._lock:
+            for rig, state in list(self._rigs.items()):
+                with state.lock:
+                    worker = state.worker
+                    idle = (not state.objects and (worker is None or not worker.is_alive())
+                            and now - state.last_heard >= idle_s)
+                    if idle:
+                        state.released = True
+                if idle:
+                    del self._rigs[rig]
+                    released.append(rig)
+        for rig in released:
+            self.stats.forget_rig(rig)
+        if released:
+            self.stats.inc("rigs_released", len(released))
+            _rl.log(logging.INFO, "released", "released %d idle rig(s) without objects "
+                    "(e.g. %s): no message for %g s", len(released), released[0], idle_s)
+        return released
 
     def rigs(self) -> list[RigState]:
         """Every rig state (a snapshot of the table)."""

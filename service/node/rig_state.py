@@ -281,6 +281,8 @@ class RigState:
         self.last_stamp: int | None = None  # sensor stamp of the last processed frame
         self.imu_heard: float | None = None  # time.monotonic() of the last IMU batch taken
         self.heard = False  # any message (image, info, IMU) received from this rig
+        self.last_heard = time.monotonic()  # when the last message was (or it was made)
+        self.released = False  # dropped from the registry (idle): a new state replaces it
         self.frames_without_info = 0
 
     def set_camera_info(self, info: CameraInfo, intr: Intrinsics) -> bool:

@@ -423,44 +423,57 @@ class Service:
         if not self.config.owns_rig(rig):
             return None
         state = self.registry.get(rig)
-        return state if state is not None else self.registry.get_or_create(rig)
+        if state is None or state.released:
+            state = self.registry.get_or_create(rig)
+        return state
+
+    def _log_key(self, kind: str, rig: str | None) -> str:
+        """A rate-limited log's key: per rig for a live rig, one for every other id
+        (a churn of bogus ids logs once per interval, not once per id)."""
+        return f"{kind}-{rig}" if rig is not None and self.registry.get(rig) else f"{kind}-?"
 
     def _on_image(self, sample: zenoh.Sample) -> None:
         try:
             t = time.perf_counter()
             rig = self._rig_of(sample)
-            self.stats.inc("frames_in", rig=rig)
             try:
                 msg = codec.decode(sample.payload.to_bytes(), CameraImage, limits=self._limits)
             except ProtocolError as e:
+                self.stats.inc("frames_in", rig=rig)
                 drop_frame(self.stats, rig, "decode")
-                _rl.warning(f"img-{rig}", "%s: camera image dropped: %s. Fix the publisher "
-                            "(CameraImage, see the README's key table)", sample.key_expr, e)
+                _rl.warning(self._log_key("img", rig), "%s: camera image dropped: %s. Fix the "
+                            "publisher (CameraImage, see the README's key table)",
+                            sample.key_expr, e)
                 return
             problem = frame_problem(msg.encoding, msg.width, msg.height, msg.data,
                                     self.config.limits.max_frame_pixels)
             if problem is not None:
                 # Refused here, before the frame reaches the rig's slot: no decode, no
                 # header scan in the worker, no real frame pushed out by it.
+                self.stats.inc("frames_in", rig=rig)
                 drop_frame(self.stats, rig, problem[0])
-                _rl.warning(f"imgbudget-{rig}", "%s: camera image dropped before decoding: "
-                            "%s. Fix the publisher (the header must state the message's "
-                            "width x height)", sample.key_expr, problem[1])
+                _rl.warning(self._log_key("imgbudget", rig), "%s: camera image dropped "
+                            "before decoding: %s. Fix the publisher (the header must state "
+                            "the message's width x height)", sample.key_expr, problem[1])
                 return
+            # A valid frame may make the rig (and its per-rig counters) live: counted after.
             state = self._rig_state(rig) if rig is not None else None
+            self.stats.inc("frames_in", rig=rig)
             if state is None:
                 drop_frame(self.stats, rig, "rig_limit")
                 return
             with state.lock:
                 state.heard = True
+                state.last_heard = time.monotonic()
                 has_info = state.info is not None
             if not has_info:
                 # Dropped here, not in the worker: no thread (and no GL context) for a
                 # rig whose frames cannot be used yet.
                 drop_frame(self.stats, rig, "no_camera_info")
-                _rl.warning(f"noinfo-{rig}", "rig %s: frame dropped: no CameraInfo received "
-                            "yet. Publish the rig's intrinsics on %s (CameraInfo: width, "
-                            "height, K, D, T_cam_imu) before or with its frames", rig,
+                _rl.warning(self._log_key("noinfo", rig), "rig %s: frame dropped: no "
+                            "CameraInfo received yet. Publish the rig's intrinsics on %s "
+                            "(CameraInfo: width, height, K, D, T_cam_imu) before or with its "
+                            "frames", rig,
                             camera_info_key(rig, prefix=self.prefix))
                 return
             if state.slot.put(Frame(msg, t)):
@@ -491,15 +504,17 @@ class Service:
         rig = None
         try:
             rig = self._rig_of(sample)
-            self.stats.inc("imu_batches_in", rig=rig)
             try:
                 msg = codec.decode(sample.payload.to_bytes(), ImuBatch, limits=self._limits)
             except ProtocolError as e:
+                self.stats.inc("imu_batches_in", rig=rig)
                 self.stats.inc("imu_decode_errors", rig=rig)
-                _rl.warning(f"imu-{rig}", "%s: IMU batch dropped: %s. Fix the publisher "
-                            "(ImuBatch, see the README's key table)", sample.key_expr, e)
+                _rl.warning(self._log_key("imu", rig), "%s: IMU batch dropped: %s. Fix the "
+                            "publisher (ImuBatch, see the README's key table)",
+                            sample.key_expr, e)
                 return
             state = self._rig_state(rig) if rig is not None else None
+            self.stats.inc("imu_batches_in", rig=rig)
             if state is None:
                 # batches and their samples: every sample sent is accepted by the IMU
                 # buffer (imu_received and its reasons) or in a counted drop
@@ -508,6 +523,7 @@ class Service:
                 return
             with state.lock:
                 state.heard = True
+                state.last_heard = time.monotonic()
                 state.imu.add_batch(msg)
                 state.gyro.add(msg.stamp_ns, msg.gyro)
                 state.imu_heard = time.monotonic()
@@ -526,7 +542,6 @@ class Service:
             rig = parse_key(key, prefix=self.prefix).rig
         except ProtocolError:
             rig = None
-        self.stats.inc("camera_info_in", rig=rig)
         try:
             msg = codec.decode(data, CameraInfo, limits=self._limits)
             over = pixels_problem(msg.width, msg.height, self.config.limits.max_frame_pixels,
@@ -535,15 +550,18 @@ class Service:
                 raise ValueError(over)
             intr = Intrinsics.from_camera_info(msg)
         except (ProtocolError, ValueError) as e:
+            self.stats.inc("camera_info_in", rig=rig)
             self.stats.inc("camera_info_errors", rig=rig)
-            _rl.warning(f"info-{rig}", "%s: camera info dropped: %s. Fix the publisher "
-                        "(CameraInfo: K without skew, fx, fy > 0)", key, e)
+            _rl.warning(self._log_key("info", rig), "%s: camera info dropped: %s. Fix the "
+                        "publisher (CameraInfo: K without skew, fx, fy > 0)", key, e)
             return
         state = self._rig_state(rig) if rig is not None else None
+        self.stats.inc("camera_info_in", rig=rig)
         if state is None:
             return
         with state.lock:
             state.heard = True
+            state.last_heard = time.monotonic()
             changed = state.set_camera_info(msg, intr)
         if changed:
             log.info("rig %s: camera %dx%d fx=%.1f fy=%.1f cx=%.1f cy=%.1f%s", rig, intr.width,
@@ -603,6 +621,7 @@ class Service:
                 if now >= next_info:
                     next_info = now + _INFO_REQUEST_PERIOD_S
                     self._request_missing_infos()
+                    self.registry.release_idle(cfg.limits.rig_release_s)
             except Exception:
                 if not self._stopping.is_set():
                     log.exception("housekeeping failed (stats / state save); retrying")

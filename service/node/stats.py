@@ -5,6 +5,12 @@ double dash (``frames_in--drone1``): counter names never contain ``--``, so the
 first ``--`` splits name and rig unambiguously (a per-rig name longer than 64
 characters, from a very long rig id, is left out of the wire message). Latencies keep the last
 :data:`WINDOW` values of each stage (seconds) and report p50 / p95 / p99 / mean.
+
+Per-rig copies are kept only for *live* rigs (:meth:`Stats.track_rig`, called when
+the registry creates a rig; :meth:`Stats.forget_rig` when it releases one): a
+peer sending garbage under thousands of rig ids moves the totals, never the
+number of counters. The wire message holds at most :data:`MAX_WIRE_COUNTERS`
+counters (totals first), below what the codec accepts in one map.
 """
 
 from __future__ import annotations
@@ -17,12 +23,27 @@ import numpy as np
 
 from vipose.protocol.codec import unknown_fields
 from vipose.protocol.keys import is_valid_id
+from vipose.protocol.limits import DEFAULT_LIMITS
 from vipose.protocol.messages import ServiceStats
 
-__all__ = ["RIG_SEP", "WINDOW", "FpsMeter", "Stats"]
+__all__ = ["MAX_WIRE_COUNTERS", "RIG_SEP", "WINDOW", "FpsMeter", "Stats", "capped_counters"]
 
 WINDOW = 2048
 RIG_SEP = "--"
+#: Most counters in one ServiceStats (the codec refuses maps over max_list_length).
+MAX_WIRE_COUNTERS = DEFAULT_LIMITS.max_list_length // 2
+
+
+def capped_counters(counters: dict[str, int], cap: int = MAX_WIRE_COUNTERS) -> dict[str, int]:
+    """At most ``cap`` counters: valid ids only, totals before per-rig copies (each
+    group in name order); ``stats_counters_omitted`` says how many were left out."""
+    valid = {k: max(0, int(v)) for k, v in counters.items() if is_valid_id(k)}
+    if len(valid) <= cap:
+        return valid
+    order = sorted(valid, key=lambda k: (RIG_SEP in k, k))[:cap - 1]
+    out = {k: valid[k] for k in order}
+    out["stats_counters_omitted"] = len(valid) - len(order)
+    return out
 
 
 class FpsMeter:
@@ -55,13 +76,28 @@ class Stats:
         self._counters: dict[str, int] = defaultdict(int)
         self._lat: dict[str, deque[float]] = {}
         self._fps: dict[str, FpsMeter] = {}
+        self._live: set[str] = set()
         self.started = time.monotonic()
 
+    def track_rig(self, rig: str) -> None:
+        """Keep per-rig copies for ``rig`` from now on (a live rig)."""
+        with self._lock:
+            self._live.add(rig)
+
+    def forget_rig(self, rig: str) -> None:
+        """Drop ``rig``'s per-rig counters and fps meter (the rig was released)."""
+        suffix = f"{RIG_SEP}{rig}"
+        with self._lock:
+            self._live.discard(rig)
+            for k in [k for k in self._counters if k.endswith(suffix)]:
+                del self._counters[k]
+            self._fps.pop(rig, None)
+
     def inc(self, name: str, n: int = 1, rig: str | None = None) -> None:
-        """Add ``n`` to counter ``name`` (and to its per-rig copy when ``rig``)."""
+        """Add ``n`` to counter ``name`` (and to its per-rig copy when ``rig`` is live)."""
         with self._lock:
             self._counters[name] += n
-            if rig is not None:
+            if rig is not None and rig in self._live:
                 self._counters[f"{name}{RIG_SEP}{rig}"] += n
 
     def set(self, name: str, value: int) -> None:
@@ -78,8 +114,10 @@ class Stats:
             win.append(max(0.0, float(seconds)))
 
     def frame_done(self, rig: str, t: float | None = None) -> None:
-        """A frame of ``rig`` was processed (for fps)."""
+        """A frame of ``rig`` was processed (for fps; live rigs only)."""
         with self._lock:
+            if rig not in self._live:
+                return
             meter = self._fps.get(rig)
             if meter is None:
                 meter = self._fps[rig] = FpsMeter()
@@ -123,6 +161,5 @@ class Stats:
         # A per-rig name longer than an id allows (64 characters: a long rig id) is
         # left out rather than making the whole message invalid.
         return ServiceStats(instance=self.instance, stamp_ns=time.time_ns(),
-                            counters={k: max(0, int(v)) for k, v in counters.items()
-                                      if is_valid_id(k)},
+                            counters=capped_counters(counters),
                             latencies=self.latencies())

@@ -673,7 +673,6 @@ _LEAVES = {"image": "camera/image", "imu": "imu", "info": "camera/info"}
 _KEYS = {"image": camera_image_key, "imu": imu_key, "info": camera_info_key}
 _DROP_COUNTERS = {"image": "frames_dropped_decode", "imu": "imu_decode_errors",
                   "info": "camera_info_errors"}
-_IN_COUNTERS = {"image": "frames_in", "imu": "imu_batches_in", "info": "camera_info_in"}
 
 
 def test_bad_stream_messages(env):
@@ -685,27 +684,25 @@ def test_bad_stream_messages(env):
     for kind, _, rig, _ in sends:
         drop = _DROP_COUNTERS[kind]
         delta[drop] += 1  # the total, rigs with a bad id included
-        if rig != "bad.rig":
+        if rig == HEALTHY:  # per-rig copies only for live rigs
             delta[f"{drop}--{rig}"] += 1
-        if rig == JUNK:
-            delta[f"{_IN_COUNTERS[kind]}--{rig}"] += 1
     counts = {name: env.counter(name) + n for name, n in delta.items()}
     for kind, label, rig, payload in sends:
         SENT[f"{kind}: {label}"] += 1
         env.put(f"vipose/{rig}/{_LEAVES[kind]}", payload)
     settle(env, counts)
-    # the junk rig was never created: nothing it sent decoded
+    # the junk rig was never created (nothing it sent decoded): no counters of its own
     assert env.svc.registry.get(JUNK) is None
-    assert env.counter(f"frames_processed--{JUNK}") == 0
+    assert not [k for k in env.svc.stats.counters() if k.endswith(f"--{JUNK}")]
 
 
 @FUZZ
 @given(kind=st.sampled_from(sorted(_KEYS)), data=st.binary(max_size=500))
 def test_random_bytes_to_streams(env, kind, data):
     SENT[f"{kind}: random bytes"] += 1
-    n = env.counter(f"{_DROP_COUNTERS[kind]}--{JUNK}")
+    n = env.counter(_DROP_COUNTERS[kind])
     env.put(_KEYS[kind](JUNK), data)
-    settle(env, {f"{_DROP_COUNTERS[kind]}--{JUNK}": n + 1})
+    settle(env, {_DROP_COUNTERS[kind]: n + 1})
 
 
 def test_frames_that_decode_but_do_not_fit(env):

@@ -27,7 +27,11 @@ from vipose.service.node.budgets import (
     sensor_clock_ns,
 )
 from vipose.service.node.catalogue import CatalogueError, MeshCatalogue
+from vipose.service.node.config import LimitsConfig, ServiceConfig
+from vipose.service.node.logs import RateLimitedLog
+from vipose.service.node.registry import Registry
 from vipose.service.node.state_store import QuotaError, StateStore
+from vipose.service.node.stats import Stats, capped_counters
 from vipose.service.vision.builtin_objects import builtin_glb
 from vipose.service.vision.sequence import JPEG_HEADER_MARKERS, encoded_size
 
@@ -204,3 +208,61 @@ def test_state_quota(tmp_path):
         assert store.mesh_bytes() == 600
     finally:
         store.close()
+
+
+# --------------------------------------------------------------------------- bookkeeping
+
+
+def test_per_rig_counters_only_for_live_rigs():
+    stats = Stats("t")
+    stats.inc("frames_in", rig="ghost")
+    assert stats.counters() == {"frames_in": 1}
+    stats.track_rig("r1")
+    stats.inc("frames_in", rig="r1")
+    stats.frame_done("r1")
+    stats.frame_done("ghost")
+    assert stats.counters() == {"frames_in": 2, "frames_in--r1": 1}
+    stats.forget_rig("r1")
+    assert stats.counters() == {"frames_in": 2} and "fps" not in stats.latencies()
+
+
+def test_capped_counters_keep_totals_first():
+    c = {"b--r1": 1, "a": 2, "b": 3, "a--r1": 4, "bad id!": 5}
+    assert capped_counters(c, cap=10) == {"b--r1": 1, "a": 2, "b": 3, "a--r1": 4}
+    assert capped_counters(c, cap=3) == {"a": 2, "b": 3, "stats_counters_omitted": 2}
+
+
+def test_rate_limited_log_keys_are_bounded():
+    import logging
+
+    records: list[str] = []
+
+    class Keep(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record.getMessage())
+
+    logger = logging.getLogger("test.ratelimit")
+    logger.addHandler(Keep())
+    logger.propagate = False
+    rl = RateLimitedLog(logger, interval_s=60.0, max_keys=4)
+    for i in range(1000):
+        rl.warning(f"k{i}", "message %d", i)
+    assert rl.keys() == 5  # four keys and the shared overflow key
+    assert len(records) == 5 and records[-1] == "message 4"
+
+
+def test_idle_rigs_without_objects_are_released():
+    cfg = ServiceConfig(persist=False, limits=LimitsConfig(max_rigs=2, rig_release_s=30.0))
+    stats = Stats("t")
+    reg = Registry(cfg, stats)
+    a, b = reg.get_or_create("a"), reg.get_or_create("b")
+    assert reg.full() and reg.get_or_create("c") is None
+    assert stats.counter("rigs_refused") == 1
+    stats.inc("frames_in", rig="a")
+    b.objects["o"] = object()  # a registered object keeps its rig
+    t = a.last_heard
+    assert reg.release_idle(30.0, now=t + 29.0) == []
+    assert reg.release_idle(30.0, now=t + 31.0) == ["a"]
+    assert a.released and reg.get("a") is None and reg.get("b") is b
+    assert "frames_in--a" not in stats.counters()
+    assert reg.get_or_create("c") is not None  # the slot is free again

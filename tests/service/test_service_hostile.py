@@ -31,8 +31,9 @@ from service_testlib import (
 )
 
 from vipose.protocol import codec
-from vipose.protocol.keys import camera_image_key, camera_info_key, init_key
-from vipose.protocol.messages import CameraImage
+from vipose.protocol.keys import camera_image_key, camera_info_key, init_key, stats_key
+from vipose.protocol.messages import CameraImage, ServiceStats
+from vipose.service.node.config import LimitsConfig
 from vipose.service.node.service import Service
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(120)]
@@ -59,7 +60,7 @@ class Env:
 @pytest.fixture(scope="module")
 def env(tmp_path_factory, still_model):
     tmp = tmp_path_factory.mktemp("hostile")
-    cfg = service_config(tmp, still_model)
+    cfg = service_config(tmp, still_model, limits=LimitsConfig(max_rigs=8, rig_release_s=1.0))
     with running(cfg) as (svc, ep), client(ep) as s, \
             FakeRig(s, LEGIT, fps=20, encoding="jpeg") as rig:
         poses = Collector()
@@ -158,3 +159,33 @@ def test_after_a_gap_the_track_is_stale_until_revalidated(env):
     first_ok = statuses.index("tracking")
     assert first_ok == env.svc.config.tracking.revalidate_frames - 1, statuses
     assert set(statuses[first_ok:]) == {"tracking"}, statuses
+
+
+def test_a_churn_of_bogus_rig_ids_leaves_bookkeeping_bounded(env, caplog):
+    """3,000 bogus rig ids, each a valid CameraInfo and a garbage frame: the stats stay
+    decodable by the project's codec (default limits) and small, the log does not
+    get a line per id, slots free again once idle, and a new rig can then start."""
+    before = len(env.svc.stats.counters())
+    info = codec.encode(camera_info(1))
+    n = 3000
+    with caplog.at_level("INFO", logger="vipose"):
+        for i in range(n):
+            env.s.put(camera_info_key(f"bogus{i}"), info)
+            env.s.put(camera_image_key(f"bogus{i}"), b"\x00garbage")
+        wait_for(lambda: env.counter("frames_dropped_decode") >= n, 30, "garbage counted")
+        wait_for(lambda: env.counter("camera_info_in") >= n, 30, "infos counted")
+    lines = [r for r in caplog.records if "bogus" in r.getMessage()]
+    assert len(lines) < 50, len(lines)
+    [(ok, stats)] = get(env.s, stats_key("svc"))
+    assert ok and isinstance(stats, ServiceStats)  # get() decoded it with the codec
+    assert len(stats.counters) < before + 8 * 40, len(stats.counters)
+    assert env.counter("rigs_refused") > 0
+    # the bogus rigs go quiet: their slots free (legit keeps its: it has an object)
+    wait_for(lambda: len(env.svc.registry.rigs()) == 1, 15, "idle bogus rigs released")
+    assert not [k for k in env.svc.stats.counters() if "--bogus" in k]
+    assert env.svc.registry.get(LEGIT) is not None
+    env.s.put(camera_info_key("late"), info)
+    wait_for(lambda: env.svc.registry.known("late"), 5, "the late rig heard")
+    [(ok, rep)] = get(env.s, init_key("late", OBJ), init_request(OBJ, 1))
+    assert ok and rep.ok, rep
+    still_tracked(env)

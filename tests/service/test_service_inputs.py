@@ -90,8 +90,10 @@ def test_malformed_and_missing_inputs_are_counted_drops(tmp_path, still_model):
             "frames_dropped_decode", 0) >= 5 and svc.stats.counter("imu_decode_errors") >= 4,
                  5, "the bad payloads counted")
         c = svc.stats.counters()
-        assert c["frames_dropped_decode--bad"] == 5
-        assert c["imu_decode_errors--bad"] == 4
+        assert c["frames_dropped_decode"] - c0.get("frames_dropped_decode", 0) == 5
+        assert c["imu_decode_errors"] - c0.get("imu_decode_errors", 0) == 4
+        # nothing of rig 'bad' decoded: it was never made live, so no per-rig counters
+        assert not [k for k in c if k.endswith("--bad")]
 
         # a rig without camera info: frames dropped and counted
         for i in range(3):
@@ -145,8 +147,9 @@ def test_malformed_and_missing_inputs_are_counted_drops(tmp_path, still_model):
 
         # a fourth rig is over limits.max_rigs=3 (rig0, nocam, hand): dropped, counted
         s.put(camera_image_key("extra"), _frame(t))
-        wait_for(lambda: svc.stats.counter("frames_dropped_rig_limit--extra") == 1, 5,
-                 "the rig-limit drop")
+        wait_for(lambda: svc.stats.counter("frames_dropped_rig_limit") == 1, 5,
+                 "the rig-limit drop")  # (a rig refused a slot has no per-rig counters)
+        assert svc.stats.counter("rigs_refused") == 1
         assert svc.registry.get("extra") is None
 
         # and rig0 kept tracking through all of it

@@ -216,6 +216,8 @@ def test_stats_percentiles_and_rig_counters():
     st = Stats("i")
     for v in range(1, 101):
         st.observe("step", v / 1000)
+    st.track_rig("r1")  # per-rig copies are kept for live rigs (the registry's)
+    st.track_rig("r2")
     st.inc("frames_in", rig="r1")
     st.inc("frames_in", 2, rig="r2")
     for k in range(5):
