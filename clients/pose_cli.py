@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from typing import Any
@@ -11,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from vipose.protocol import ObjectList, ObjectPose, ProtocolError, Reply
-from vipose.protocol.cli_args import positive
+from vipose.protocol.cli_args import JSON_STDOUT, add_json_option, append_json_line, positive
 from vipose.protocol.keys import validate_id
 from vipose.protocol.poses import quat_to_matrix
 from vipose.protocol.session_options import add_zenoh_arguments
@@ -137,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
         elif obj == "optional":
             sp.add_argument("object", metavar="OBJECT", type=_id("object"), nargs="?",
                             default=None, help="object id (default: every object of the rig)")
-        sp.add_argument("--json", action="store_true", help="machine-readable output")
+        add_json_option(sp, "the answer (watch: one line per pose)")
         if timeout is None:
             sp.add_argument("--timeout", metavar="S", type=positive(float), default=None,
                             help="exit 3 if no pose arrives for S seconds (default: wait)")
@@ -181,7 +180,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _emit(args: argparse.Namespace, human: str, data: Any) -> None:
-    print(json.dumps(data) if args.json else human, flush=True)
+    if args.json != JSON_STDOUT:
+        print(human, flush=True)
+    append_json_line(data, args.json)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,8 +197,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _fail(args: argparse.Namespace, code: int, kind: str, message: str) -> int:
     print(f"{PROG}: {message}", file=sys.stderr)
-    if args.json:
-        print(json.dumps({"ok": False, "code": kind, "error": message}), flush=True)
+    append_json_line({"ok": False, "code": kind, "error": message}, args.json)
     return code
 
 
@@ -258,7 +258,7 @@ def _command(args: argparse.Namespace, client: Any) -> int:
 def _watch(args: argparse.Namespace, client: Any) -> int:
     watch = client.watch(args.rig, args.object)
     target = f"{args.rig}/{args.object or '*'}"
-    if not args.json:
+    if args.json != JSON_STDOUT:
         print(f"{PROG}: watching {watch.key} (Ctrl-C to stop)", file=sys.stderr, flush=True)
     n = 0
     with watch:
@@ -270,7 +270,7 @@ def _watch(args: argparse.Namespace, client: Any) -> int:
                              "running and tracking it? (`vipose-service start`, --connect)")
             _emit(args, pose_line(pose), pose_dict(pose))
             n += 1
-        if watch.dropped and not args.json:
+        if watch.dropped and args.json != JSON_STDOUT:
             print(f"{PROG}: {watch.dropped} pose(s) dropped (output too slow)", file=sys.stderr)
     return EXIT_OK
 

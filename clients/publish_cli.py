@@ -3,13 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from typing import Any
 
 from vipose.protocol import ProtocolError
-from vipose.protocol.cli_args import int_in, non_negative, positive
+from vipose.protocol.cli_args import (
+    JSON_STDOUT,
+    add_json_option,
+    int_in,
+    non_negative,
+    positive,
+    write_json,
+)
 from vipose.protocol.session_options import add_zenoh_arguments
 
 from .camera_info import CalibrationError, load_camera_info
@@ -138,7 +144,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds between camera info re-publications (0: only once)")
     p.add_argument("--wait-subscribers", metavar="S", type=non_negative(float), default=0.0,
                    help="wait up to S seconds for an image subscriber before starting")
-    p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
+    add_json_option(p, "a summary")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
     add_zenoh_arguments(p)
     return p
@@ -251,8 +257,7 @@ def _run_ros2(args: argparse.Namespace) -> int:
         summary = {"rig": args.rig, "topics": topics, "frames": relay.frames,
                    "errors": relay.errors, "publisher": pub.stats.as_dict(),
                    "wall_s": time.monotonic() - t0}
-    if args.json:
-        print(json.dumps(summary, indent=2))
+    write_json(summary, args.json)
     if code == EXIT_INTERRUPTED:
         print(f"{PROG}: interrupted", file=sys.stderr)
     return code
@@ -302,10 +307,9 @@ def _run(args: argparse.Namespace) -> int:
         stats = pub.stats.as_dict()
         keys = {"image": pub.image_key, "imu": pub.imu_key, "info": pub.info_key}
     if args.json:
-        out = {"rig": args.rig, "keys": keys, **summary.as_dict(), "publisher": stats,
-               "camera_info": info is not None}
-        print(json.dumps(out, indent=2))
-    elif not args.quiet:
+        write_json({"rig": args.rig, "keys": keys, **summary.as_dict(), "publisher": stats,
+                    "camera_info": info is not None}, args.json)
+    if args.json != JSON_STDOUT and not args.quiet:
         _progress(summary)
     if summary.stop_reason == "interrupted":
         print(f"{PROG}: interrupted", file=sys.stderr)

@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import Any
 
 from vipose.protocol import ProtocolError
-from vipose.protocol.cli_args import int_in, positive
+from vipose.protocol.cli_args import (
+    JSON_STDOUT,
+    add_json_option,
+    int_in,
+    positive,
+    write_json,
+)
 from vipose.protocol.keys import validate_id
 from vipose.protocol.session_options import add_zenoh_arguments
 
@@ -103,8 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="side of the cube drawn for objects without a mesh, metres (default 0.1)")
     p.add_argument("--duration", metavar="S", type=positive(float), default=None,
                    help="stop after S seconds (default: until Ctrl-C)")
-    p.add_argument("--json", action="store_true",
-                   help="print a JSON summary (counters per kind, objects) at exit")
+    add_json_option(p, "a summary at exit (counters per kind, objects)")
     add_zenoh_arguments(p)
     return p
 
@@ -177,9 +181,8 @@ def _serve(args: argparse.Namespace, view_mod: Any, meshes: dict[str, Any],
             code = EXIT_INTERRUPTED
     summary = {"rig": args.rig, "url": url, "seconds": round(time.monotonic() - t0, 3),
                "interrupted": code == EXIT_INTERRUPTED, **view.snapshot()}
-    if args.json:
-        print(json.dumps(summary), flush=True)
-    else:
+    write_json(summary, args.json, indent=None)
+    if args.json != JSON_STDOUT:
         r, lg = summary["received"], summary["logged"]
         print(f"{PROG}: {summary['seconds']:.1f} s: received {r['image']} frames, "
               f"{r['info']} camera infos, {r['pose']} poses; logged {lg['image']} + "

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 
 from vipose.protocol import CameraImage, CameraInfo, GroundTruth, ImuBatch, codec
+from vipose.protocol.cli_args import JSON_STDOUT, add_json_option, write_json
 from vipose.protocol.keys import camera_image_key, camera_info_key, gt_key, imu_key
 
 from .recorder import message_stamp_ns
@@ -246,18 +247,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=5.0,
                    help=f"seconds of data to replay (default 5, at most {_MAX_SECONDS:g})")
     p.add_argument("--speed", type=float, default=1.0, help="speed factor (default 1)")
-    p.add_argument("--json", metavar="OUT", default=None,
-                   help="also write the report as JSON to OUT ('-' for stdout only)")
+    add_json_option(p, "the report (with '-': only that)")
     args = p.parse_args(argv)
     if not args.seconds > 0 or not args.speed > 0:
         p.error("--seconds and --speed must be > 0")
     report = run_bench(args.seconds, speed=args.speed)
-    if args.json == "-":
-        print(json.dumps(report, indent=2))
-        return 0
-    print(format_report(report))
-    if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    if args.json != JSON_STDOUT:
+        print(format_report(report))
+    write_json(report, args.json)
     return 0
 
 

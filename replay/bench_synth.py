@@ -7,18 +7,19 @@ occlusion level, and the time split between rendering and the rest.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from vipose.protocol.cli_args import add_json_option, write_json
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point."""
     p = argparse.ArgumentParser(prog="vipose-bench-synth", description=__doc__)
     p.add_argument("--seconds", type=float, default=4.0, help="recording length per case")
-    p.add_argument("--json", metavar="OUT", help="write the figures as JSON ('-' = stdout)")
+    add_json_option(p, "the figures")
     args = p.parse_args(argv)
     from vipose.replay import synth
     from vipose.replay.synth import SynthConfig, synthesize
@@ -57,9 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     for r in rows:
         print(f"{r['occlusion']:<10}{r['frames']:>8}{r['wall_s']:>9}{r['frames_per_s']:>10}"
               f"{r['render_ms_per_frame']:>11}{r['other_ms_per_frame']:>10}")
-    if args.json:
-        text = json.dumps(rows, indent=2)
-        print(text) if args.json == "-" else Path(args.json).write_text(text + "\n")
+    write_json(rows, args.json)
     return 0
 
 

@@ -8,15 +8,13 @@ Exit codes: 0 done, 1 runtime failure (Zenoh, I/O), 2 usage error.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import sys
 import threading
 from collections.abc import Sequence
-from pathlib import Path
 
-from vipose.protocol.cli_args import positive
+from vipose.protocol.cli_args import add_json_option, positive, write_json
 from vipose.protocol.session_options import add_zenoh_arguments, make_zenoh_config
 
 from .recorder import Recorder, RecordSummary
@@ -64,8 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--foxglove", action="store_true",
                    help="also write Foxglove views (/foxglove/<rig>/image, .../calibration, "
                    ".../<obj>/pose, .../<obj>/gt)")
-    p.add_argument("--json", metavar="OUT", default=None,
-                   help="write the summary as JSON to OUT ('-' for stdout)")
+    add_json_option(p, "the summary")
     p.add_argument("--quiet", "-q", action="store_true", help="warnings and errors only")
     add_zenoh_arguments(p)
     return p
@@ -74,13 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _report(summary: RecordSummary, target: str | None) -> None:
     if target != "-":
         print(summary.format())
-    if target is None:
-        return
-    text = json.dumps(summary.to_dict(), indent=2)
-    if target == "-":
-        print(text)
-    else:
-        Path(target).write_text(text + "\n", encoding="utf-8")
+    write_json(summary.to_dict(), target)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

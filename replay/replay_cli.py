@@ -8,17 +8,15 @@ closed cleanly and the partial summary printed).
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import signal
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 from vipose.protocol import ProtocolError
-from vipose.protocol.cli_args import non_negative, positive
+from vipose.protocol.cli_args import add_json_option, non_negative, positive, write_json
 from vipose.protocol.session_options import add_zenoh_arguments, make_zenoh_config
 
 from .recording import RecordingError
@@ -124,8 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--imu-batch", type=positive(int), default=4, metavar="N",
                    help="IMU samples per ImuBatch (default 4)")
     g = p.add_argument_group("output")
-    g.add_argument("--json", metavar="OUT", default=None,
-                   help="write the summary as JSON to OUT ('-' for stdout)")
+    add_json_option(g, "the summary")
     g.add_argument("--quiet", "-q", action="store_true",
                    help="no progress bar, warnings and errors only")
     add_zenoh_arguments(p)
@@ -144,20 +141,10 @@ def _progress(total: int | None, quiet: bool) -> Any:
                 disable=quiet or not sys.stderr.isatty())
 
 
-def _write_json(summary: ReplaySummary, target: str | None) -> None:
-    if target is None:
-        return
-    text = json.dumps(summary.to_dict(), indent=2)
-    if target == "-":
-        print(text)
-    else:
-        Path(target).write_text(text + "\n", encoding="utf-8")
-
-
 def _report(summary: ReplaySummary, args: argparse.Namespace) -> None:
     if args.json != "-":
         print(summary.format())
-    _write_json(summary, args.json)
+    write_json(summary.to_dict(), args.json)
 
 
 def _open(args: argparse.Namespace) -> Any:

@@ -6,12 +6,12 @@ Exit codes: 0 written, 2 bad arguments (unknown object, unreadable mesh), 1 fail
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 import time
 from dataclasses import asdict
 
+from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.replay.layout import OCCLUSION_LEVELS
 from vipose.replay.trajectory import MOTION_PROFILES
 
@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hand-held motion profile (default calm)")
     p.add_argument("--rig", default="rig0", help="rig id in the keys (default rig0)")
     p.add_argument("--prefix", default="vipose", help="key prefix (default vipose)")
-    p.add_argument("--json", metavar="OUT", help="write a JSON summary to OUT ('-' = stdout)")
+    add_json_option(p, "a summary")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -101,13 +101,7 @@ def main(argv: list[str] | None = None) -> int:
              out["frames_per_s"])
     for k, v in summary.mean_visible_fraction.items():
         log.info("  %-18s mean visible %.2f, min %.2f", k, v, summary.min_visible_fraction[k])
-    if args.json:
-        text = json.dumps(out, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            with open(args.json, "w") as fh:
-                fh.write(text + "\n")
+    write_json(out, args.json)
     return 0
 
 

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.precision import PRECISIONS
 
 __all__ = ["main", "run_once"]
@@ -272,7 +273,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="tracking.frame_queue: frames waiting per rig (default: the config's)")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "vipose-bench"),
                    help="where synthesized recordings are kept")
-    p.add_argument("--json", metavar="OUT", help="also write the figures as JSON")
+    add_json_option(p, "the figures too")
     args = p.parse_args(argv)
     if any(not 1 <= n <= 5 for n in args.objects):
         p.error("--objects: 1 to 5")
@@ -303,8 +304,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(_format(res), flush=True)
         if len(pair) == 2:
             print("  trace on / off: " + _ratios(pair[1], pair[0]), flush=True)
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1))
+    write_json(results, args.json, indent=1)
     return 0
 
 

@@ -29,7 +29,6 @@ figures depend on the machine and its load (run it on an idle machine).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -41,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.camera import JPEG_REDUCTIONS
 from vipose.service.vision.precision import PRECISIONS
 
@@ -305,7 +305,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="length of the end-to-end replay, s")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "vipose-bench"),
                    help="where synthesized recordings are kept")
-    p.add_argument("--json", metavar="OUT", help="also write every figure as JSON")
+    add_json_option(p, "every figure too")
     args = p.parse_args(argv)
     if any(n < 1 for n in args.objects) or args.frames < 2 or args.threads < 1:
         p.error("--objects, --frames and --threads must be positive (--frames >= 2)")
@@ -373,8 +373,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     res["jpeg_decode_ms"] = jpeg_decode_ms(seq)
     res["targets"] = targets(res["presets"])
     print(_table(res), flush=True)
-    if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1))
+    write_json(res, args.json, indent=1)
     return 0
 
 

@@ -60,6 +60,8 @@ from typing import Any
 
 import numpy as np
 
+from vipose.protocol.cli_args import add_json_option, write_json
+
 from .bench import _free_port, _ms, _recording, _untrained_model
 
 __all__ = ["main", "run_scenario"]
@@ -709,7 +711,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="pose query latency target, ms (default 50)")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "vipose-bench"),
                    help="where synthesized recordings are kept (shared with vipose-bench-service)")
-    p.add_argument("--json", metavar="OUT", help="write every figure as JSON")
+    add_json_option(p, "every figure")
     args = p.parse_args(argv)
     for name, v, lo in (("--minutes", args.minutes, 0.0), ("--recording-s", args.recording_s, 1.0),
                         ("--sample-s", args.sample_s, 0.0), ("--progress-s", args.progress_s, 0.0)):
@@ -744,13 +746,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"vipose-soak: {'PASS' if ok else 'FAIL'} "
           f"({sum(t['pass'] for r in results for t in r['targets'])}/"
           f"{sum(len(r['targets']) for r in results)} targets)", flush=True)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps({
-            "model": str(model), "untrained": args.untrained, "recording": str(rec),
-            "minutes": args.minutes, "warmup_s": args.warmup_s, "query_hz": args.query_hz,
-            "targets": {"max_growth_mb": args.max_growth_mb, "max_query_ms": args.max_query_ms},
-            "pass": ok, "scenarios": {r["scenario"]: r for r in results}}, indent=1))
+    write_json({
+        "model": str(model), "untrained": args.untrained, "recording": str(rec),
+        "minutes": args.minutes, "warmup_s": args.warmup_s, "query_hz": args.query_hz,
+        "targets": {"max_growth_mb": args.max_growth_mb, "max_query_ms": args.max_query_ms},
+        "pass": ok, "scenarios": {r["scenario"]: r for r in results}}, args.json, indent=1)
     return 0 if ok else 1
 
 

@@ -10,7 +10,6 @@ A benchmark, not a test: numbers depend on the machine (Mesa llvmpipe on CPU).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -18,6 +17,8 @@ import time
 from collections.abc import Callable, Sequence
 
 import numpy as np
+
+from vipose.protocol.cli_args import add_json_option, write_json
 
 from .builtin_objects import BUILTIN_OBJECTS, builtin_model
 from .camera import Intrinsics, crop_intrinsics, enlarged_box
@@ -163,7 +164,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--repeats", type=int, default=50, help="timed calls per row")
     parser.add_argument("--warmup", type=int, default=5, help="untimed calls per row first")
-    parser.add_argument("--json", metavar="OUT", help="also write the results as JSON here")
+    add_json_option(parser, "the results too")
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.warmup < 0:
         parser.error("--repeats must be >= 1 and --warmup >= 0")
@@ -172,9 +173,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"renderer: {gl['renderer']} ({gl['version']}), {meta['cpus']} CPUs; "
           f"faces per object: {meta['faces']}")
     print(format_table(rows))
-    if args.json:
-        with open(args.json, "w", encoding="utf-8") as f:
-            json.dump({"meta": meta, "rows": rows}, f, indent=2)
+    write_json({"meta": meta, "rows": rows}, args.json)
     return 0
 
 
