@@ -335,10 +335,15 @@ def parse_at(value: str | None) -> int | None:
     """
     if value is None:
         return None
+    shown = repr(value[:32] + "..." if isinstance(value, str) and len(value) > 32 else value)
     # Plain decimal digits only: int() would also take "+1", " 1", "1_000", "١".
     if not isinstance(value, str) or not value.isascii() or not value.isdigit():
-        raise ProtocolError(f"expected decimal integer nanoseconds, got {value!r}", AT_PARAMETER)
-    at = int(value)
+        raise ProtocolError(f"expected decimal integer nanoseconds, got {shown}", AT_PARAMETER)
+    digits = value.lstrip("0") or "0"
+    if len(digits) > 19:  # 2**63 has 19 digits; int() of thousands of them is refused
+        raise ProtocolError(f"expected a value below 2**63, got {len(value)} digits {shown}",
+                            AT_PARAMETER)
+    at = int(digits)
     if at >= 2**63:
         raise ProtocolError(f"expected a value below 2**63, got {value}", AT_PARAMETER)
     return at

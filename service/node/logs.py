@@ -72,8 +72,10 @@ class RateLimitedLog:
         with self._lock:
             return len(self._last)
 
-    def log(self, level: int, key: str, msg: str, *args: object) -> None:
-        """Log ``msg % args`` unless ``key`` was logged less than interval_s ago."""
+    def log(self, level: int, key: str, msg: str, *args: object,
+            exc_info: bool = False) -> None:
+        """Log ``msg % args`` unless ``key`` was logged less than interval_s ago
+        (``exc_info``: with the current exception's traceback)."""
         now = time.monotonic()
         with self._lock:
             key = self._key(key, now)
@@ -84,7 +86,7 @@ class RateLimitedLog:
             self._last[key] = (now, 0)
         if suppressed:
             msg += f" [{suppressed} more like this in the last {self.interval_s:g} s]"
-        self.logger.log(level, msg, *args)
+        self.logger.log(level, msg, *args, exc_info=exc_info)
 
     def warning(self, key: str, msg: str, *args: object) -> None:
         """:meth:`log` at WARNING."""

@@ -64,6 +64,7 @@ from vipose.service.vision.imu_propagation import integrate_gyro, propagate_pose
 
 from .catalogue import CatalogueError, LoadedMesh, MeshCatalogue, MeshError
 from .config import ServiceConfig
+from .logs import RateLimitedLog
 from .model_cache import ModelCache, ModelError
 from .registry import Registry
 from .replies import error_payload, pose_message, reply_payload
@@ -74,6 +75,7 @@ from .stats import Stats
 __all__ = ["QueryHandlers", "Refused"]
 
 log = logging.getLogger(__name__)
+_rl = RateLimitedLog(log)
 
 
 class Refused(Exception):
@@ -86,6 +88,12 @@ class _BadRequest(Exception):
     def __init__(self, code: str, message: str) -> None:
         super().__init__(message)
         self.code = code
+
+
+def _short(value: object, n: int = 200) -> str:
+    """``str(value)``, cut to ``n`` characters (keys and messages carry peer input)."""
+    text = str(value)
+    return text if len(text) <= n else text[:n] + f"... ({len(text)} characters)"
 
 
 def _is_concrete(key: str) -> bool:
@@ -134,13 +142,24 @@ class QueryHandlers:
                 getattr(self, f"_{kind}")(query)
             except _BadRequest as e:
                 self.stats.inc("query_errors")
-                log.info("%s query %s answered %s: %s", kind, query.key_expr, e.code, e)
-                query.reply_err(error_payload(e.code, str(e)))
+                _rl.log(logging.INFO, f"answer-{kind}-{e.code}", "%s query %s answered %s: %s",
+                        kind, _short(query.key_expr), e.code, _short(e))
+                query.reply_err(error_payload(e.code, _short(e, 500)))
+            except (ProtocolError, ValueError, OverflowError) as e:
+                # Input no check above caught: still the asker's, not the service's fault.
+                self.stats.inc("query_errors")
+                _rl.log(logging.DEBUG, f"bad-{kind}", "%s query %s: %s", kind,
+                        _short(query.key_expr), _short(e), exc_info=True)
+                query.reply_err(error_payload("bad_request", f"{kind} query: {_short(e, 500)}"))
             except Exception as e:
                 self.stats.inc("query_errors")
-                log.exception("%s query %s failed (a bug: report it with this log)", kind,
-                              query.key_expr)
-                query.reply_err(error_payload("internal", f"{type(e).__name__}: {e} "
+                self.stats.inc("query_internal_errors")
+                _rl.error(f"internal-{kind}", "%s query %s failed: %s: %s (a bug: report it; "
+                          "the traceback is logged at DEBUG)", kind, _short(query.key_expr),
+                          type(e).__name__, _short(e))
+                _rl.log(logging.DEBUG, f"internal-tb-{kind}", "%s query traceback", kind,
+                        exc_info=True)
+                query.reply_err(error_payload("internal", f"{type(e).__name__}: {_short(e, 300)} "
                                               f"(see the logs of service {self.instance})"))
         self.stats.observe(f"query_{kind}", time.perf_counter() - t0)
 
@@ -377,14 +396,24 @@ class QueryHandlers:
         else:
             targets = self._matching(key, lambda r, o: pose_key(r, o, prefix=self.prefix))
         replies = []
+        refused: list[str] = []
         for rig, obj in targets:
-            msg = self._pose_of(rig, obj, at, concrete)
+            try:
+                msg = self._pose_of(rig, obj, at)
+            except _BadRequest as e:
+                if concrete:
+                    raise
+                refused.append(f"{rig}/{obj}: {e}")
+                continue
             if msg is not None:
                 replies.append((pose_key(rig, obj, prefix=self.prefix), codec.encode(msg)))
         for k, data in replies:
             query.reply(k, data)
+        if refused:  # as a concrete key would be answered, once for all of them
+            raise _BadRequest("bad_request", f"{len(refused)} of {len(targets)} matching "
+                              f"poses cannot be predicted: " + "; ".join(refused[:3]))
 
-    def _pose_of(self, rig: str, obj: str, at: int | None, strict: bool):
+    def _pose_of(self, rig: str, obj: str, at: int | None):
         state = self.registry.get(rig)
         if state is None:
             return None
@@ -402,8 +431,6 @@ class QueryHandlers:
             return pose_message(rig, obj, T, stamp, frame_id, status, conf)
         dt = (at - stamp) / 1e9
         if abs(dt) > self.config.limits.max_predict_s:
-            if not strict:
-                return None
             raise _BadRequest("bad_request", f"at={at} is {dt:+.3f} s from the object's last "
                               f"pose (stamp {stamp}); predictions reach at most "
                               f"limits.max_predict_s={self.config.limits.max_predict_s} s")

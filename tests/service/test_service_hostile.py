@@ -31,8 +31,8 @@ from service_testlib import (
 )
 
 from vipose.protocol import codec
-from vipose.protocol.keys import camera_image_key, camera_info_key, init_key, stats_key
-from vipose.protocol.messages import CameraImage, ServiceStats
+from vipose.protocol.keys import camera_image_key, camera_info_key, init_key, pose_key, stats_key
+from vipose.protocol.messages import CameraImage, ErrorReply, ServiceStats
 from vipose.service.node.config import LimitsConfig
 from vipose.service.node.service import Service
 
@@ -189,3 +189,27 @@ def test_a_churn_of_bogus_rig_ids_leaves_bookkeeping_bounded(env, caplog):
     [(ok, rep)] = get(env.s, init_key("late", OBJ), init_request(OBJ, 1))
     assert ok and rep.ok, rep
     still_tracked(env)
+
+
+HOSTILE_AT = ["9" * 5000, "0" * 5000 + "1", "1" * 20, "18446744073709551616", "-1", "1e9",
+              "", "+5", " 5", "1_000", "\u0661", "0x10", "9223372036854775807", "1", "nan"]
+
+
+def test_hostile_pose_queries_get_bad_request_on_concrete_and_wildcard_keys(env):
+    """Each bad ``at`` (5,000 digits, beyond 2**63, not decimal, far from the last
+    pose): exactly one typed error, bad_request, never internal; the same answer
+    on the concrete key and on a wildcard matching it."""
+    keys = [pose_key(LEGIT, OBJ), f"vipose/{LEGIT}/objects/*/pose", "vipose/*/objects/*/pose"]
+    internal = env.counter("query_internal_errors")
+    for at in HOSTILE_AT:
+        answers = []
+        for key in keys:
+            replies = get(env.s, f"{key}?at={at}", timeout=10)
+            errors = [m for ok, m in replies if not ok]
+            assert len(errors) == 1, (key, at, replies)
+            assert isinstance(errors[0], ErrorReply) and errors[0].code == "bad_request"
+            assert len(errors[0].message) < 1000
+            answers.append(errors[0].code)
+        assert len(set(answers)) == 1
+    assert env.counter("query_internal_errors") == internal
+    still_tracked(env, frames=3)
