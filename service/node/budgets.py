@@ -28,6 +28,7 @@ __all__ = [
     "mesh_counts",
     "mesh_problem",
     "pixels_problem",
+    "pose_problem",
     "sensor_clock_ns",
 ]
 
@@ -134,6 +135,19 @@ def implausible_imu_rows(accel: np.ndarray, gyro: np.ndarray, max_accel: float,
     g = np.abs(np.asarray(gyro, np.float64).reshape(-1, 3))
     with np.errstate(invalid="ignore"):
         return ((a > max_accel) | (g > max_gyro)).any(axis=1)
+
+
+def pose_problem(T_co: np.ndarray, max_distance_m: float) -> str | None:
+    """Why an object pose is not physically plausible (None: it is): non-finite, or
+    the object further than ``max_distance_m`` metres from the camera."""
+    T = np.asarray(T_co, np.float64)
+    if not np.all(np.isfinite(T)):
+        return "the pose is not finite"
+    d = float(np.linalg.norm(T[:3, 3]))
+    if d > max_distance_m:
+        return f"the object is {d:.4g} m from the camera, beyond limits.max_distance_m=" \
+               f"{max_distance_m:g}"
+    return None
 
 
 # --------------------------------------------------------------------------- meshes

@@ -62,6 +62,7 @@ from vipose.protocol.messages import (
 )
 from vipose.service.vision.imu_propagation import integrate_gyro, propagate_pose
 
+from .budgets import pose_problem
 from .catalogue import CatalogueError, LoadedMesh, MeshCatalogue, MeshError
 from .config import ServiceConfig
 from .logs import RateLimitedLog
@@ -212,6 +213,9 @@ class QueryHandlers:
         query.reply(key, reply_payload(True, **details))
 
     def _check_pose(self, T: np.ndarray, mesh: LoadedMesh) -> None:
+        implausible = pose_problem(T, self.config.limits.max_distance_m)
+        if implausible is not None:
+            raise Refused(f"{implausible}. The pose must be T_co (object -> camera), in metres")
         corners = mesh.model.bbox_corners @ T[:3, :3].T + T[:3, 3]
         if not np.all(corners[:, 2] > 1e-3):
             raise Refused(

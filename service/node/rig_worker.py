@@ -50,7 +50,7 @@ from vipose.service.vision.tracker import (
     frame_decode_reduction,
 )
 
-from .budgets import LeadGuard, sensor_clock_ns
+from .budgets import LeadGuard, pose_problem, sensor_clock_ns
 from .config import ServiceConfig
 from .heap import settle
 from .logs import RateLimitedLog
@@ -397,6 +397,12 @@ class RigWorker(threading.Thread):
                 if self.rig.objects.get(e.obj) is not e or e.generation != s.generation:
                     continue  # re-initialised meanwhile: its new state wins
                 if tr is not None:
+                    implausible = pose_problem(tr.T_co, self.config.limits.max_distance_m) \
+                        if tr.status is TrackStatus.TRACKING else None
+                    if implausible is not None:  # lost, its last plausible pose kept
+                        tr.status, tr.lost_reason = TrackStatus.LOST, implausible
+                        tr.T_co, tr.confidence = e.T_co.copy(), 0.0
+                        self.stats.inc("poses_implausible", rig=rig_id)
                     was = e.state
                     e.T_co = tr.T_co.copy()
                     e.stamp_ns = tr.stamp_ns

@@ -48,7 +48,7 @@ from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch, ObjectEv
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.renderer import rasterize_inline
 
-from .budgets import frame_problem, pixels_problem
+from .budgets import frame_problem, implausible_imu_rows, pixels_problem
 from .catalogue import MeshCatalogue
 from .config import ServiceConfig
 from .heap import settle
@@ -521,11 +521,25 @@ class Service:
                 self.stats.inc("imu_dropped_rig_limit", rig=rig)
                 self.stats.inc("imu_samples_dropped_rig_limit", len(msg), rig=rig)
                 return
+            stamps, accel, gyro, quat = msg.stamp_ns, msg.accel, msg.gyro, msg.orientation
+            bad = implausible_imu_rows(accel, gyro, self.config.limits.max_accel_m_s2,
+                                       self.config.limits.max_gyro_rad_s)
+            if bad.any():
+                # beyond a MEMS sensor's full scale: not a reading; the rest is kept
+                self.stats.inc("imu_samples_implausible", int(bad.sum()), rig=rig)
+                _rl.warning(self._log_key("imurange", rig), "%s: %d IMU sample(s) dropped: "
+                            "beyond limits.max_accel_m_s2=%g / max_gyro_rad_s=%g (m/s^2, "
+                            "rad/s per axis)", sample.key_expr, int(bad.sum()),
+                            self.config.limits.max_accel_m_s2,
+                            self.config.limits.max_gyro_rad_s)
+                ok = ~bad
+                stamps, accel, gyro, quat = stamps[ok], accel[ok], gyro[ok], quat[ok]
             with state.lock:
                 state.heard = True
                 state.last_heard = time.monotonic()
-                state.imu.add_batch(msg)
-                state.gyro.add(msg.stamp_ns, msg.gyro)
+                if len(stamps):
+                    state.imu.add(stamps, accel, gyro, quat)
+                    state.gyro.add(stamps, gyro)
                 state.imu_heard = time.monotonic()
         except Exception:
             self.stats.inc("imu_callback_errors", rig=rig)  # a batch lost to a bug: counted

@@ -24,6 +24,7 @@ from vipose.service.node.budgets import (
     mesh_counts,
     mesh_problem,
     pixels_problem,
+    pose_problem,
     sensor_clock_ns,
 )
 from vipose.service.node.catalogue import CatalogueError, MeshCatalogue
@@ -100,6 +101,16 @@ def test_sensor_clock_is_the_latest_reference_carried_forward():
     assert sensor_clock_ns(refs, now=100.5) == 10_500_000_000  # 10 + 0.5
     assert sensor_clock_ns([(None, None), (5, None)], now=1.0) is None
     assert sensor_clock_ns([(1_000, 2.0)], now=1.0) == 1_000  # never carried backwards
+
+
+def test_pose_problem():
+    T = np.eye(4)
+    T[:3, 3] = (60.0, 0.0, 80.0)  # 100 m away
+    assert pose_problem(T, 100.0) is None
+    T[2, 3] = 81.0
+    assert "100.8 m from the camera" in pose_problem(T, 100.0)  # sqrt(60² + 81²)
+    T[0, 0] = np.nan
+    assert pose_problem(T, 100.0) == "the pose is not finite"
 
 
 def test_lead_guard_drops_one_frame_ahead_and_follows_a_real_step():

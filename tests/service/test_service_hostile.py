@@ -31,8 +31,15 @@ from service_testlib import (
 )
 
 from vipose.protocol import codec
-from vipose.protocol.keys import camera_image_key, camera_info_key, init_key, pose_key, stats_key
-from vipose.protocol.messages import CameraImage, ErrorReply, ServiceStats
+from vipose.protocol.keys import (
+    camera_image_key,
+    camera_info_key,
+    imu_key,
+    init_key,
+    pose_key,
+    stats_key,
+)
+from vipose.protocol.messages import CameraImage, ErrorReply, ImuBatch, InitRequest, ServiceStats
 from vipose.service.node.config import LimitsConfig
 from vipose.service.node.service import Service
 
@@ -213,3 +220,30 @@ def test_hostile_pose_queries_get_bad_request_on_concrete_and_wildcard_keys(env)
         assert len(set(answers)) == 1
     assert env.counter("query_internal_errors") == internal
     still_tracked(env, frames=3)
+
+
+def test_implausible_imu_poses_and_meshes_are_refused(env):
+    """Gyro 1e6 rad/s and accel 1e30 m/s^2 on the legit rig's IMU key: those samples
+    dropped and counted (the plausible one of the batch kept), the track unharmed;
+    an init 1e6 m away and a mesh 1e300 m across: refused, naming the limit."""
+    t = env.rig.now()
+    n = env.counter(f"imu_samples_implausible--{LEGIT}")
+    batch = ImuBatch(frame_id="imu", stamp_ns=np.array([t - 2, t - 1, t], np.int64),
+                     accel=np.array([[0, -9.81, 0], [0, 1e30, 0], [0, -9.81, 0]]),
+                     gyro=np.array([[1e6, 0, 0], [0, 0, 0], [0, 0, 0]]),
+                     orientation=np.tile([0.0, 0.0, 0.0, 1.0], (3, 1)))
+    env.s.put(imu_key(LEGIT), codec.encode(batch))
+    wait_for(lambda: env.counter(f"imu_samples_implausible--{LEGIT}") == n + 2, 10, "counted")
+    still_tracked(env)
+    far = InitRequest(object="far", stamp_ns=t, position=np.array([0.0, 0.0, 1e6]),
+                      orientation=np.array([0.0, 0.0, 0.0, 1.0]), catalogue="sugar_box")
+    [(ok, rep)] = get(env.s, init_key(LEGIT, "far"), far)
+    assert ok and not rep.ok and "limits.max_distance_m" in rep.error, rep
+    huge = (b"v 0 0 0\nv 1e300 0 0\nv 0 1e300 0\nv 0 0 1e300\n"
+            b"f 1 2 3\nf 1 3 4\nf 1 2 4\nf 2 3 4\n")
+    [(ok, rep)] = get(env.s, init_key(LEGIT, "huge"),
+                      init_request("huge", t, mesh=huge, fmt="obj"))
+    assert ok and not rep.ok and "max_mesh_extent_m" in rep.error, rep
+    state = env.svc.registry.get(LEGIT)
+    with state.lock:
+        assert set(state.objects) == {OBJ}
