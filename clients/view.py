@@ -116,9 +116,15 @@ __all__ = [
     "ViewStats",
     "builtin_mesh",
     "builtin_mesh_names",
+    "calibration_message",
+    "image_message",
+    "image_topic",
     "load_mesh_file",
     "object_frame",
+    "pose_in_frame",
+    "pose_message",
     "topics",
+    "transform_message",
 ]
 
 log = logging.getLogger(__name__)
@@ -238,6 +244,12 @@ def topics(rig: str, objects: tuple[str, ...] = ()) -> dict[str, str]:
     return out
 
 
+def image_topic(rig: str, kind: str, first_kind: str) -> str:
+    """Topic of a rig's ``kind`` (compressed, raw) frames: the first kind seen owns
+    ``/<rig>/image``, the other goes on ``/<rig>/image/<kind>`` (one schema a topic)."""
+    return f"/{rig}/image" if kind == first_kind else f"/{rig}/image/{kind}"
+
+
 def _stamp(stamp_ns: int) -> Timestamp:
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
     return Timestamp(sec, nsec)
@@ -274,6 +286,23 @@ def pose_message(pose: ObjectPose) -> Pose:
     return Pose(position=Vector3(x=float(p[0]), y=float(p[1]), z=float(p[2])),
                 orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
                                        w=float(q[3])))
+
+
+def pose_in_frame(pose: ObjectPose | Any) -> PoseInFrame:
+    """Foxglove PoseInFrame of an ObjectPose (or GroundTruth): ``T_co`` in its camera frame."""
+    return PoseInFrame(timestamp=_stamp(pose.stamp_ns), frame_id=pose.frame_id,
+                       pose=pose_message(pose))
+
+
+def image_message(img: CameraImage) -> CompressedImage | RawImage:
+    """Foxglove CompressedImage (jpeg, png: the bytes as they are) or RawImage (rgb8,
+    bgr8) of a CameraImage."""
+    stamp = _stamp(img.stamp_ns)
+    if img.encoding in ("jpeg", "png"):
+        return CompressedImage(timestamp=stamp, frame_id=img.frame_id, data=img.data,
+                               format=img.encoding)
+    return RawImage(timestamp=stamp, frame_id=img.frame_id, width=img.width,
+                    height=img.height, encoding=img.encoding, step=img.width * 3, data=img.data)
 
 
 def transform_message(pose: ObjectPose) -> FrameTransform:
@@ -571,25 +600,16 @@ class LiveView:
         kind = "compressed" if compressed else "raw"
         ch = self._image_channels.get(kind)
         if ch is None:
-            # the first kind seen owns /<rig>/image; the SDK wants one channel per topic
-            topic = f"/{self.rig}/image"
-            if self._image_channels:
-                topic += f"/{kind}"
+            first = next(iter(self._image_channels), kind)
             cls = CompressedImageChannel if compressed else RawImageChannel
-            ch = self._image_channels[kind] = cls(topic, context=self._ctx)
+            ch = self._image_channels[kind] = cls(image_topic(self.rig, kind, first),
+                                                  context=self._ctx)
         return ch
 
     def _log_image(self, img: CameraImage) -> None:
-        stamp = _stamp(img.stamp_ns)
-        if img.encoding in ("jpeg", "png"):
-            self._image_channel(True).log(CompressedImage(
-                timestamp=stamp, frame_id=img.frame_id, data=img.data, format=img.encoding))
-            self._count("image")
-        else:
-            self._image_channel(False).log(RawImage(
-                timestamp=stamp, frame_id=img.frame_id, width=img.width, height=img.height,
-                encoding=img.encoding, step=img.width * 3, data=img.data))
-            self._count("raw_image")
+        compressed = img.encoding in ("jpeg", "png")
+        self._image_channel(compressed).log(image_message(img))
+        self._count("image" if compressed else "raw_image")
 
     def _log_calibration(self) -> None:
         if self._info is not None:
@@ -617,8 +637,7 @@ class LiveView:
                 mesh=self._mesh_for(obj))
             self._objects[obj] = state
         state.poses += 1
-        state.channel.log(PoseInFrame(timestamp=_stamp(pose.stamp_ns), frame_id=pose.frame_id,
-                                      pose=pose_message(pose)))
+        state.channel.log(pose_in_frame(pose))
         self._count("pose")
         self._tf.log(FrameTransforms(transforms=[transform_message(pose)]))
         self._count("tf")

@@ -1,21 +1,26 @@
 """Foxglove views of vipose messages, written beside the vipose channels of a recording.
 
 The vipose channels carry msgpack, which Foxglove cannot display. With these
-views a recording opens in Foxglove with images, calibration and poses:
+views a recording opens in Foxglove with images, calibration and poses, on the
+same topics and with the same messages as the live view (``vipose-view``,
+:mod:`vipose.clients.view`), so one Foxglove layout serves both:
 
 | vipose key | view topic | Foxglove schema |
 |---|---|---|
-| `<p>/<rig>/camera/image` (jpeg, png) | `/foxglove/<rig>/image` | foxglove.CompressedImage |
-| `<p>/<rig>/camera/image` (rgb8, bgr8) | `/foxglove/<rig>/image` | foxglove.RawImage |
-| `<p>/<rig>/camera/info` | `/foxglove/<rig>/calibration` | foxglove.CameraCalibration |
-| `<p>/<rig>/objects/<obj>/pose` | `/foxglove/<rig>/<obj>/pose` | foxglove.PoseInFrame |
-| `<p>/<rig>/objects/<obj>/gt` | `/foxglove/<rig>/<obj>/gt` | foxglove.PoseInFrame |
+| `<p>/<rig>/camera/image` (jpeg, png) | `/<rig>/image` | foxglove.CompressedImage |
+| `<p>/<rig>/camera/image` (rgb8, bgr8) | `/<rig>/image` | foxglove.RawImage |
+| `<p>/<rig>/camera/info` | `/<rig>/calibration` | foxglove.CameraCalibration |
+| `<p>/<rig>/objects/<obj>/pose` | `/<rig>/<obj>/pose` | foxglove.PoseInFrame |
+| `<p>/<rig>/objects/<obj>/pose` | `/tf` | foxglove.FrameTransforms (camera -> `<rig>/<obj>`) |
+| `<p>/<rig>/objects/<obj>/gt` | `/<rig>/<obj>/gt` | foxglove.PoseInFrame |
 
-Message encoding ``json``, schema encoding ``jsonschema``; the schemas below are
-written here after Foxglove's published field names (bytes fields are base64
-strings, timestamps ``{sec, nsec}``). Poses are ``T_co`` in the camera optical
-frame named by the message's ``frame_id``. There is no Foxglove IMU schema; IMU
-batches have no view.
+(The first image kind of a rig owns ``/<rig>/image``; the other goes on
+``/<rig>/image/raw`` or ``/compressed``, as in the live view.) Messages and
+schemas are foxglove-sdk's own (protobuf, ``foxglove.messages``): encoding
+``protobuf``, the schema its FileDescriptorSet. Needs the ``view`` extra
+(foxglove-sdk), imported only when views are written. Poses are ``T_co`` in
+the camera optical frame named by the message's ``frame_id``. There is no
+Foxglove IMU schema; IMU batches have no view.
 
 The views go through :meth:`RecordingWriter.register_foreign_channel`, so
 :class:`~vipose.replay.recording.RecordingReader` users (and the replayer) see
@@ -24,151 +29,106 @@ them as non-vipose channels and skip them.
 
 from __future__ import annotations
 
-import base64
-import json
 from typing import Any
 
-import numpy as np
-
 from vipose.protocol import CameraImage, CameraInfo, GroundTruth, Message, ObjectPose, ParsedKey
-from vipose.protocol.keys import KeyKind
+from vipose.protocol.keys import KeyKind, parse_key
 
-from .recording import RecordingWriter
+from .recording import RecordingWriter, message_log_time
 
-__all__ = ["SCHEMAS", "FoxgloveViews", "view_message", "view_topic"]
-
-_TIME = {
-    "type": "object",
-    "title": "time",
-    "properties": {
-        "sec": {"type": "integer", "minimum": 0},
-        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
-    },
-}
-_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-_NUMBERS = {"type": "array", "items": {"type": "number"}}
-_BASE64 = {"type": "string", "contentEncoding": "base64"}
+__all__ = ["FoxgloveViews", "ViewingWriter", "view_messages"]
 
 
-def _schema(name: str, properties: dict[str, Any]) -> dict[str, Any]:
-    return {"title": name, "type": "object", "properties": properties}
+def _view_module() -> Any:
+    try:
+        from vipose.clients import view
+    except ImportError as exc:
+        raise RuntimeError(f"Foxglove views need foxglove-sdk: pip install 'vipose[view]' "
+                           f"({exc})") from None
+    return view
 
 
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "foxglove.CompressedImage": _schema("foxglove.CompressedImage", {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "data": _BASE64,
-        "format": {"type": "string"},
-    }),
-    "foxglove.RawImage": _schema("foxglove.RawImage", {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "width": {"type": "integer"},
-        "height": {"type": "integer"}, "encoding": {"type": "string"},
-        "step": {"type": "integer"}, "data": _BASE64,
-    }),
-    "foxglove.CameraCalibration": _schema("foxglove.CameraCalibration", {
-        "timestamp": _TIME, "frame_id": {"type": "string"}, "width": {"type": "integer"},
-        "height": {"type": "integer"}, "distortion_model": {"type": "string"},
-        "D": _NUMBERS, "K": _NUMBERS, "R": _NUMBERS, "P": _NUMBERS,
-    }),
-    "foxglove.PoseInFrame": _schema("foxglove.PoseInFrame", {
-        "timestamp": _TIME, "frame_id": {"type": "string"},
-        "pose": {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}},
-    }),
-}
-"""Foxglove schema name -> JSON Schema (as registered in the file)."""
+def view_messages(key: ParsedKey, msg: Message, first_image_kind: str | None = None
+                  ) -> list[tuple[str, Any]]:
+    """(view topic, foxglove message) pairs of a vipose message (none for IMU, stats, ...).
 
-# Foxglove names the pinhole-without-distortion model like ROS: plumb_bob with zeros.
-_FOXGLOVE_MODEL = {"none": "plumb_bob", "plumb_bob": "plumb_bob",
-                   "rational_polynomial": "rational_polynomial", "equidistant": "kannala_brandt"}
-
-
-def view_topic(key: ParsedKey, msg: Message) -> tuple[str, str] | None:
-    """(view topic, Foxglove schema name) for a message, or None if it has no view."""
+    ``first_image_kind``: the rig's first image kind (``compressed`` or ``raw``), which
+    owns ``/<rig>/image``; None: this message's kind.
+    """
+    view = _view_module()
     if key.kind is KeyKind.CAMERA_IMAGE and isinstance(msg, CameraImage):
-        schema = "foxglove.CompressedImage" if msg.encoding in ("jpeg", "png") \
-            else "foxglove.RawImage"
-        return f"/foxglove/{key.rig}/image", schema
+        kind = "compressed" if msg.encoding in ("jpeg", "png") else "raw"
+        topic = view.image_topic(key.rig, kind, first_image_kind or kind)
+        return [(topic, view.image_message(msg))]
     if key.kind is KeyKind.CAMERA_INFO and isinstance(msg, CameraInfo):
-        return f"/foxglove/{key.rig}/calibration", "foxglove.CameraCalibration"
+        return [(f"/{key.rig}/calibration", view.calibration_message(msg))]
     if key.kind is KeyKind.POSE and isinstance(msg, ObjectPose):
-        return f"/foxglove/{key.rig}/{key.obj}/pose", "foxglove.PoseInFrame"
+        from foxglove.messages import FrameTransforms
+
+        return [(f"/{key.rig}/{key.obj}/pose", view.pose_in_frame(msg)),
+                ("/tf", FrameTransforms(transforms=[view.transform_message(msg)]))]
     if key.kind is KeyKind.GT and isinstance(msg, GroundTruth):
-        return f"/foxglove/{key.rig}/{key.obj}/gt", "foxglove.PoseInFrame"
-    return None
-
-
-def _time(stamp_ns: int) -> dict[str, int]:
-    return {"sec": int(stamp_ns) // 1_000_000_000, "nsec": int(stamp_ns) % 1_000_000_000}
-
-
-def _image(msg: CameraImage) -> dict[str, Any]:
-    data = base64.b64encode(msg.data).decode("ascii")
-    if msg.encoding in ("jpeg", "png"):
-        return {"timestamp": _time(msg.stamp_ns), "frame_id": msg.frame_id, "data": data,
-                "format": msg.encoding}
-    return {"timestamp": _time(msg.stamp_ns), "frame_id": msg.frame_id, "width": msg.width,
-            "height": msg.height, "encoding": msg.encoding, "step": msg.width * 3, "data": data}
-
-
-def _calibration(msg: CameraInfo) -> dict[str, Any]:
-    K = np.asarray(msg.K, dtype=np.float64)
-    P = np.hstack([K, np.zeros((3, 1))])  # monocular: P = [K | 0], R = identity
-    return {"timestamp": _time(msg.stamp_ns), "frame_id": msg.frame_id, "width": msg.width,
-            "height": msg.height, "distortion_model": _FOXGLOVE_MODEL[msg.distortion_model],
-            "D": [float(v) for v in msg.D], "K": K.ravel().tolist(),
-            "R": np.eye(3).ravel().tolist(), "P": P.ravel().tolist()}
-
-
-def _pose(msg: ObjectPose | GroundTruth) -> dict[str, Any]:
-    x, y, z = (float(v) for v in msg.position)
-    qx, qy, qz, qw = (float(v) for v in msg.orientation)
-    return {"timestamp": _time(msg.stamp_ns), "frame_id": msg.frame_id,
-            "pose": {"position": {"x": x, "y": y, "z": z},
-                     "orientation": {"x": qx, "y": qy, "z": qz, "w": qw}}}
-
-
-def view_message(msg: Message) -> dict[str, Any]:
-    """The Foxglove JSON object of a message that has a view (see :func:`view_topic`)."""
-    if isinstance(msg, CameraImage):
-        return _image(msg)
-    if isinstance(msg, CameraInfo):
-        return _calibration(msg)
-    if isinstance(msg, (ObjectPose, GroundTruth)):
-        return _pose(msg)
-    raise TypeError(f"no Foxglove view for {type(msg).__name__}")
+        return [(f"/{key.rig}/{key.obj}/gt", view.pose_in_frame(msg))]
+    return []
 
 
 class FoxgloveViews:
     """Adds Foxglove views of vipose messages to a :class:`RecordingWriter`.
 
-    Not thread-safe: call from the thread that writes the recording.
+    Not thread-safe: call from the thread that writes the recording. Raises
+    RuntimeError when foxglove-sdk is not installed.
     """
 
     def __init__(self, writer: RecordingWriter) -> None:
+        _view_module()  # fail at once, not at the first message
         self._writer = writer
         self._channels: dict[str, int] = {}
+        self._first_image: dict[str, str] = {}  # rig -> first image kind
         self.count = 0
-        """Views written."""
+        """View messages written."""
 
-    def _channel(self, topic: str, schema: str) -> int:
+    def _channel(self, topic: str, message: Any) -> int:
         ch = self._channels.get(topic)
         if ch is None:
-            data = json.dumps(SCHEMAS[schema]).encode()
+            schema = type(message).get_schema()
             ch = self._writer.register_foreign_channel(
-                topic, schema, "jsonschema", data, "json", {"vipose_view": "foxglove"})
+                topic, schema.name, schema.encoding, schema.data, "protobuf",
+                {"vipose_view": "foxglove"})
             self._channels[topic] = ch
         return ch
 
     def add(self, key: ParsedKey, msg: Message, log_time_ns: int,
             publish_time_ns: int | None = None) -> bool:
-        """Write the view of ``msg`` (received on ``key``); False if it has none.
+        """Write the views of ``msg`` (received on ``key``); False if it has none.
 
-        ``log_time_ns``: the view's MCAP log time, integer ns (the vipose message's).
+        ``log_time_ns``: the views' MCAP log time, integer ns (the vipose message's).
         """
-        target = view_topic(key, msg)
-        if target is None:
-            return False
-        data = json.dumps(view_message(msg), separators=(",", ":")).encode()
-        self._writer.write_foreign(self._channel(*target), log_time_ns, data, publish_time_ns)
-        self.count += 1
-        return True
+        if key.kind is KeyKind.CAMERA_IMAGE and isinstance(msg, CameraImage):
+            kind = "compressed" if msg.encoding in ("jpeg", "png") else "raw"
+            self._first_image.setdefault(str(key.rig), kind)
+        views = view_messages(key, msg, self._first_image.get(str(key.rig)))
+        for topic, message in views:
+            self._writer.write_foreign(self._channel(topic, message), log_time_ns,
+                                       message.encode(), publish_time_ns)
+            self.count += 1
+        return bool(views)
+
+
+class ViewingWriter:
+    """A :class:`RecordingWriter` stand-in whose :meth:`write` also writes the views
+    (``vipose-synth --foxglove``); everything else goes to the writer."""
+
+    def __init__(self, writer: RecordingWriter, prefix: str) -> None:
+        self._writer = writer
+        self._prefix = prefix
+        self.views = FoxgloveViews(writer)
+
+    def write(self, key: str, msg: Message, log_time_ns: int | None = None,
+              publish_time_ns: int | None = None) -> None:
+        """:meth:`RecordingWriter.write`, then the message's views at the same log time."""
+        log_time = message_log_time(msg) if log_time_ns is None else log_time_ns
+        self._writer.write(key, msg, log_time, publish_time_ns)
+        self.views.add(parse_key(key, prefix=self._prefix), msg, log_time, publish_time_ns)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._writer, name)

@@ -60,8 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queue-size", type=positive(int), default=100_000, metavar="N",
                    help="messages buffered between Zenoh and the writer (default 100000)")
     p.add_argument("--foxglove", action="store_true",
-                   help="also write Foxglove views (/foxglove/<rig>/image, .../calibration, "
-                   ".../<obj>/pose, .../<obj>/gt)")
+                   help="also write Foxglove views (/<rig>/image, /<rig>/calibration, "
+                   "/<rig>/<obj>/pose, /tf, /<rig>/<obj>/gt: the topics of vipose-view)")
     add_json_option(p, "the summary")
     p.add_argument("--quiet", "-q", action="store_true", help="warnings and errors only")
     add_zenoh_arguments(p)

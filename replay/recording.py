@@ -45,6 +45,7 @@ __all__ = [
     "RecordedMessage",
     "RecordingReader",
     "RecordingWriter",
+    "message_log_time",
 ]
 
 FORMAT_VERSION = "1"
@@ -101,7 +102,7 @@ class RecordingWriter:
         ``log_time_ns`` defaults to the message's ``stamp_ns`` (the last one for
         an IMU batch)."""
         if log_time_ns is None:
-            log_time_ns = _stamp_of(msg)
+            log_time_ns = message_log_time(msg)
         self.write_raw(key, type(msg).__name__, codec.encode(msg), log_time_ns, publish_time_ns)
 
     def write_raw(self, key: str, type_name: str, data: bytes, log_time_ns: int,
@@ -257,7 +258,8 @@ class RecordingReader:
         self.close()
 
 
-def _stamp_of(msg: Message) -> int:
+def message_log_time(msg: Message) -> int:
+    """A message's MCAP log time: its ``stamp_ns`` (an IMU batch's last), else now."""
     st = getattr(msg, "stamp_ns", None)
     if st is None:
         return time.time_ns()

@@ -31,6 +31,7 @@ import numpy as np
 from vipose.protocol import CameraImage, CameraInfo, GroundTruth, ImuBatch
 from vipose.protocol.keys import camera_image_key, camera_info_key, gt_key, imu_key
 from vipose.protocol.poses import pose_from_matrix
+from vipose.replay.foxglove_views import ViewingWriter
 from vipose.replay.imu_synth import EUROC_ADIS16448, ImuNoise, synthesize_imu
 from vipose.replay.layout import layout_objects
 from vipose.replay.recording import RecordingWriter
@@ -166,10 +167,12 @@ def synthesize(
     config: SynthConfig,
     out: str | Path,
     progress: Callable[[int, int], None] | None = None,
+    foxglove: bool = False,
 ) -> SynthSummary:
     """Write one synthetic recording to ``out`` (MCAP); see the module docstring.
 
-    ``progress(done, total)`` is called after each frame.
+    ``progress(done, total)`` is called after each frame. ``foxglove``: also write
+    Foxglove views (:mod:`vipose.replay.foxglove_views`; needs foxglove-sdk).
     """
     if config.motion not in MOTION_PROFILES:
         raise ValueError(f"motion must be one of {tuple(MOTION_PROFILES)}, got {config.motion!r}")
@@ -219,7 +222,8 @@ def synthesize(
     # batch ends: every imu_batch-th sample, so a batch ends on each frame's preceding sample
     ends = list(range(0, n_imu, config.imu_batch)) + ([n_imu - 1] if (n_imu - 1)
                                                        % config.imu_batch else [])
-    with RecordingWriter(out, metadata=meta) as w, Renderer() as renderer:
+    with RecordingWriter(out, metadata=meta) as writer, Renderer() as renderer:
+        w = ViewingWriter(writer, pfx) if foxglove else writer
         w.add_metadata(f"rig/{rig}", rig_meta)
         for o in objects:
             w.add_attachment(f"objects/{o.id}.glb", o.glb, "model/gltf-binary")

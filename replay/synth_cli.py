@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hand-held motion profile (default calm)")
     p.add_argument("--rig", default="rig0", help="rig id in the keys (default rig0)")
     p.add_argument("--prefix", default="vipose", help="key prefix (default vipose)")
+    p.add_argument("--foxglove", action="store_true",
+                   help="also write Foxglove views (/<rig>/image, /<rig>/calibration, "
+                   "/<rig>/<obj>/gt: the topics of vipose-view); needs foxglove-sdk")
     add_json_option(p, "a summary")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -87,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         bar.update(done - bar.n)
 
     try:
-        summary = synthesize(cfg, args.out, progress)
+        summary = synthesize(cfg, args.out, progress, foxglove=args.foxglove)
     except KeyboardInterrupt:
         bar.close()
         print("vipose-synth: interrupted; the output file is incomplete", file=sys.stderr)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import base64
 import json
 import os
 import signal
@@ -94,26 +93,32 @@ def test_max_messages_and_foxglove_views(tmp_path):
         assert rec.wait() == "max_messages"
         summary = rec.stop()
     assert summary.total_messages == 5 and summary.stop_reason == "max_messages"
-    assert summary.foxglove_views == 4  # no view for IMU
+    assert summary.foxglove_views == 5  # pose: PoseInFrame + TF; no view for IMU
+    from foxglove.messages import FrameTransforms
+
+    from vipose.clients import view
+
+    want = {  # the live view's topics and foxglove-sdk's own messages
+        "/rig0/image": view.image_message(image),
+        "/rig0/calibration": view.calibration_message(camera_info(T0)),
+        "/rig0/box/gt": view.pose_in_frame(ground_truth("rig0", "box", T0, 0.5)),
+        "/rig0/box/pose": view.pose_in_frame(pose),
+        "/tf": FrameTransforms(transforms=[view.transform_message(pose)]),
+    }
+    assert set(view.topics("rig0", ("box",))) - set(want) == {"/rig0/scene"}
     with open(out, "rb") as fh:
         reader = make_reader(fh, validate_crcs=True)
         s = reader.get_summary()
-        views = {ch.topic: (s.schemas[ch.schema_id].name, ch.message_encoding)
-                 for ch in s.channels.values() if ch.topic.startswith("/foxglove")}
-        assert views == {
-            "/foxglove/rig0/image": ("foxglove.CompressedImage", "json"),
-            "/foxglove/rig0/calibration": ("foxglove.CameraCalibration", "json"),
-            "/foxglove/rig0/box/gt": ("foxglove.PoseInFrame", "json"),
-            "/foxglove/rig0/box/pose": ("foxglove.PoseInFrame", "json"),
-        }
-        data = {ch.topic: json.loads(m.data) for _s, ch, m in reader.iter_messages(
-            topics=list(views))}
-    img = data["/foxglove/rig0/image"]
-    assert img["format"] == "jpeg" and base64.b64decode(img["data"]) == image.data
-    assert img["timestamp"] == {"sec": T0 // 10**9, "nsec": T0 % 10**9}
-    cal = data["/foxglove/rig0/calibration"]
-    assert cal["K"] == camera_info(T0).K.ravel().tolist() and len(cal["P"]) == 12
-    assert data["/foxglove/rig0/box/pose"]["pose"]["position"] == {"x": 0, "y": 0, "z": 0.5}
+        chans = {ch.topic: (s.schemas[ch.schema_id], ch.message_encoding)
+                 for ch in s.channels.values() if ch.metadata.get("vipose_view") == "foxglove"}
+        assert set(chans) == set(want)
+        for topic, (schema, encoding) in chans.items():
+            ref = type(want[topic]).get_schema()
+            assert (schema.name, schema.encoding, encoding) == (ref.name, "protobuf", "protobuf")
+            assert schema.data == ref.data
+        data = {ch.topic: m.data for _s, ch, m in reader.iter_messages(topics=list(want))}
+    for topic, msg in want.items():
+        assert data[topic] == msg.encode(), topic
     # the vipose reader and the replayer skip the views
     assert sorted(k for k, _, _ in read_all(out)) == sorted(k for k, _ in msgs)
     with zenoh.open(peer_config()) as session:

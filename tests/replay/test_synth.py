@@ -142,3 +142,24 @@ def test_cli(tmp_path, capsys):
     assert synth_main(["--out", str(out), "--rig", "bad/rig"]) == 2
     with pytest.raises(SystemExit):
         synth_main(["--help"])
+
+
+def test_cli_foxglove_views_on_the_live_view_topics(tmp_path):
+    from mcap.reader import make_reader
+
+    out = tmp_path / "f.mcap"
+    assert synth_main(["--out", str(out), "--seconds", "0.2", "--objects", "sugar_box",
+                       "--quiet", "--foxglove"]) == 0
+    with open(out, "rb") as fh:
+        reader = make_reader(fh)
+        s = reader.get_summary()
+        views = {ch.topic: s.schemas[ch.schema_id].name for ch in s.channels.values()
+                 if ch.metadata.get("vipose_view") == "foxglove"}
+        counts = {s.channels[c].topic: n for c, n in s.statistics.channel_message_counts.items()}
+    assert views == {"/rig0/image": "foxglove.CompressedImage",
+                     "/rig0/calibration": "foxglove.CameraCalibration",
+                     "/rig0/sugar_box/gt": "foxglove.PoseInFrame"}
+    assert counts["/rig0/image"] == counts["vipose/rig0/camera/image"] == 5
+    assert counts["/rig0/sugar_box/gt"] == 5
+    with RecordingReader(out) as r:  # to the vipose reader the views are foreign channels
+        assert all(m.key.startswith("vipose/") == bool(m.type_name) for m in r.messages())
