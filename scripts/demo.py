@@ -199,13 +199,17 @@ def _report(rec: Path, live: dict, stats: dict, out: Path, env: dict,
     cmd = [str(BIN / "vipose-eval"), str(rec), "--json", str(ev), "--quiet", "--plots",
            str(out / "offline")] + (["--model", model_path] if model_path else [])
     subprocess.run(cmd, check=True, env=env, stdout=subprocess.DEVNULL)
-    res = json.loads(ev.read_text())["methods"]
-    lines += ["", "Offline, same frames (`vipose-eval`, re-init from ground truth on loss):", "",
-              "| method | ADD AUC | ADD-S AUC | re-inits | fps |", "|---|---|---|---|---|"]
-    for m, r in res.items():
-        fps = "-" if r["fps"] is None else f"{r['fps']:.0f}"
-        lines.append(f"| {m} | {r['pooled']['add_auc']:.1f} | {r['pooled']['adds_auc']:.1f} | "
-                     f"{r['pooled']['reinits']} | {fps} |")
+    protocols = json.loads(ev.read_text())["protocols"]
+    for protocol, res in protocols.items():
+        how = {"tracking": "never reset: what a user without ground truth gets",
+               "paper": "re-initialised from ground truth on loss"}[protocol]
+        lines += ["", f"Offline, same frames (`vipose-eval`, {protocol} protocol: {how}):", "",
+                  "| method | ADD AUC | ADD-S AUC | losses | re-inits | fps |",
+                  "|---|---|---|---|---|---|"]
+        for m, r in res.items():
+            fps = "-" if r["fps"] is None else f"{r['fps']:.0f}"
+            lines.append(f"| {m} | {r['pooled']['add_auc']:.1f} | {r['pooled']['adds_auc']:.1f} | "
+                         f"{r['losses']['declared']} | {r['pooled']['reinits']} | {fps} |")
     # pictures
     curves = {"live service": accuracy_curve(np.array(all_adds))}
     cv2.imwrite(str(out / "accuracy_adds.png"), plot_curves(curves, "ADD-S accuracy (live)"))

@@ -59,7 +59,7 @@ for m in "${!MODELS[@]}"; do
     j="$OUT/eval__${m}__${s}.json"
     # shellcheck disable=SC2086
     [ -f "$j" ] || .venv/bin/vipose-eval ${SETS[$s]} --model "${MODELS[$m]}" \
-      --methods vipose --threads 1 --json "$j" --quiet > /dev/null
+      --methods fused --protocol paper --threads 1 --json "$j" --quiet > /dev/null
   done
 done
 exec .venv/bin/python - "$OUT" <<'PY'
@@ -70,7 +70,7 @@ out = Path(sys.argv[1])
 table = {}
 for j in sorted(out.glob("eval__*__*.json")):
     _, model, tset = j.stem.split("__")
-    d = json.loads(j.read_text())["methods"]["vipose"]
+    d = json.loads(j.read_text())["protocols"]["paper"]["fused"]
     objs = d["objects"]
     by_obj: dict[str, list] = {}
     for key, v in objs.items():

@@ -19,13 +19,13 @@ for spec in "3 calm" "4 aggressive" "5 calm" "6 aggressive"; do
   recs+=("$f")
 done
 for p in float32 bfloat16; do
-  .venv/bin/vipose-eval "${recs[@]}" --methods vipose visual --threads 1 --quiet \
+  .venv/bin/vipose-eval "${recs[@]}" --methods fused visual --protocol paper --threads 1 --quiet \
     --precision "$p" --json "out/precision/eval_$p.json" > "out/precision/eval_$p.txt"
 done
 .venv/bin/python - <<'PY'
 import json, statistics
-a, b = (json.load(open(f"out/precision/eval_{p}.json"))["methods"] for p in ("float32", "bfloat16"))
-for m in ("vipose", "visual"):
+a, b = (json.load(open(f"out/precision/eval_{p}.json"))["protocols"]["paper"] for p in ("float32", "bfloat16"))
+for m in ("fused", "visual"):
     pa, pb = a[m]["pooled"], b[m]["pooled"]
     print(f"{m}: ADD {pa['add_auc']:.2f} -> {pb['add_auc']:.2f}, ADD-S {pa['adds_auc']:.2f} -> "
           f"{pb['adds_auc']:.2f}, re-inits {pa['reinits']} -> {pb['reinits']}")

@@ -30,6 +30,7 @@ except ModuleNotFoundError:  # Python 3.10: the same parser as a package
 from vipose.protocol.errors import ProtocolError
 from vipose.protocol.keys import DEFAULT_PREFIX, is_valid_id, validate_prefix
 from vipose.protocol.session_options import MODES
+from vipose.service.vision.imu_propagation import DEFAULT_GYRO_PRIOR
 from vipose.service.vision.precision import PRECISIONS
 
 __all__ = [
@@ -216,6 +217,10 @@ class TrackingConfig:
             sensor clock (its newest IMU sample or last processed frame, carried
             forward by the time since it arrived) is dropped (``ahead``) without
             moving the rig's clock, seconds.
+        gyro_prior: start each step from the gyro prior (the previous pose with
+            its orientation turned by the camera rotation the gyro measured since,
+            its position kept in the camera frame) instead of the previous pose;
+            rigs without IMU always start from the previous pose.
         revalidate_frames: after a gap of more than ``stale_after_s`` between a
             track's last pose and a frame, the object reports ``stale`` until the
             loss criterion has passed this many frames.
@@ -233,6 +238,7 @@ class TrackingConfig:
     reduced_decode: bool = True
     max_frame_lead_s: float = 0.5
     revalidate_frames: int = 10
+    gyro_prior: bool = DEFAULT_GYRO_PRIOR
 
 
 @dataclass(frozen=True)
@@ -627,6 +633,7 @@ clock_reset_s = 5.0        # a frame this much older = the sensor clock restarte
 frame_queue = 2            # frames waiting per rig (1 = latest-frame-wins); full: oldest dropped
 max_frame_lead_s = 0.5     # a frame this far ahead of the rig's clock is dropped ("ahead")
 revalidate_frames = 10     # after a gap: "stale" until the loss criterion passed this many
+gyro_prior = true          # start each step from the gyro-rotated previous pose (rigs with IMU)
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

@@ -41,6 +41,7 @@ from vipose.protocol.keys import camera_info_key
 from vipose.protocol.messages import ObjectEvent
 from vipose.service.vision import imu_window as imuw
 from vipose.service.vision.camera import crop_intrinsics, enlarged_box
+from vipose.service.vision.imu_propagation import gyro_camera_rotation
 from vipose.service.vision.renderer import Renderer
 from vipose.service.vision.sequence import decode_image
 from vipose.service.vision.tracker import (
@@ -222,6 +223,11 @@ class RigWorker(threading.Thread):
             snaps = [_Snap(e, e.generation, e.net, e.T_co.copy(), e.stamp_ns, e.state,
                            e.confidence, e.restored) for e in self.rig.objects.values()]
             imu_st, imu_six = self.rig.imu.stamps_ns, self.rig.imu.samples
+            # raw body-frame gyro from the oldest object's last pose to this frame:
+            # the gyro prior's camera rotation (tracking.gyro_prior)
+            t_from = min((s.stamp_ns for s in snaps), default=stamp)
+            gyro_st, gyro_g = self.rig.gyro.between(min(t_from, stamp), stamp)
+            T_cam_imu = self.rig.T_cam_imu
         if info is None or intr is None:
             drop_frame(self.stats, rig_id, "no_camera_info")
             _rl.warning(f"noinfo-{rig_id}",
@@ -295,6 +301,17 @@ class RigWorker(threading.Thread):
         elif winfo.n_filled > trk.imu_window // 10:
             # More than a tenth of the window held, not measured: IMU late or gappy.
             self.stats.inc("imu_windows_partial", rig=rig_id)
+        # A rig that sends no IMU (or none for this frame's window): the visual head
+        # alone, never an all-zero window, and no prior.
+        camera_only = winfo.n_real == 0
+        if camera_only:
+            self.stats.inc("frames_camera_only", rig=rig_id)
+            _rl.warning(f"camera-only-{rig_id}",
+                        "rig %s: no IMU samples for frame %d: tracking with the visual head "
+                        "alone (no gyro prior). Publish the rig's IMU on its imu key for "
+                        "visual-inertial tracking", rig_id, stamp)
+        rotation = None if camera_only or not trk.gyro_prior or not len(gyro_st) else \
+            gyro_camera_rotation(gyro_st, gyro_g, T_cam_imu, trk.imu_max_gap_s)
         self.stats.observe("imu_window", time.perf_counter() - t1)
 
         # Tracks that go on across a gap (frames missed, a clock step) are reported
@@ -311,7 +328,8 @@ class RigWorker(threading.Thread):
                       if tr.status is TrackStatus.TRACKING and tr.stamp_ns < stamp]
             if not active:
                 continue
-            tm = tracker.step(image, stamp, window, objects=active, image_scale=scale)
+            tm = tracker.step(image, stamp, None if camera_only else window, objects=active,
+                              image_scale=scale, camera_rotation=rotation)
             for stage in ("crop_s", "render_s", "network_s", "update_s"):
                 self.stats.observe(stage[:-2], getattr(tm, stage))
             self.stats.observe("track", tm.total())

@@ -1,4 +1,6 @@
-"""``vipose-eval``: the paper's Table I for recordings, VIPose against baselines.
+"""``vipose-eval``: the paper's Table I for recordings, VIPose against baselines,
+under the tracking protocol (never reset: the headline) and the paper's (reset
+from ground truth on loss).
 
 Offline (no Zenoh), on the service's tracking code path (:mod:`..vision.tracker`).
 Exit codes: 0 done, 2 bad arguments or unreadable inputs, 1 failure.
@@ -24,24 +26,33 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "weights" / "lite.pt"
 # trained with the stage-1 visual branch; stage 2 moves the branch on).
 DEFAULT_VISUAL_MODEL = DEFAULT_MODEL.with_name("lite.visual.pt")
 
+#: The methods run when ``--methods`` is not given (every one is in --help).
+DEFAULT_METHODS = ("vipose", "visual", "prior", "imu", "constant")
+
 EXAMPLES = """\
 examples:
-  vipose-eval test.mcap                               # shipped lite weights, all methods
+  vipose-eval test.mcap                               # shipped lite weights, both protocols
   vipose-eval a.mcap b.mcap --model my.pt --json out/eval.json --plots out/
   vipose-eval a.mcap --methods constant imu          # baselines only (no network)
+  vipose-eval a.mcap --protocol tracking --methods fused fused+prior visual+prior visual prior
+                                                      # the gyro-prior ablation, no resets
 """
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
-    from vipose.service.vision.evaluate import METHODS
+    from vipose.service.vision.evaluate import METHODS, PROTOCOLS
 
     p = argparse.ArgumentParser(
         prog="vipose-eval",
-        description="Track every object of each recording from its ground-truth first pose, "
-        "re-initialise from ground truth by the paper's criterion, and report ADD / ADD-S "
-        "AUC (0-100, YCB-Video style), re-inits and speed for VIPose and, on the same "
-        "frames, the baselines: visual-only, IMU-only propagation, constant pose.",
+        description="Track every object of each recording from its ground-truth first pose "
+        "and report ADD / ADD-S AUC (0-100, YCB-Video style), losses and speed for VIPose "
+        "and, on the same frames, the baselines, under two protocols: tracking (never reset, "
+        "what a user without ground truth gets) and paper (re-initialised from ground truth "
+        "by the paper's loss criterion, re-inits counted). Methods: vipose (the service's "
+        "default: fused head from the gyro prior; visual head on recordings without IMU), "
+        "fused (the paper's VIPose, no prior), fused+prior, visual+prior, visual (no IMU), "
+        "prior (gyro prior alone), imu (rotation about the camera), constant.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("recordings", nargs="+", help="vipose MCAP recordings with ground truth")
     p.add_argument("--model", default=str(DEFAULT_MODEL),
@@ -49,7 +60,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--visual-model", default=None,
                    help="checkpoint of the visual-only baseline (default: lite.visual.pt beside "
                    "the default model when --model is not given, else --model's visual head)")
-    p.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
+    p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(DEFAULT_METHODS),
+                   help=f"default: {' '.join(DEFAULT_METHODS)}")
+    p.add_argument("--protocol", choices=[*PROTOCOLS, "both"], default="both",
+                   help="tracking (no resets), paper (ground-truth resets) or both (default)")
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--precision", choices=PRECISIONS, default="float32",
                    help="network precision, as the service's models.precision (default "
@@ -74,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from vipose.replay.recording import RecordingError
     from vipose.replay.sequences import load_sequences
-    from vipose.service.vision.evaluate import evaluate, summarize
+    from vipose.service.vision.evaluate import PROTOCOLS, evaluate, method_spec, summarize
     from vipose.service.vision.network import CheckpointError, load_checkpoint
     from vipose.service.vision.refiner import NetworkPredictor
     from vipose.service.vision.renderer import Renderer, rasterize_inline
@@ -94,7 +108,10 @@ def main(argv: list[str] | None = None) -> int:
     predictors = {}
     net_hw = (120, 160)
     model_meta: dict = {}
-    if any(m in ("vipose", "visual") for m in args.methods):
+    heads = {h for m in args.methods for h in (method_spec(m).head,
+                                                method_spec(m, has_imu=False).head)} - {None}
+    vpath = None
+    if heads:
         try:
             model, model_meta = load_checkpoint(args.model)
         except (CheckpointError, OSError) as e:
@@ -114,27 +131,37 @@ def main(argv: list[str] | None = None) -> int:
                 print("vipose-eval: error: --visual-model has another input size",
                       file=sys.stderr)
                 return 2
-        predictors = {"vipose": NetworkPredictor(model, use_imu=True, precision=args.precision),
+        predictors = {"fused": NetworkPredictor(model, use_imu=True, precision=args.precision),
                       "visual": NetworkPredictor(visual, use_imu=False,
                                                  precision=args.precision)}
-    total = sum(s.n_frames for s in seqs) * len(args.methods)
+    protocols = list(PROTOCOLS) if args.protocol == "both" else [args.protocol]
+    for s in seqs:
+        if len(s.imu_stamps) == 0:
+            log.info("%s has no IMU: vipose runs the camera-only method (visual head, no "
+                     "prior) there; methods that need the IMU are skipped", s.name)
+    total = sum(s.n_frames for s in seqs) * len(args.methods) * len(protocols)
     bar = tqdm(total=total, unit="frame", desc="evaluating", disable=args.quiet,
                file=sys.stderr)
     t0 = time.perf_counter()
+    results, summaries = {}, {}
     with Renderer() as renderer:
         config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode)
-        results = evaluate(seqs, args.methods, predictors, renderer, config,
-                           progress=bar.update, keep_poses=bool(args.plots))
+        for protocol in protocols:
+            results[protocol] = evaluate(seqs, args.methods, predictors, renderer, config,
+                                         progress=bar.update, keep_poses=bool(args.plots),
+                                         protocol=protocol)
+            summaries[protocol] = summarize(results[protocol])
     bar.close()
-    summary = summarize(results)
     out = {"recordings": args.recordings, "model": args.model if predictors else None,
            "visual_model": (vpath or args.model) if predictors else None,
            "model_meta": {k: model_meta.get(k) for k in ("preset", "object_mesh_hash",
                                                          "training_command", "stage")},
-           "precision": predictors["vipose"].precision if predictors else None,
+           "precision": predictors["fused"].precision if predictors else None,
            "reduced_decode": config.reduced_decode,
-           "wall_s": round(time.perf_counter() - t0, 2), "methods": summary}
-    print(format_table(summary))
+           "wall_s": round(time.perf_counter() - t0, 2), "protocols": summaries}
+    for protocol in protocols:
+        print(format_table(summaries[protocol], protocol))
+        print()
     if args.json:
         text = json.dumps(out, indent=2, default=float)
         if args.json == "-":
@@ -143,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)
             Path(args.json).write_text(text + "\n")
     if args.plots:
-        write_plots(Path(args.plots), results, seqs)
+        write_plots(Path(args.plots), results[protocols[0]], seqs)
     return 0
 
 
@@ -154,29 +181,40 @@ def _truncate(seq, n: int) -> None:
     seq.visible = {k: v[:n] for k, v in seq.visible.items()}
 
 
-def format_table(summary: dict) -> str:
-    """Table I: one row per method, pooled AUCs, by-visibility ADD-S, re-inits, fps."""
-    lines = [f"{'method':<10}{'ADD AUC':>9}{'ADD-S AUC':>11}{'ADD-S >75%':>12}"
-             f"{'25-75%':>9}{'<25%':>8}{'re-inits':>10}{'fps':>8}"]
+def format_table(summary: dict, protocol: str = "paper") -> str:
+    """Table I for one protocol: one row per method, pooled AUCs, by-visibility
+    ADD-S, losses (false ones among them), re-inits (per 1,000 object-frames), fps."""
+    title = {"tracking": "tracking protocol (started once from ground truth, never reset)",
+             "paper": "paper protocol (re-initialised from ground truth on loss)"}[protocol]
+    lines = [f"== {title}",
+             f"{'method':<13}{'ADD AUC':>9}{'ADD-S AUC':>11}{'ADD-S >75%':>12}"
+             f"{'25-75%':>9}{'<25%':>8}{'losses':>8}{'false':>7}{'re-inits':>10}"
+             f"{'/1000':>7}{'fps':>8}"]
+
+    def f(x):
+        return "   -" if x is None else f"{x:.2f}"
+
     for m, s in summary.items():
-        bv = s["by_visibility"]
-
-        def f(x):
-            return "   -" if x is None else f"{x:.2f}"
-
+        bv, po, lo = s["by_visibility"], s["pooled"], s["losses"]
         fps = "-" if s["fps"] is None else f"{s['fps']:.1f}"
-        lines.append(f"{m:<10}{s['pooled']['add_auc']:>9.2f}{s['pooled']['adds_auc']:>11.2f}"
+        rate = "-" if po["reinits_per_1000"] is None else f"{po['reinits_per_1000']:.1f}"
+        lines.append(f"{m:<13}{f(po['add_auc']):>9}{f(po['adds_auc']):>11}"
                      f"{f(bv['>75%']['adds_auc']):>12}{f(bv['25-75%']['adds_auc']):>9}"
-                     f"{f(bv['<25%']['adds_auc']):>8}{s['pooled']['reinits']:>10}{fps:>8}")
+                     f"{f(bv['<25%']['adds_auc']):>8}{lo['declared']:>8}{lo['false']:>7}"
+                     f"{po['reinits']:>10}{rate:>7}{fps:>8}"
+                     + (f"  (skipped, no IMU: {', '.join(s['skipped'])})" if s["skipped"] else "")
+                     + (f"  (camera-only: {', '.join(s['camera_only'])})"
+                        if s["camera_only"] else ""))
     objs = sorted({o for s in summary.values() for o in s["objects"]})
     lines.append("")
-    lines.append("per object ADD / ADD-S AUC, re-inits:")
+    lines.append("per object ADD / ADD-S AUC, losses / re-inits:")
     for o in objs:
         cells = []
         for m, s in summary.items():
             r = s["objects"].get(o)
             if r:
-                cells.append(f"{m} {r['add_auc']:.1f}/{r['adds_auc']:.1f}/{r['reinits']}")
+                cells.append(f"{m} {r['add_auc']:.1f}/{r['adds_auc']:.1f}/"
+                             f"{r['losses']}/{r['reinits']}")
         lines.append(f"  {o:<32} " + "  ".join(cells))
     return "\n".join(lines)
 

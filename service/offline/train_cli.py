@@ -32,6 +32,10 @@ examples:
       --synth-recordings 8 --data-dir data/train_procedural
   # one object, the paper's schedule (long on CPU), from your own recordings:
   vipose-train --out my_part.pt --objects ./my_part.ply --recordings rec1.mcap rec2.mcap
+  # fine-tune the shipped visual model on one mesh for 20 minutes (no recordings:
+  # stage 1 on synthetic pairs only, the perturbation mixture a tracker meets):
+  vipose-train --out my_part.pt --init service/weights/lite.visual.pt --objects ./my_part.ply \
+      --stage2-epochs 0 --stage1-minutes 20 --optimizer adam --perturb tracking
 """
 
 
@@ -43,17 +47,20 @@ class PairStream(IterableDataset):
     worker owns its renderer: GL contexts do not cross processes)."""
 
     def __init__(self, objects: list[str], recordings: list[str], out_hw: tuple[int, int],
-                 batch: int, synthetic_fraction: float, seed: int, imu_len: int) -> None:
+                 batch: int, synthetic_fraction: float, seed: int, imu_len: int,
+                 sampler_options: dict | None = None) -> None:
         self.objects, self.recordings = objects, recordings
         self.out_hw, self.batch = out_hw, batch
         self.synthetic_fraction, self.seed, self.imu_len = synthetic_fraction, seed, imu_len
+        self.sampler_options = dict(sampler_options or {})
 
     def __iter__(self):
         wi = get_worker_info()
         seed = self.seed + 1000 * (wi.id if wi else 0)
         n_syn = int(round(self.batch * self.synthetic_fraction))
         n_rec = self.batch - n_syn
-        syn = _pair_sampler(self.objects, self.out_hw, seed) if n_syn else None
+        syn = _pair_sampler(self.objects, self.out_hw, seed, **self.sampler_options) \
+            if n_syn else None
         rec = _recorded_pairs(self.recordings, self.out_hw, self.imu_len, seed) if n_rec else None
         if rec is None and n_rec:
             raise RuntimeError("recorded pairs requested but no recordings given")
@@ -74,10 +81,26 @@ def _models(objects: list[str]):
     return [named_model(o) if is_named_object(o) else load_mesh(o) for o in objects]
 
 
-def _pair_sampler(objects: list[str], out_hw: tuple[int, int], seed: int):
+def _pair_sampler(objects: list[str], out_hw: tuple[int, int], seed: int, **options):
     from vipose.service.vision.pairs import PairSampler
 
-    return PairSampler(_models(objects), out_hw=out_hw, seed=seed)
+    return PairSampler(_models(objects), out_hw=out_hw, seed=seed, **options)
+
+
+def sampler_options(perturb: str, occluder_prob: float | None) -> dict:
+    """PairSampler keyword arguments of ``--perturb`` (``paper``: N(0, 10 deg^2) /
+    N(0, (2 cm)^2) per axis; ``tracking``: :data:`~..vision.pairs.TRACKING_PERTURB_MIX`)
+    and ``--occluder-prob`` (None: the sampler's default)."""
+    from vipose.service.vision.pairs import TRACKING_PERTURB_MIX
+
+    out: dict = {}
+    if perturb == "tracking":
+        out["perturb_mix"] = TRACKING_PERTURB_MIX
+    elif perturb != "paper":
+        raise ValueError(f"unknown perturbation {perturb!r}")
+    if occluder_prob is not None:
+        out["occluder_prob"] = float(occluder_prob)
+    return out
 
 
 def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int, seed: int):
@@ -128,6 +151,17 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", required=True, help="final checkpoint path (.pt)")
     p.add_argument("--preset", choices=("lite", "paper"), default="lite")
+    p.add_argument("--init", metavar="W.pt", default=None,
+                   help="start from these weights (their network sizes and IMU normalisation; "
+                   "--preset is then ignored): fine-tuning, e.g. of the generic model on one "
+                   "mesh")
+    p.add_argument("--perturb", choices=("paper", "tracking"), default="paper",
+                   help="synthetic pairs' perturbation: paper = N(0, 10 deg^2) per Euler angle, "
+                   "N(0, (2 cm)^2) per axis; tracking = a mixture of 0.2x (35 %%), 1x (45 %%) "
+                   "and 2x (20 %%) those sigmas: the small offsets a tracker meets frame to "
+                   "frame, and large ones to recover from")
+    p.add_argument("--occluder-prob", type=float, default=None,
+                   help="probability of an occluding shape in a synthetic pair (default 0.3)")
     p.add_argument("--objects", nargs="+", default=None, metavar="NAME_OR_MESH",
                    help="built-in names, procedural objects (procedural:<seed> or a range "
                    "procedural:<a>-<b>) or mesh files (default: the five built-ins = a model "
@@ -203,7 +237,16 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     torch.set_num_threads(threads)
     torch.manual_seed(args.seed)  # weight init; data randomness comes from seeded Generators
     net_cfg = netm.lite_config() if args.preset == "lite" else netm.paper_config()
-    if recordings:
+    init_model = None
+    if args.init:
+        try:
+            init_model, init_meta = netm.load_checkpoint(args.init)
+        except (netm.CheckpointError, OSError) as e:
+            print(f"vipose-train: error: cannot load --init {args.init}: {e}", file=sys.stderr)
+            return 2
+        net_cfg = init_model.cfg
+        log.info("starting from %s (stage %s)", args.init, init_meta.get("stage"))
+    if recordings and init_model is None:
         # normalise the IMU input with the statistics of the recordings (per channel of
         # imu_window.CHANNELS, in the gravity-aligned frame)
         from vipose.replay.sequences import load_sequences
@@ -219,6 +262,13 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     s1, s2 = tr.paper_stages((args.stage1_minutes, args.stage2_minutes))
+    if not recordings:  # stage 1 without recorded pairs: synthetic pairs only
+        s1 = dataclasses.replace(s1, synthetic_fraction=1.0)
+    try:
+        pair_opts = sampler_options(args.perturb, args.occluder_prob)
+    except ValueError as e:
+        print(f"vipose-train: error: {e}", file=sys.stderr)
+        return 2
     scale = args.lr_scale
     stages = []
     for s, ep in ((s1, args.stage1_epochs), (s2, args.stage2_epochs)):
@@ -264,14 +314,16 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
                                   m.get("history", []))
             log.info("resuming stage %s from %d samples", stage.name, state.samples)
         if model is None:
-            model = netm.VIPoseNet(net_cfg).to(device)
+            model = (init_model if init_model is not None else netm.VIPoseNet(net_cfg)).to(device)
+            init_model = None
         if stage.name == "joint" and state is None and args.imu_pretrain_minutes > 0:
             from vipose.service.offline.imu_pretrain import pretrain_inertial
 
             report["imu_pretrain"] = pretrain_inertial(model, args.imu_pretrain_minutes,
                                                        args.seed, device=device)
         stream = PairStream(objects, recordings, (net_cfg.in_h, net_cfg.in_w), args.batch,
-                            stage.synthetic_fraction, args.seed + 17 * (i + 1), net_cfg.imu_len)
+                            stage.synthetic_fraction, args.seed + 17 * (i + 1), net_cfg.imu_len,
+                            pair_opts)
         loader = DataLoader(stream, batch_size=None, num_workers=args.workers,
                             multiprocessing_context="spawn" if args.workers else None,
                             prefetch_factor=4 if args.workers else None,

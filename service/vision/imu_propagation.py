@@ -1,21 +1,35 @@
 """Propagating an object pose with the gyroscope alone.
 
-Used for the IMU-only baseline of the evaluator and for the service's pose
-prediction to a later stamp (``?at=``), which hides display latency.
+Used for the tracker's *gyro prior* (render and crop at the previous estimate
+carried by the camera rotation measured between the frames), the IMU-only
+baselines of the evaluator, and the service's pose prediction to a later stamp
+(``?at=``), which hides display latency.
 
-Model: the object is static in the world and the rig only *rotates* between
-the two stamps (about the IMU). Translation is not integrated: double
-integration of an uncorrected accelerometer drifts by metres within seconds,
-so it would hurt more than it helps over a frame or two.
+Model: the object is static in the world. Between two stamps the gyro gives the
+rig's rotation almost exactly; its translation is unknown (double integration
+of an uncorrected accelerometer drifts by metres within seconds).
+:func:`propagate_pose` rotates the object about the camera (the rig turned in
+place); :func:`rotation_prior` turns the object's orientation by the camera's
+rotation and keeps its position in the camera frame, as for a hand-held camera
+that keeps the object in view: it turns *and* translates, so that the object
+stays near where it was in the image.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 
 from .geometry import axis_angle_to_matrix, invert, make_pose
 
-__all__ = ["integrate_gyro", "propagate_pose"]
+__all__ = ["DEFAULT_GYRO_PRIOR", "camera_rotation", "gyro_camera_rotation", "integrate_gyro",
+           "propagate_pose", "rotation_prior"]
+
+
+#: Whether the tracker starts each step from the gyro prior by default (the
+#: service's ``tracking.gyro_prior`` and the evaluator's ``vipose`` method).
+DEFAULT_GYRO_PRIOR = True
 
 
 def integrate_gyro(stamps_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: int
@@ -53,3 +67,41 @@ def propagate_pose(T_co: np.ndarray, T_cam_imu: np.ndarray | None, R_b0b1: np.nd
     T_cb = np.eye(4) if T_cam_imu is None else np.asarray(T_cam_imu, dtype=np.float64)
     T_b1b0 = make_pose(np.asarray(R_b0b1).T, np.zeros(3))
     return T_cb @ T_b1b0 @ invert(T_cb) @ np.asarray(T_co, dtype=np.float64)
+
+
+def camera_rotation(R_b0b1: np.ndarray, T_cam_imu: np.ndarray | None) -> np.ndarray:
+    """``R_{c1 c0}`` (3x3): maps camera-0 axes to camera-1 axes, given the body
+    rotation ``R_{b0 b1}`` over the same interval and ``T_cam_imu`` (x_cam =
+    T_cb x_imu; None: camera and IMU axes aligned). ``R_{c1c0} = R_cb R_{b0b1}^T
+    R_cb^T``, so ``R_{c1 o} = R_{c1 c0} R_{c0 o}`` for an object static in the world."""
+    R_cb = np.eye(3) if T_cam_imu is None else np.asarray(T_cam_imu, np.float64)[:3, :3]
+    return R_cb @ np.asarray(R_b0b1, np.float64).T @ R_cb.T
+
+
+def gyro_camera_rotation(stamps_ns: np.ndarray, gyro: np.ndarray,
+                         T_cam_imu: np.ndarray | None, max_gap_s: float = 0.05
+                         ) -> Callable[[int, int], np.ndarray | None]:
+    """A ``(t0_ns, t1_ns) -> R_{c1 c0}`` callable over these body-frame gyro samples
+    ((N,) int64 ns sorted, (N, 3) rad/s): the tracker's ``camera_rotation``. It
+    returns None (no prior) when the samples stop more than ``max_gap_s`` before
+    ``t1`` or start that long after ``t0``: a silent IMU must not be extrapolated."""
+    st = np.asarray(stamps_ns, np.int64)
+    g = np.asarray(gyro, np.float64)
+    gap = int(round(max_gap_s * 1e9))
+
+    def rotation(t0_ns: int, t1_ns: int) -> np.ndarray | None:
+        lo, hi = min(int(t0_ns), int(t1_ns)), max(int(t0_ns), int(t1_ns))
+        if len(st) == 0 or st[0] > lo + gap or st[-1] < hi - gap:
+            return None
+        return camera_rotation(integrate_gyro(st, g, int(t0_ns), int(t1_ns)), T_cam_imu)
+
+    return rotation
+
+
+def rotation_prior(T_co: np.ndarray, R_c1c0: np.ndarray) -> np.ndarray:
+    """The tracker's prior for the next frame: the orientation turned by the
+    camera's measured rotation (object static in the world), the position kept in
+    the camera frame (see the module docstring). ``T_co`` 4x4, metres."""
+    T = np.array(T_co, dtype=np.float64)
+    T[:3, :3] = np.asarray(R_c1c0, np.float64) @ T[:3, :3]
+    return T

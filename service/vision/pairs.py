@@ -58,6 +58,7 @@ from .textures import TEXTURE_KINDS, texture
 __all__ = [
     "DEFAULT_INTRINSICS",
     "REFERENCE_LIGHT",
+    "TRACKING_PERTURB_MIX",
     "Pair",
     "PairSampler",
     "augment",
@@ -66,6 +67,10 @@ __all__ = [
 
 #: The recordings' camera (vipose-synth): 640x480, f = 610 px.
 DEFAULT_INTRINSICS = Intrinsics(640, 480, 610.0, 610.0, 319.5, 239.5)
+#: A perturbation mixture for tracking (``PairSampler(perturb_mix=...)``): a third
+#: of the pairs at a fifth of the paper's sigmas (frame-to-frame precision), a fifth
+#: at twice them (recovering from a bad frame), the rest at the paper's.
+TRACKING_PERTURB_MIX: tuple[tuple[float, float], ...] = ((0.35, 0.2), (0.45, 1.0), (0.2, 2.0))
 #: Light of every rendered ``I^R``: from the camera, plus ambient (the renderer's default).
 REFERENCE_LIGHT = Light()
 
@@ -253,6 +258,11 @@ class PairSampler:
             as a real upsampled crop.
         augment: apply :func:`augment` to ``I_t``.
         rot_sigma, trans_sigma: the perturbation (rad per Euler angle, m per axis).
+        perturb_mix: ``((probability, scale), ...)``: each pair's perturbation
+            sigmas are multiplied by a scale drawn with these probabilities
+            (default: the paper's, scale 1 always). A mixture with small scales
+            teaches the precision a tracker needs frame to frame (its offsets are
+            mostly far below the paper's 10 deg / 2 cm); large ones, recovery.
     """
 
     def __init__(
@@ -273,9 +283,17 @@ class PairSampler:
         augment: bool = True,
         rot_sigma: float = float(np.deg2rad(10.0)),
         trans_sigma: float = 0.02,
+        perturb_mix: Sequence[tuple[float, float]] = ((1.0, 1.0),),
     ) -> None:
         if not models:
             raise ValueError("PairSampler needs at least one model")
+        probs = np.array([p for p, _ in perturb_mix], np.float64)
+        if len(probs) == 0 or np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6 or any(
+                sc <= 0 for _, sc in perturb_mix):
+            raise ValueError(f"perturb_mix needs probabilities summing to 1 and positive "
+                             f"scales, got {perturb_mix!r}")
+        self._mix_p = probs / probs.sum()
+        self._mix_scale = np.array([sc for _, sc in perturb_mix], np.float64)
         self.models = list(models)
         self.out_h, self.out_w = int(out_hw[0]), int(out_hw[1])
         self.intr = intr
@@ -309,7 +327,11 @@ class PairSampler:
         model, info = self.models[mi], self._infos[mi]
         for _ in range(100):
             T_cur = self._random_pose(rng, info)
-            delta = sample_relative(rng, rot_sigma=self.rot_sigma, trans_sigma=self.trans_sigma)
+            # one component draws nothing: the paper's stream of pairs is unchanged
+            k = float(self._mix_scale[0] if len(self._mix_p) == 1 else
+                      self._mix_scale[rng.choice(len(self._mix_p), p=self._mix_p)])
+            delta = sample_relative(rng, rot_sigma=k * self.rot_sigma,
+                                    trans_sigma=k * self.trans_sigma)
             T_prev = previous_from_relative(T_cur, delta)
             try:
                 box = enlarged_box(self.intr, T_prev, info.corners, info.centre)

@@ -2,19 +2,27 @@
 
 For each new frame I_t and each tracked object (pose xi_{t-1}):
 
-1. box = the paper's enlarged box of xi_{t-1} (lambda = 1.4, image aspect);
+0. the start pose: xi_{t-1}, or with a gyro (beyond the paper) the *prior*
+   xi^-_t: xi_{t-1} with its orientation turned by the camera rotation the gyro
+   measured between the two stamps, its position kept in the camera frame
+   (:func:`imu_propagation.rotation_prior`);
+1. box = the paper's enlarged box of the start pose (lambda = 1.4, image aspect);
 2. crop I_t with it, resampled to the network size (e.g. 120 x 160);
-3. render the object at xi_{t-1} straight into the same window at the same size
-   (the crop's intrinsics: no full-size render, no second crop), black background;
-   all objects' renders in one :meth:`Renderer.render_crops` call;
+3. render the object at the start pose straight into the same window at the same
+   size (the crop's intrinsics: no full-size render, no second crop), black
+   background; all objects' renders in one :meth:`Renderer.render_crops` call;
 4. one batched network pass over every object of the frame (with the IMU window
    ending at the frame's stamp, one for the whole rig, so the inertial branch
    runs once; or without it for the visual-only model);
-5. xi_t = Delta (x) xi_{t-1} (:func:`geometry.apply_relative`);
-6. the paper's loss criterion: the mean predicted motion over the last
+5. xi_t = Delta (x) start pose (:func:`geometry.apply_relative`): the network
+   predicts the residual from where the gyro already put the object;
+6. the paper's loss criterion: the mean predicted relative pose over the last
    ``loss_window`` frames above 10 deg or 1 cm -> the object is *lost* and stops
-   updating until it is initialised again. Motion is judged per camera period:
-   a prediction across skipped frames is divided by the periods it spans.
+   updating until it is initialised again. It is judged per camera period, the
+   median interval between the frames this tracker has stepped (from their
+   stamps, so a 5 Hz and a 50 Hz stream are judged alike): a prediction across
+   skipped frames is divided by the periods it spans. With the prior, what is
+   judged is the residual: the correction vision had to make beyond the gyro.
 
 Rendering the previous *estimate* (not the previous frame) is the method's
 point: drift does not compound through mismatched observations.
@@ -43,16 +51,22 @@ from .camera import (
     enlarged_box,
 )
 from .geometry import apply_relative, mean_motion
+from .imu_propagation import rotation_prior
 from .meshes import ObjectModel
 from .renderer import Light, Renderer
 
-__all__ = ["Predictor", "StepTimings", "Track", "TrackStatus", "Tracker", "TrackerConfig",
-           "frame_decode_reduction"]
+__all__ = ["CameraRotation", "Predictor", "StepTimings", "Track", "TrackStatus", "Tracker",
+           "TrackerConfig", "frame_decode_reduction"]
 
 #: img_t (B,H,W,3) uint8 RGB, img_r (B,H,W,3) uint8, imu (1,6,K) float32 (the rig's
 #: window, shared by all B objects) or None -> (B, 6) float64 relative poses
 #: [t (m), w (rad)].
 Predictor = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], np.ndarray]
+
+#: (t0_ns, t1_ns) -> R_{c1 c0} (3x3): the camera's rotation between two stamps,
+#: from the gyro (:func:`imu_propagation.gyro_camera_rotation`); maps camera-t0 axes
+#: to camera-t1 axes. None: the gyro does not cover the interval (no prior).
+CameraRotation = Callable[[int, int], "np.ndarray | None"]
 
 
 class TrackStatus(str, Enum):
@@ -70,9 +84,9 @@ class TrackerConfig:
     net_hw: tuple[int, int] = (120, 160)  # network input (height, width), pixels
     lam: float = PAPER_LAMBDA
     loss_window: int = 10  # frames
-    # Nominal camera period (s). When frames were skipped (a slow step drops stale
-    # frames), a prediction spans several periods; the loss criterion judges motion
-    # per period, so such a delta is divided by the periods it spans.
+    # Camera period (s) assumed until the tracker has seen frame intervals; then the
+    # median of the recent intervals between stepped frames is used. A prediction
+    # spanning several periods (skipped frames) is divided by the periods it spans.
     frame_period_s: float = 0.04
     rot_limit: float = float(np.deg2rad(10.0))  # rad
     trans_limit: float = 0.01  # m
@@ -123,6 +137,22 @@ class Tracker:
         self.intr = intr
         self.config = config or TrackerConfig()
         self.tracks: dict[str, Track] = {}
+        self._last_step_ns: int | None = None
+        self._intervals: deque[int] = deque(maxlen=15)  # ns between stepped frames
+
+    @property
+    def period_s(self) -> float:
+        """The camera period the loss criterion judges by (s): the median interval
+        between recently stepped frames, ``config.frame_period_s`` before any."""
+        if not self._intervals:
+            return self.config.frame_period_s
+        return float(np.median(np.asarray(self._intervals))) * 1e-9
+
+    def _observe_stamp(self, stamp_ns: int) -> None:
+        last = self._last_step_ns
+        if last is not None and 0 < stamp_ns - last < 5e9:  # a pause is not a period
+            self._intervals.append(int(stamp_ns) - last)
+        self._last_step_ns = int(stamp_ns)
 
     def init(self, obj_id: str, model: ObjectModel, T_co: np.ndarray, stamp_ns: int) -> Track:
         """Start (or restart) tracking ``obj_id`` from pose ``T_co`` at ``stamp_ns``."""
@@ -154,14 +184,32 @@ class Tracker:
         return [self.tracks[i] for i in ids
                 if i in self.tracks and self.tracks[i].status is TrackStatus.TRACKING]
 
-    def crops(self, image: np.ndarray, tracks: Iterable[Track], image_scale: float = 1.0
-              ) -> tuple[list[Track], np.ndarray, np.ndarray, list[CropBox], StepTimings]:
-        """Crop the frame and render each track's previous pose into the same window.
+    def start_pose(self, tr: Track, stamp_ns: int,
+                   camera_rotation: CameraRotation | None) -> np.ndarray:
+        """Where the step starts for ``tr`` at ``stamp_ns``: the gyro prior
+        (:func:`imu_propagation.rotation_prior`) when ``camera_rotation`` is given,
+        else the previous estimate."""
+        if camera_rotation is None:
+            return tr.T_co
+        R = camera_rotation(tr.stamp_ns, int(stamp_ns))
+        if R is None:
+            return tr.T_co
+        R = np.asarray(R, np.float64)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+            return tr.T_co
+        return rotation_prior(tr.T_co, R)
 
-        ``image`` may be decoded at ``1 / image_scale`` of the camera resolution
-        (JPEG reduced decoding); boxes are in full-resolution pixels.
-        Returns the tracks that could be cropped (the others are marked lost),
-        img_t and img_r batches (B, H, W, 3) uint8, the boxes, and timings.
+    def crops(self, image: np.ndarray, tracks: Iterable[Track], image_scale: float = 1.0,
+              poses: Iterable[np.ndarray] | None = None,
+              ) -> tuple[list[Track], np.ndarray, np.ndarray, list[CropBox], StepTimings]:
+        """Crop the frame and render each track at its start pose into the same window.
+
+        ``poses`` (one ``T_co`` per track) are the start poses; default each
+        track's previous estimate. ``image`` may be decoded at ``1 / image_scale``
+        of the camera resolution (JPEG reduced decoding); boxes are in
+        full-resolution pixels. Returns the tracks that could be cropped (the others
+        are marked lost), img_t and img_r batches (B, H, W, 3) uint8, the boxes, and
+        timings.
         """
         h, w = self.config.net_hw
         tm = StepTimings()
@@ -169,17 +217,21 @@ class Tracker:
         boxes: list[CropBox] = []
         img_t: list[np.ndarray] = []
         views = []
+        tracks = list(tracks)
+        starts = [tr.T_co for tr in tracks] if poses is None else list(poses)
+        if len(starts) != len(tracks):
+            raise ValueError(f"{len(starts)} start poses for {len(tracks)} tracks")
         t0 = time.perf_counter()
-        for tr in tracks:
+        for tr, T in zip(tracks, starts, strict=True):
             try:
-                box = enlarged_box(self.intr, tr.T_co, tr.model.bbox_corners, tr.model.centre,
+                box = enlarged_box(self.intr, T, tr.model.bbox_corners, tr.model.centre,
                                    self.config.lam)
             except ValueError as e:
                 self._lose(tr, f"no crop box: {e}")
                 continue
             sbox = box if image_scale == 1.0 else _scale_box(box, image_scale)
             img_t.append(crop_image(image, sbox, w, h))
-            views.append((tr.model, tr.T_co, crop_intrinsics(self.intr, box, w, h).K))
+            views.append((tr.model, T, crop_intrinsics(self.intr, box, w, h).K))
             ok.append(tr)
             boxes.append(box)
         t1 = time.perf_counter()
@@ -194,14 +246,20 @@ class Tracker:
         return ok, np.stack(img_t), img_r, boxes, tm
 
     def step(self, image: np.ndarray, stamp_ns: int, imu: np.ndarray | None = None,
-             objects: Iterable[str] | None = None, image_scale: float = 1.0
-             ) -> StepTimings:
+             objects: Iterable[str] | None = None, image_scale: float = 1.0,
+             camera_rotation: CameraRotation | None = None) -> StepTimings:
         """Track every (or the named) *tracking* object into the frame ``image``.
 
         ``imu`` is the (6, K) gravity-aligned IMU window ending at ``stamp_ns``
         (shared by all objects of the rig), or None for the visual-only model.
+        ``camera_rotation`` gives the gyro prior (see the module docstring); None
+        starts from the previous estimates.
         """
-        ok, img_t, img_r, _, tm = self.crops(image, self._active(objects), image_scale)
+        self._observe_stamp(int(stamp_ns))
+        active = self._active(objects)
+        starts = {tr.id: self.start_pose(tr, stamp_ns, camera_rotation) for tr in active}
+        ok, img_t, img_r, _, tm = self.crops(image, active, image_scale,
+                                             [starts[tr.id] for tr in active])
         if not ok:
             return tm
         t0 = time.perf_counter()
@@ -210,17 +268,20 @@ class Tracker:
         deltas = np.asarray(self.predict(img_t, img_r, imu_1), dtype=np.float64)
         t1 = time.perf_counter()
         for tr, d in zip(ok, deltas, strict=True):
-            self._update(tr, d, stamp_ns)
+            self._update(tr, d, stamp_ns, starts[tr.id])
         tm.network_s = t1 - t0
         tm.update_s = time.perf_counter() - t1
         return tm
 
-    def _update(self, tr: Track, delta: np.ndarray, stamp_ns: int) -> None:
+    def _update(self, tr: Track, delta: np.ndarray, stamp_ns: int,
+                start: np.ndarray | None = None) -> None:
+        """Apply ``delta`` to ``start`` (default the previous estimate) and judge it
+        by the loss criterion (see the module docstring)."""
         if not np.all(np.isfinite(delta)):
             self._lose(tr, "network produced a non-finite pose")
             return
-        periods = max(1.0, (int(stamp_ns) - tr.stamp_ns) * 1e-9 / self.config.frame_period_s)
-        tr.T_co = apply_relative(tr.T_co, delta)
+        periods = max(1.0, (int(stamp_ns) - tr.stamp_ns) * 1e-9 / self.period_s)
+        tr.T_co = apply_relative(tr.T_co if start is None else start, delta)
         tr.stamp_ns = int(stamp_ns)
         tr.frames += 1
         tr.last_delta = delta

@@ -211,7 +211,7 @@ class FakeRig:
 
     def __init__(self, session: zenoh.Session, rig: str = "rig0", *, fps: float = 20.0,
                  info: bool = True, yaw_rate: float = 0.0, prefix: str = "vipose",
-                 encoding: str = "rgb8") -> None:
+                 encoding: str = "rgb8", imu: bool = True) -> None:
         self.session = session
         self.rig = rig
         self.fps = fps
@@ -231,7 +231,7 @@ class FakeRig:
         self.last_frame_ns = 0
         # Set False to pause that stream (a sensor gap); the schedule runs on meanwhile.
         self.send_frames = True
-        self.send_imu = True
+        self.send_imu = imu  # imu=False: a camera-only rig from its first frame
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True, name=f"fake-{rig}")
         self._img = session.declare_publisher(camera_image_key(rig, prefix=prefix))

@@ -138,3 +138,38 @@ def test_jpeg_frames_decode_reduced_while_every_crop_allows(tmp_path, still_mode
         assert after.get("frames_dropped_decode", 0) == 0
         statuses = {m.object: m.status for m in poses.messages()[-4:]}
         assert set(statuses.values()) == {"tracking"}, statuses
+
+
+@pytest.mark.parametrize("mode", ["prior", "no_prior", "camera_only"])
+def test_gyro_prior_turns_the_pose_with_the_camera(tmp_path, still_model, mode):
+    """A rig yawing at 0.5 rad/s about its IMU's y (= the camera's y: T_cam_imu = I) and
+    a network that predicts no residual: with the gyro prior the object's orientation
+    follows the camera's measured rotation and its position stays; without it (config
+    off, or a rig that sends no IMU: the visual head alone, counted) the pose stays."""
+    from scipy.spatial.transform import Rotation
+
+    cfg = service_config(tmp_path, still_model,
+                         tracking=TrackingConfig(gyro_prior=mode != "no_prior"))
+    with running(cfg) as (svc, ep), client(ep) as s, \
+            FakeRig(s, yaw_rate=0.5, imu=mode != "camera_only") as rig:
+        poses = Collector()
+        s.declare_subscriber("vipose/rig0/objects/*/pose", poses)
+        wait_for(lambda: svc.registry.known("rig0"), 5, "rig heard")
+        t0 = rig.now()
+        ok, rep = get_one(s, init_key("rig0", "box"), init_request("box", t0,
+                                                                   catalogue="sugar_box"))
+        assert ok and rep.ok, rep
+        wait_for(lambda: len(poses.messages()) >= 8, 15, "poses")
+        first, last = poses.messages()[0], poses.messages()[-1]
+        assert last.status != "lost"
+        np.testing.assert_allclose(last.position, first.position, atol=1e-9)
+        turned = (Rotation.from_quat(last.orientation)
+                  * Rotation.from_quat(first.orientation).inv()).magnitude()
+        expected = 0.5 * (last.stamp_ns - first.stamp_ns) * 1e-9
+        c = svc.stats_snapshot().counters
+        if mode == "prior":
+            assert turned == pytest.approx(expected, rel=0.05, abs=2e-3), (turned, expected)
+            assert c.get("frames_camera_only--rig0", 0) == 0
+        else:
+            assert turned < 1e-6, turned
+            assert (c.get("frames_camera_only--rig0", 0) > 0) == (mode == "camera_only"), c

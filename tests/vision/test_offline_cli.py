@@ -65,12 +65,17 @@ def test_eval_reports_every_method(trained, rec, tmp_path, capsys):
                       str(tmp_path / "plots"), "--quiet"]) == 0
     table = capsys.readouterr().out
     assert "ADD-S AUC" in table and "constant" in table
-    res = json.loads(js.read_text())["methods"]
-    assert set(res) == {"vipose", "visual", "imu", "constant"}
-    for m in res.values():
-        for o in m["objects"].values():
-            assert {"add_auc", "adds_auc", "reinits"} <= set(o)
-        assert "fps" in m
+    assert table.index("tracking protocol") < table.index("paper protocol")  # headline first
+    protocols = json.loads(js.read_text())["protocols"]
+    assert set(protocols) == {"tracking", "paper"}
+    for protocol, res in protocols.items():
+        assert set(res) == {"vipose", "visual", "prior", "imu", "constant"}
+        for m in res.values():
+            assert m["protocol"] == protocol
+            for o in m["objects"].values():
+                assert {"add_auc", "adds_auc", "reinits", "losses"} <= set(o)
+            assert "fps" in m and "reinits_per_1000" in m["pooled"]
+        assert all(m["pooled"]["reinits"] == 0 for m in protocols["tracking"].values())
     for f in ("accuracy_add.png", "accuracy_adds.png", "contact_sheet.png"):
         assert (tmp_path / "plots" / f).stat().st_size > 1000
 

@@ -110,6 +110,19 @@ def test_deterministic_for_a_seed(models, renderer):
     assert not np.array_equal(a["label"], c["label"])
 
 
+def test_perturbation_mixture_scales_the_labels(models, renderer):
+    """A mixture of a tiny and a large scale gives labels of both sizes; a bad
+    mixture is refused."""
+    s = PairSampler(models, out_hw=HW, seed=3, renderer=renderer, max_distractors=0,
+                    perturb_mix=((0.5, 0.01), (0.5, 1.0)))
+    rot = np.degrees(np.linalg.norm(s.sample_batch(16)["label"][:, 3:], axis=1))
+    assert (rot < 1.0).sum() >= 3 and (rot > 3.0).sum() >= 3  # 0.17 deg and 17 deg typical
+    with pytest.raises(ValueError):
+        PairSampler(models, out_hw=HW, renderer=renderer, perturb_mix=((0.5, 1.0),))
+    with pytest.raises(ValueError):
+        PairSampler(models, out_hw=HW, renderer=renderer, perturb_mix=((1.0, 0.0),))
+
+
 def test_outside_the_camera_image_is_black(models, renderer):
     s = PairSampler(models, out_hw=HW, seed=0, renderer=renderer)
     img = np.full((120, 160, 3), 200, np.uint8)

@@ -1,0 +1,64 @@
+"""Suite-wide checks (every test directory).
+
+The slowest tests are printed at the end of each run with their share of the
+per-test timeout (``[tool.pytest.ini_options] timeout``), and the run fails when
+one took more than :data:`SLOW_FRACTION` of it: a test that close to its limit
+will time out on a slower CPU (an AVX2-only machine runs bfloat16 ~40x slower,
+a shared host 2x slower), so it must be made smaller before that happens.
+``VIPOSE_SLOW_FRACTION`` overrides the fraction (e.g. 1.0 to only report).
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+#: Largest share of the per-test timeout one test may take (setup + call + teardown).
+SLOW_FRACTION = float(os.environ.get("VIPOSE_SLOW_FRACTION", "0.5"))
+#: How many of the slowest tests the summary lists.
+SLOWEST_SHOWN = 15
+
+_durations: dict[str, float] = {}
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """Add up each test's setup, call and teardown time."""
+    _durations[report.nodeid] = _durations.get(report.nodeid, 0.0) + report.duration
+
+
+def slow_tests(durations: dict[str, float], timeout_s: float, fraction: float
+               ) -> list[tuple[str, float]]:
+    """The (test id, seconds) over ``fraction`` of ``timeout_s``, slowest first."""
+    limit = fraction * timeout_s
+    return sorted(((k, v) for k, v in durations.items() if v > limit), key=lambda kv: -kv[1])
+
+
+def _timeout(config: pytest.Config) -> float:
+    try:
+        return float(config.getini("timeout") or 0)
+    except (ValueError, TypeError):
+        return 0.0
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:
+    """Print the slowest tests with their share of the timeout, and the verdict."""
+    timeout = _timeout(config)
+    if not _durations or timeout <= 0:
+        return
+    tr = terminalreporter
+    tr.section(f"slowest {SLOWEST_SHOWN} tests (share of the {timeout:.0f} s per-test timeout)")
+    for nodeid, s in sorted(_durations.items(), key=lambda kv: -kv[1])[:SLOWEST_SHOWN]:
+        tr.write_line(f"{s:8.1f} s  {100 * s / timeout:5.1f} %  {nodeid}")
+    over = slow_tests(_durations, timeout, SLOW_FRACTION)
+    if over:
+        tr.write_line(f"FAILED: {len(over)} test(s) took more than {100 * SLOW_FRACTION:.0f} % "
+                      "of the per-test timeout; make them smaller (they would time out on a "
+                      "slower CPU)", red=True)
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    """Fail an otherwise green run whose slowest test is too close to the timeout."""
+    timeout = _timeout(session.config)
+    if exitstatus == 0 and timeout > 0 and slow_tests(_durations, timeout, SLOW_FRACTION):
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
