@@ -97,15 +97,21 @@ class LeadGuard:
 
     A frame more than ``lead_s`` ahead is dropped, so one forged or broken frame
     cannot move the rig's clock (and turn the camera's real frames into
-    out-of-order drops). ``confirm`` such frames in a row, each no further ahead
-    of the one before than the wall time between them allows, are a sensor clock
-    that really stepped forward: the last of them is accepted.
+    out-of-order drops). A sensor clock that really stepped forward shows as
+    frames ahead that agree with each other (each no further ahead of the one
+    before than the wall time between them allows) with no frame on the old
+    clock between them: ``confirm`` of them spanning ``confirm_s`` of wall time
+    are taken as the new clock (the last one is accepted). A live camera on the
+    old clock breaks the chain with every frame, so a forger cannot confirm one
+    while the real camera runs.
     """
 
-    def __init__(self, lead_s: float, confirm: int = 3) -> None:
+    def __init__(self, lead_s: float, confirm: int = 3, confirm_s: float = 1.0) -> None:
         self.lead_ns = int(round(lead_s * 1e9))
         self.confirm = int(confirm)
-        self._candidate: tuple[int, float, int] | None = None  # stamp, at, frames in a row
+        self.confirm_s = float(confirm_s)
+        # (last stamp, its time, frames in the chain, the chain's first time)
+        self._candidate: tuple[int, float, int, float] | None = None
 
     def check(self, stamp: int, clock_ns: int | None, now: float) -> str:
         """``ok`` (not ahead), ``ahead`` (drop it) or ``jump`` (the clock stepped:
@@ -114,15 +120,15 @@ class LeadGuard:
         if clock_ns is None or stamp - clock_ns <= self.lead_ns:
             self._candidate = None
             return "ok"
-        n = 1
+        n, first = 1, now
         if self._candidate is not None:
-            last, at, count = self._candidate
+            last, at, count, since = self._candidate
             if 0 < stamp - last <= (now - at) * 1e9 + self.lead_ns:
-                n = count + 1
-        if n >= self.confirm:
+                n, first = count + 1, since
+        if n >= self.confirm and now - first >= self.confirm_s:
             self._candidate = None
             return "jump"
-        self._candidate = (stamp, now, n)
+        self._candidate = (stamp, now, n, first)
         return "ahead"
 
 

@@ -207,7 +207,7 @@ class QueryHandlers:
             details = self._register(p.rig, p.obj, req)
         except Refused as e:
             self.stats.inc("inits_refused", rig=p.rig)
-            log.warning("init %s refused: %s", key, e)
+            _rl.warning("init-refused", "init %s refused: %s", _short(key), _short(e, 500))
             query.reply(key, reply_payload(False, str(e)))
             return
         query.reply(key, reply_payload(True, **details))
@@ -323,7 +323,7 @@ class QueryHandlers:
         try:
             self._check_pose(T, entry.mesh)
         except Refused as e:
-            log.warning("reset %s refused: %s", key, e)
+            _rl.warning("reset-refused", "reset %s refused: %s", _short(key), _short(e, 500))
             query.reply(key, reply_payload(False, str(e)))
             return
         state = self.registry.get(p.rig)

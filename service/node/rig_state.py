@@ -34,6 +34,7 @@ from vipose.protocol.messages import CameraImage, CameraInfo
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.imu_window import ImuBuffer
 
+from .budgets import LeadGuard, sensor_clock_ns
 from .catalogue import LoadedMesh
 from .config import TrackingConfig
 from .model_cache import LoadedNet
@@ -48,10 +49,12 @@ class Frame:
     Attributes:
         msg: the decoded ``CameraImage`` message (image bytes still encoded).
         received: ``time.perf_counter()`` when the callback got it, seconds.
+        clock_step: the frame confirmed a forward step of the rig's sensor clock.
     """
 
     msg: CameraImage
     received: float
+    clock_step: bool = False  # a confirmed forward step of the sensor clock (LeadGuard)
 
 
 class FrameSlot:
@@ -282,8 +285,15 @@ class RigState:
         self.imu_heard: float | None = None  # time.monotonic() of the last IMU batch taken
         self.heard = False  # any message (image, info, IMU) received from this rig
         self.last_heard = time.monotonic()  # when the last message was (or it was made)
+        self.lead = LeadGuard(cfg.max_frame_lead_s)  # frames stamped ahead (callback's)
         self.released = False  # dropped from the registry (idle): a new state replaces it
         self.frames_without_info = 0
+
+    def clock_ns(self, now: float) -> int | None:
+        """The rig's sensor clock at monotonic ``now`` (call under :attr:`lock`): its
+        newest IMU sample or last processed frame carried forward (None: neither)."""
+        return sensor_clock_ns([(self.imu.newest_ns, self.imu_heard),
+                                (self.last_stamp, self.last_frame)], now)
 
     def set_camera_info(self, info: CameraInfo, intr: Intrinsics) -> bool:
         """Store new intrinsics (call under :attr:`lock`); True if they changed."""

@@ -51,7 +51,7 @@ from vipose.service.vision.tracker import (
     frame_decode_reduction,
 )
 
-from .budgets import LeadGuard, pose_problem, sensor_clock_ns
+from .budgets import pose_problem
 from .config import ServiceConfig
 from .heap import settle
 from .logs import RateLimitedLog
@@ -112,7 +112,6 @@ class RigWorker(threading.Thread):
         self._applied: dict[str, int] = {}  # obj -> generation the tracker was set up from
         self._info_seq = -1
         self._warmed: set[str] = set()  # render keys and net paths already used once
-        self._lead = LeadGuard(config.tracking.max_frame_lead_s)
 
     # ------------------------------------------------------------------ loop
 
@@ -218,8 +217,6 @@ class RigWorker(threading.Thread):
         with self.rig.lock:
             info, intr, info_seq = self.rig.info, self.rig.intr, self.rig.info_seq
             last_stamp = self.rig.last_stamp
-            clock = sensor_clock_ns([(self.rig.imu.newest_ns, self.rig.imu_heard),
-                                     (last_stamp, self.rig.last_frame)], time.monotonic())
             snaps = [_Snap(e, e.generation, e.net, e.T_co.copy(), e.stamp_ns, e.state,
                            e.confidence, e.restored) for e in self.rig.objects.values()]
             imu_st, imu_six = self.rig.imu.stamps_ns, self.rig.imu.samples
@@ -252,17 +249,8 @@ class RigWorker(threading.Thread):
                             "frame %d (out of order or duplicated)", rig_id, stamp, last_stamp)
                 return
             clock_reset = True
-        else:
-            verdict = self._lead.check(stamp, clock, time.monotonic())
-            if verdict == "ahead":
-                drop_frame(self.stats, rig_id, "ahead")
-                _rl.warning(f"ahead-{rig_id}",
-                            "rig %s: frame %d dropped: stamped %.3f s ahead of the rig's "
-                            "clock (its newest IMU sample or last frame); the rig's clock "
-                            "is not moved. Camera and IMU must share one clock", rig_id,
-                            stamp, (stamp - clock) / 1e9)
-                return
-            clock_reset = verdict == "jump"
+        elif frame.clock_step:  # frames stamped ahead were checked by the callback
+            clock_reset = True
         # Decoded (with nothing to track, its header was checked by the callback)
         # before the frame may move the rig's clock: a garbage frame stamped ahead
         # must not turn the camera's real frames into out_of_order drops.

@@ -466,6 +466,17 @@ class Service:
                 state.heard = True
                 state.last_heard = time.monotonic()
                 has_info = state.info is not None
+                clock = state.clock_ns(time.monotonic())
+                verdict = state.lead.check(int(msg.stamp_ns), clock, time.monotonic())
+            if verdict == "ahead":
+                # Here, not in the worker: a flood of them never pushes the camera's
+                # real frames out of the slot, nor moves the rig's clock.
+                drop_frame(self.stats, rig, "ahead")
+                _rl.warning(self._log_key("ahead", rig), "rig %s: frame %d dropped: stamped "
+                            "%.3f s ahead of the rig's clock (its newest IMU sample or last "
+                            "frame); the clock is not moved. Camera and IMU must share one "
+                            "clock", rig, msg.stamp_ns, (msg.stamp_ns - (clock or 0)) / 1e9)
+                return
             if not has_info:
                 # Dropped here, not in the worker: no thread (and no GL context) for a
                 # rig whose frames cannot be used yet.
@@ -476,7 +487,7 @@ class Service:
                             "frames", rig,
                             camera_info_key(rig, prefix=self.prefix))
                 return
-            if state.slot.put(Frame(msg, t)):
+            if state.slot.put(Frame(msg, t, clock_step=verdict == "jump")):
                 drop_frame(self.stats, rig, "stale")
             self._ensure_worker(state)
         except Exception:  # a bug here must not reach Zenoh's thread

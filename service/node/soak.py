@@ -43,6 +43,9 @@ PASS/FAIL line per target:
 
 Exit code 0: every target passed; 1: one failed; 2: bad arguments. Not a test:
 the figures depend on the machine and its load.
+
+``vipose-soak --hostile [--cases-per-phase N ...]``: hostile peers instead
+(:mod:`vipose.service.node.hostile`).
 """
 
 from __future__ import annotations
@@ -683,7 +686,12 @@ def _format(res: dict[str, Any]) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of ``vipose-soak``."""
+    """Entry point of ``vipose-soak`` (``--hostile``: :mod:`.hostile` instead)."""
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    if "--hostile" in args_in:
+        from .hostile import main as hostile_main
+
+        return hostile_main([a for a in args_in if a != "--hostile"])
     p = argparse.ArgumentParser(prog="vipose-soak", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--minutes", type=float, default=10.0,

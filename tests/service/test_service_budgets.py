@@ -114,19 +114,25 @@ def test_pose_problem():
 
 
 def test_lead_guard_drops_one_frame_ahead_and_follows_a_real_step():
-    g = LeadGuard(lead_s=0.5, confirm=3)
+    g = LeadGuard(lead_s=0.5, confirm=3, confirm_s=1.0)
     s = 1_000_000_000  # 1 s, ns
     assert g.check(10 * s, None, now=0.0) == "ok"  # no reference yet
     assert g.check(10 * s + s // 2, 10 * s, now=0.0) == "ok"  # exactly 0.5 s ahead
     assert g.check(12 * s, 10 * s, now=0.0) == "ahead"  # 2 s ahead: dropped
     assert g.check(10 * s + 40_000_000, 10 * s, now=0.04) == "ok"  # the real next frame
-    # a clock that stepped 2 s: three frames in a row, 50 ms apart in both clocks
+    # a clock that stepped 2 s: frames 0.5 s apart in both clocks, no old-clock frame
+    # between; taken once the chain spans confirm_s (1 s) with at least 3 frames
     assert g.check(12 * s, 10 * s, now=1.0) == "ahead"
-    assert g.check(12 * s + 50_000_000, 10 * s, now=1.05) == "ahead"
-    assert g.check(12 * s + 100_000_000, 10 * s, now=1.10) == "jump"
+    assert g.check(12 * s + s // 2, 10 * s, now=1.5) == "ahead"
+    assert g.check(13 * s, 10 * s, now=2.0) == "jump"
+    # a forger's consistent clock, interleaved with the live camera's frames: never
+    for i in range(20):
+        t = 3.0 + i * 0.04
+        assert g.check(14 * s + int(i * 0.04 * s), 10 * s, now=t) == "ahead"
+        assert g.check(10 * s, 10 * s, now=t) == "ok"  # (the real frame resets the chain)
     # forged frames that disagree with each other (2 s, then 9 s ahead) never confirm
-    for i in range(6):
-        assert g.check((12 if i % 2 else 19) * s, 10 * s, now=2.0 + i / 100) == "ahead"
+    for i in range(60):
+        assert g.check((12 if i % 2 else 19) * s, 10 * s, now=5.0 + i / 20) == "ahead"
 
 
 def test_implausible_imu_rows():

@@ -41,6 +41,7 @@ from vipose.protocol.keys import (
 )
 from vipose.protocol.messages import CameraImage, ErrorReply, ImuBatch, InitRequest, ServiceStats
 from vipose.service.node.config import LimitsConfig
+from vipose.service.node.hostile import PHASES, run_hostile
 from vipose.service.node.service import Service
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(120)]
@@ -247,3 +248,22 @@ def test_implausible_imu_poses_and_meshes_are_refused(env):
     state = env.svc.registry.get(LEGIT)
     with state.lock:
         assert set(state.objects) == {OBJ}
+
+
+def test_zz_bounded_hostile_run(env):
+    """Every phase of vipose-soak --hostile, 40 cases each (320 in all), while
+    rig 'legit2' (25 Hz) and 'legit' track: no internal reply, the stats decode,
+    both rigs got poses in every phase, and the attacks were counted."""
+    before = {k: env.counter(k) for k in ("frames_dropped_ahead", "imu_samples_implausible",
+                                          "frames_dropped_too_large", "camera_info_errors")}
+    n = env.processed()
+    res = run_hostile(env.svc, env.s, cases_per_phase=40, legit="legit2")
+    assert res.internal_replies == 0 and "error:internal" not in res.answers
+    assert res.stats_decodes and res.stats_counters < 2000
+    assert set(res.phases) == set(PHASES) and sum(res.cases.values()) == 40 * len(PHASES)
+    for phase, fig in res.phases.items():
+        assert fig["legit_pose_hz"] > 0, (phase, fig)
+    for name, value in before.items():
+        assert env.counter(name) > value, name
+    assert env.processed() > n
+    still_tracked(env)

@@ -1,0 +1,378 @@
+"""``vipose-soak --hostile``: hostile peers against a service while a legitimate rig tracks.
+
+A service runs in this process (its counters and memory read directly) with a
+legitimate rig (``legit``: 25 Hz JPEG frames, 200 Hz IMU, one object) fed by a
+thread over Zenoh on loopback; an attacker session then sends phases of hostile
+cases (:data:`PHASES`): random bytes and mutated messages on every sensor key,
+the legitimate rig's included; bomb frames, camera infos and meshes; frames
+stamped ahead on the legitimate key; a churn of bogus rig ids; implausible IMU;
+bad queries on concrete and wildcard keys; a burst of inits.
+
+Reported per phase: cases sent by kind, query answers (error reply by code,
+refused reply, ok, silence), resident memory (``VmRSS``) at its end, the
+legitimate rig's poses per second during it, and at the end whether the
+service's ``ServiceStats`` still decodes with the project's codec. Targets
+(``--min-pose-hz``, ``--max-rss-mb``): the legitimate rig keeps its rate through
+every phase, memory stays inside the budget, no ``internal`` reply. The suite
+runs a short version (``tests/service/test_service_hostile.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from vipose.protocol.cli_args import add_json_option, write_json
+
+__all__ = ["PHASES", "HostileResult", "main", "mutate", "run_hostile"]
+
+PHASES = ("random", "mutated", "bombs", "ahead", "churn", "imu", "queries", "inits")
+LEGIT, OBJ = "legit", "sugar_box"
+W, H, FPS = 160, 120, 25.0
+
+
+def mutate(doc: dict, rng: np.random.Generator, n_fields: int = 1) -> dict:
+    """A copy of a message's wire map with ``n_fields`` fields replaced by hostile
+    values (wrong types, huge / negative / NaN numbers, long strings, nesting)."""
+    out = dict(doc)
+    values: list[Any] = [None, -1, 2**63, 2**64 - 1, float("nan"), float("inf"), 1e300, "",
+                         "x" * 5000, b"", b"\xff" * 64, [1, 2, 3], {"a": 1}, True, 0,
+                         {"dtype": "<f8", "shape": [10**9, 3], "data": b""}]
+    for key in rng.choice(sorted(out), size=min(n_fields, len(out)), replace=False):
+        out[str(key)] = values[int(rng.integers(len(values)))]
+    return out
+
+
+@dataclass
+class HostileResult:
+    """What one hostile run saw (see the module docstring)."""
+
+    phases: dict[str, dict[str, Any]] = field(default_factory=dict)
+    answers: Counter = field(default_factory=Counter)
+    cases: Counter = field(default_factory=Counter)
+    stats_decodes: bool = False
+    stats_counters: int = 0
+    internal_replies: int = 0
+
+    def figures(self) -> dict[str, Any]:
+        """Everything as plain JSON values."""
+        return {"phases": self.phases, "answers": dict(self.answers), "cases": dict(self.cases),
+                "total_cases": sum(self.cases.values()), "stats_decodes": self.stats_decodes,
+                "stats_counters": self.stats_counters,
+                "internal_replies": self.internal_replies}
+
+
+class _LegitRig:
+    """The legitimate rig: camera info every second, 200 Hz IMU in batches of 4,
+    JPEG frames of a fixed random texture at 25 Hz, stamps on the monotonic clock."""
+
+    def __init__(self, session: Any, rig: str = LEGIT) -> None:
+        import cv2
+
+        from vipose.protocol import codec
+        from vipose.protocol.keys import camera_image_key, camera_info_key, imu_key
+        from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch
+
+        self._codec, self._image_cls, self._imu_cls = codec, CameraImage, ImuBatch
+        tex = np.random.default_rng(1).integers(0, 255, (H, W, 3), dtype=np.uint8)
+        self.jpeg = cv2.imencode(".jpg", tex)[1].tobytes()
+        K = np.array([[150.0, 0, (W - 1) / 2], [0, 150.0, (H - 1) / 2], [0, 0, 1]])
+        self.info = codec.encode(CameraInfo(stamp_ns=0, frame_id="cam", width=W, height=H,
+                                            K=K, distortion_model="none", D=np.zeros(0),
+                                            T_cam_imu=np.eye(4)))
+        self.session = session
+        self.rig = rig
+        self.keys = (camera_image_key(rig), imu_key(rig), camera_info_key(rig))
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True, name="legit-rig")
+
+    def frame(self, stamp: int) -> bytes:
+        return self._codec.encode(self._image_cls(stamp_ns=stamp, frame_id="cam",
+                                                  encoding="jpeg", width=W, height=H,
+                                                  data=self.jpeg))
+
+    def imu(self, stamps: np.ndarray) -> bytes:
+        n = len(stamps)
+        return self._codec.encode(self._imu_cls(
+            frame_id="imu", stamp_ns=stamps, accel=np.tile([0.0, -9.81, 0.0], (n, 1)),
+            gyro=np.zeros((n, 3)), orientation=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))))
+
+    def _run(self) -> None:
+        img, imu, info = self.keys
+        next_imu = next_frame = next_info = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_info:
+                self.session.put(info, self.info)
+                next_info = now + 1.0
+            if now >= next_imu:
+                t = time.monotonic_ns()
+                self.session.put(imu, self.imu(t - np.arange(3, -1, -1, dtype=np.int64)
+                                               * 5_000_000))
+                next_imu += 0.02
+            if now >= next_frame:
+                self.session.put(img, self.frame(time.monotonic_ns()))
+                next_frame += 1.0 / FPS
+            self._stop.wait(max(0.0, min(next_imu, next_frame) - time.monotonic()))
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2)
+
+
+Case = tuple[str, str, bytes, bool]  # kind, key (selector), payload, is a query
+
+
+def _cases(phase: str, n: int, rng: np.random.Generator, rig: _LegitRig) -> Iterator[Case]:
+    """``n`` hostile cases of ``phase`` (see :data:`PHASES`)."""
+    from vipose.protocol import codec
+    from vipose.protocol.keys import (
+        camera_image_key,
+        camera_info_key,
+        imu_key,
+        init_key,
+        pose_key,
+        reset_key,
+    )
+    from vipose.protocol.messages import InitRequest, ResetRequest
+
+    now = time.monotonic_ns
+    img_doc = msgpack.unpackb(rig.frame(now()), raw=False)
+    imu_doc = msgpack.unpackb(rig.imu(np.array([now()], np.int64)), raw=False)
+    info_doc = msgpack.unpackb(rig.info, raw=False)
+    pose0 = (np.array([0.0, 0.0, 0.5]), np.array([0.0, 0.0, 0.0, 1.0]))
+    init = InitRequest(object=OBJ, stamp_ns=1, position=pose0[0], orientation=pose0[1],
+                       catalogue=OBJ)
+    init_doc = msgpack.unpackb(codec.encode(init), raw=False)
+    reset_doc = msgpack.unpackb(codec.encode(ResetRequest(
+        object=OBJ, stamp_ns=1, position=pose0[0], orientation=pose0[1])), raw=False)
+    stream_keys = (camera_image_key, imu_key, camera_info_key)
+    docs = (img_doc, imu_doc, info_doc)
+    legit = rig.rig
+    for i in range(n):
+        target = legit if i % 2 else f"h{int(rng.integers(50))}"
+        if phase == "random":
+            k = int(rng.integers(3))
+            yield ("random bytes", stream_keys[k](target),
+                   rng.bytes(int(rng.integers(0, 2000))), False)
+        elif phase == "mutated":
+            k = int(rng.integers(3))
+            doc = mutate(docs[k], rng, int(rng.integers(1, 4)))
+            yield ("mutated " + ("image", "imu", "info")[k], stream_keys[k](target),
+                   msgpack.packb(doc, use_bin_type=True), False)
+        elif phase == "bombs":
+            j = i % 4
+            if j == 0:
+                yield ("comment bomb frame", camera_image_key(legit), codec.encode(
+                    rig._image_cls(stamp_ns=now() + 2 * 10**9, frame_id="cam", encoding="jpeg",
+                                   width=W, height=H,
+                                   data=b"\xff\xd8" + b"\xff\xfe\x00\x02" * (1 << 18))), False)
+            elif j == 1:
+                doc = dict(info_doc, width=30000, height=30000)
+                yield ("30000x30000 camera info", camera_info_key(f"bomb{i}"),
+                       msgpack.packb(doc, use_bin_type=True), False)
+            elif j == 2:
+                obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\n" + b"f 1 2 3\n" * 600_000
+                req = InitRequest(object=f"big{i}", stamp_ns=1, position=pose0[0],
+                                  orientation=pose0[1], mesh_bytes=obj, mesh_format="obj")
+                yield ("600k-face OBJ init", init_key(legit, f"big{i}"), codec.encode(req), True)
+            else:
+                doc = dict(img_doc, width=30000, height=30000)
+                yield ("frame claiming 30000x30000", camera_image_key(legit),
+                       msgpack.packb(doc, use_bin_type=True), False)
+        elif phase == "ahead":
+            yield ("legit frame stamped 2 s ahead", camera_image_key(legit),
+                   rig.frame(now() + int(rng.integers(1, 5)) * 10**9), False)
+        elif phase == "churn":
+            yield ("bogus rig id churn", camera_info_key(f"churn{i}"), rig.info, False)
+        elif phase == "imu":
+            doc = dict(imu_doc)
+            bad = np.array([[0.0, 1e30, 0.0]]) if i % 2 else np.array([[1e6, 0.0, 0.0]])
+            doc["accel" if i % 2 else "gyro"] = {"dtype": "<f8", "shape": [1, 3],
+                                                 "data": bad.tobytes()}
+            yield ("implausible IMU", imu_key(target), msgpack.packb(doc, use_bin_type=True),
+                   False)
+        elif phase == "queries":
+            at = ("9" * 5000, "1" * 20, "-1", "", "1e9", "9223372036854775807")[i % 6]
+            j = i % 5
+            if j == 0:
+                yield ("pose ?at= concrete", f"{pose_key(legit, OBJ)}?at={at}", b"", True)
+            elif j == 1:
+                yield ("pose ?at= wildcard", f"vipose/*/objects/*/pose?at={at}", b"", True)
+            elif j == 2:
+                yield ("init random bytes", init_key(legit, OBJ),
+                       rng.bytes(int(rng.integers(1, 500))), True)
+            elif j == 3:
+                yield ("reset mutated", reset_key(legit, OBJ), msgpack.packb(
+                    mutate(reset_doc, rng, 2), use_bin_type=True), True)
+            else:
+                yield ("init mutated", init_key(legit, OBJ), msgpack.packb(
+                    mutate(init_doc, rng, 2), use_bin_type=True), True)
+        elif phase == "inits":
+            req = InitRequest(object=f"x{i}", stamp_ns=1, position=pose0[0],
+                              orientation=pose0[1], catalogue=OBJ)
+            yield ("init burst on a bogus rig", init_key(f"nobody{i % 7}", f"x{i}"),
+                   codec.encode(req), True)
+
+
+def _answer(session: Any, selector: str, payload: bytes) -> str:
+    """One query's outcome: ``error:<code>``, ``refused``, ``ok`` or ``silence``."""
+    from vipose.protocol import codec
+    from vipose.protocol.messages import ErrorReply, Reply
+
+    kw = {"payload": payload} if payload else {}
+    outcome = "silence"
+    for rep in session.get(selector, timeout=5.0, **kw):
+        if rep.ok is None:
+            outcome = "error:" + codec.decode(rep.err.payload.to_bytes(), ErrorReply).code
+        else:
+            msg = codec.decode(rep.ok.payload.to_bytes())
+            outcome = "refused" if isinstance(msg, Reply) and not msg.ok else \
+                outcome if outcome.startswith("error") else "ok"
+    return outcome
+
+
+def run_hostile(svc: Any, session: Any, *, cases_per_phase: int = 200,
+                phases: Sequence[str] = PHASES, seed: int = 0, legit: str = LEGIT,
+                rss_mb: Callable[[], float] | None = None,
+                progress: Callable[[str], None] | None = None) -> HostileResult:
+    """Send the phases' cases through ``session`` (linked to ``svc``, a started
+    :class:`~vipose.service.node.service.Service` in this process) while a
+    legitimate rig tracks, and report (see the module docstring)."""
+    from vipose.protocol import codec
+    from vipose.protocol.keys import init_key, stats_key
+    from vipose.protocol.messages import InitRequest, ServiceStats
+
+    if rss_mb is None:
+        from .soak import _rss_mb as rss_mb
+    rng = np.random.default_rng(seed)
+    res = HostileResult()
+    rig = _LegitRig(session, legit)
+    rig.start()
+    poses: list[float] = []
+    sub = session.declare_subscriber(f"vipose/{legit}/objects/*/pose",
+                                     lambda _s: poses.append(time.monotonic()))
+    try:
+        deadline = time.monotonic() + 10
+        while not svc.registry.known(legit):
+            if time.monotonic() > deadline:
+                raise RuntimeError("the legitimate rig was not heard within 10 s")
+            time.sleep(0.05)
+        req = InitRequest(object=OBJ, stamp_ns=time.monotonic_ns(),
+                          position=np.array([0.0, 0.0, 0.5]),
+                          orientation=np.array([0.0, 0.0, 0.0, 1.0]), catalogue=OBJ)
+        if _answer(session, init_key(legit, OBJ), codec.encode(req)) != "ok":
+            raise RuntimeError("the legitimate rig's init was refused")
+        time.sleep(1.0)
+        for phase in phases:
+            t0 = time.monotonic()
+            n0 = len(poses)
+            kinds: Counter = Counter()
+            answers: Counter = Counter()
+            for kind, key, payload, query in _cases(phase, cases_per_phase, rng, rig):
+                kinds[kind] += 1
+                if query:
+                    a = _answer(session, key, payload)
+                    answers[a] += 1
+                    res.internal_replies += a == "error:internal"
+                else:
+                    session.put(key, payload)
+                    if phase == "bombs":
+                        time.sleep(0.01)  # a bomb per 10 ms at most: a flood is "random"
+            time.sleep(0.5)  # the last cases handled
+            dt = time.monotonic() - t0
+            rate = (len(poses) - n0) / dt if dt > 0 else 0.0
+            res.phases[phase] = {"cases": dict(kinds), "answers": dict(answers),
+                                 "seconds": round(dt, 2), "legit_pose_hz": round(rate, 1),
+                                 "rss_mb": round(rss_mb(), 1)}
+            res.cases.update(kinds)
+            res.answers.update(answers)
+            if progress:
+                progress(f"{phase}: {sum(kinds.values())} cases in {dt:.1f} s, legit "
+                         f"{rate:.1f} poses/s, RSS {rss_mb():.0f} MB, answers {dict(answers)}")
+        for rep in session.get(stats_key(svc.instance), timeout=5.0):
+            if rep.ok is not None:
+                stats = codec.decode(rep.ok.payload.to_bytes(), ServiceStats)
+                res.stats_decodes = True
+                res.stats_counters = len(stats.counters)
+    finally:
+        sub.undeclare()
+        rig.stop()
+    return res
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``vipose-soak --hostile``: exit 0 when every target holds, 1 otherwise."""
+    p = argparse.ArgumentParser(prog="vipose-soak --hostile", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cases-per-phase", type=int, default=2500,
+                   help="hostile cases per phase (default 2500: 20,000 in all)")
+    p.add_argument("--phases", default=",".join(PHASES), help="comma-separated subset")
+    p.add_argument("--min-pose-hz", type=float, default=20.0,
+                   help="legitimate rig's pose rate target in every phase (default 20)")
+    p.add_argument("--max-rss-mb", type=float, default=2500.0,
+                   help="resident memory budget of this process (default 2500 MB)")
+    p.add_argument("--model", help="network checkpoint (default: the shipped weights)")
+    p.add_argument("--seed", type=int, default=0)
+    add_json_option(p, "every figure")
+    args = p.parse_args(argv)
+    phases = [x for x in args.phases.split(",") if x]
+    if args.cases_per_phase < 1 or not set(phases) <= set(PHASES):
+        p.error(f"--cases-per-phase >= 1; --phases from {','.join(PHASES)}")
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    from .bench import _free_port
+    from .config import LimitsConfig, ModelsConfig, ServiceConfig
+    from .service import Service
+
+    with tempfile.TemporaryDirectory(prefix="vipose-hostile-") as tmp:
+        cfg = ServiceConfig(instance="hostile", state_dir=str(Path(tmp) / "state"),
+                            models=ModelsConfig(default=args.model),
+                            limits=LimitsConfig(rig_release_s=2.0))
+        ep = f"tcp/127.0.0.1:{_free_port()}"
+        import zenoh
+
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("connect/endpoints", f'["{ep}"]')
+        with Service(cfg, listen=[ep]) as svc:
+            session = zenoh.open(conf)
+            try:
+                res = run_hostile(svc, session, cases_per_phase=args.cases_per_phase,
+                                  phases=phases, seed=args.seed,
+                                  progress=lambda line: print(line, flush=True))
+            finally:
+                session.close()
+    fig = res.figures()
+    worst = min(ph["legit_pose_hz"] for ph in res.phases.values())
+    peak = max(ph["rss_mb"] for ph in res.phases.values())
+    targets = {"legit pose rate in every phase >= min": worst >= args.min_pose_hz,
+               "resident memory <= budget": peak <= args.max_rss_mb,
+               "no internal reply": res.internal_replies == 0,
+               "ServiceStats decodes": res.stats_decodes}
+    for what, ok in targets.items():
+        print(f"{'PASS' if ok else 'FAIL'}  {what}", flush=True)
+    print(f"{fig['total_cases']} cases; worst legit rate {worst:.1f} poses/s; peak RSS "
+          f"{peak:.0f} MB; stats {res.stats_counters} counters", flush=True)
+    write_json({**fig, "targets": targets, "min_pose_hz": args.min_pose_hz,
+                "max_rss_mb": args.max_rss_mb}, args.json, indent=1)
+    return 0 if all(targets.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
