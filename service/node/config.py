@@ -169,6 +169,10 @@ class LimitsConfig:
         max_distance_m: largest plausible object distance from the camera, metres
             (init / reset poses beyond it are refused; a track that leaves it is lost).
         max_mesh_extent_m: largest plausible side of a mesh's bounding box, metres.
+        reinit_tracking: an init may replace an object that is tracking (its mesh and
+            pose: anyone reaching the service can take the object over); false: only
+            a lost or stale object is re-initialised, a tracking one must be removed
+            first (or reset).
     """
 
     max_payload_bytes: int = 64 * 1024 * 1024
@@ -189,6 +193,7 @@ class LimitsConfig:
     max_accel_m_s2: float = 160.0
     max_distance_m: float = 100.0
     max_mesh_extent_m: float = 10.0
+    reinit_tracking: bool = True
 
 
 @dataclass(frozen=True)
@@ -620,6 +625,7 @@ max_gyro_rad_s = 35.0          # plausible IMU per axis (2000 deg/s); beyond: dr
 max_accel_m_s2 = 160.0         # (16 g)
 max_distance_m = 100.0         # plausible object distance (init / reset / tracked poses)
 max_mesh_extent_m = 10.0       # plausible mesh bounding-box side
+reinit_tracking = true         # an init may replace a tracking object (false: remove it first)
 
 [tracking]
 imu_window = 200           # K samples per IMU window (the paper's 1 s at 200 Hz)

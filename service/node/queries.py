@@ -246,6 +246,7 @@ class QueryHandlers:
                 f"already (rigs without objects are released after limits.rig_release_s="
                 f"{lim.rig_release_s:g} s without a message: retry then, or give the rig to "
                 "another instance)")
+        self._check_reinit(rig, obj)
         if not self.registry.known(rig):
             raise Refused(
                 f"unknown rig {rig!r}: nothing received from it yet (camera info, images or IMU "
@@ -302,6 +303,23 @@ class QueryHandlers:
         return {"replaced": old is not None, "mesh_faces": mesh.model.n_faces,
                 "mesh_sha256": mesh.sha256, "model": net.preset, "mesh_persisted": persisted,
                 "catalogue": mesh.catalogue}
+
+    def _check_reinit(self, rig: str, obj: str) -> None:
+        """With ``limits.reinit_tracking`` false, refuse an init that would replace an
+        object that is tracking (before any mesh is loaded)."""
+        if self.config.limits.reinit_tracking:
+            return
+        state = self.registry.get(rig)
+        if state is None:
+            return
+        with state.lock:
+            old = state.objects.get(obj)
+            status = None if old is None else old.reported_status(
+                time.monotonic(), self.config.tracking.stale_after_s)
+        if status == "tracking":
+            raise Refused(f"object {obj!r} on rig {rig!r} is tracking and "
+                          "limits.reinit_tracking is false: remove it first (or reset it) "
+                          "to re-initialise it")
 
     def _save_mesh(self, mesh: LoadedMesh) -> None:
         """Persist an inline mesh within the state quota; over it, the files no

@@ -37,9 +37,17 @@ from vipose.protocol.keys import (
     imu_key,
     init_key,
     pose_key,
+    remove_key,
     stats_key,
 )
-from vipose.protocol.messages import CameraImage, ErrorReply, ImuBatch, InitRequest, ServiceStats
+from vipose.protocol.messages import (
+    CameraImage,
+    ErrorReply,
+    ImuBatch,
+    InitRequest,
+    RemoveRequest,
+    ServiceStats,
+)
 from vipose.service.node.config import LimitsConfig
 from vipose.service.node.hostile import PHASES, run_hostile
 from vipose.service.node.service import Service
@@ -248,6 +256,29 @@ def test_implausible_imu_poses_and_meshes_are_refused(env):
     state = env.svc.registry.get(LEGIT)
     with state.lock:
         assert set(state.objects) == {OBJ}
+
+
+def test_reinit_of_a_tracking_object_only_when_allowed(tmp_path, still_model):
+    """limits.reinit_tracking = false: an init with another mesh on a tracking object
+    is refused (the object keeps its mesh and tracks on); after a remove it is taken."""
+    cfg = service_config(tmp_path, still_model, limits=LimitsConfig(reinit_tracking=False))
+    with running(cfg) as (svc, ep), client(ep) as s, FakeRig(s, "r", fps=20) as rig:
+        wait_for(lambda: svc.registry.known("r"), 5, "rig heard")
+        [(ok, rep)] = get(s, init_key("r", "box"), init_request("box", rig.now(),
+                                                                catalogue="sugar_box"))
+        assert ok and rep.ok, rep
+        wait_for(lambda: svc.stats.counter("frames_processed--r") >= 3, 20, "tracking")
+        sha = rep.details["mesh_sha256"]
+        [(ok, rep)] = get(s, init_key("r", "box"), init_request("box", rig.now(),
+                                                                catalogue="cracker_box"))
+        assert ok and not rep.ok and "reinit_tracking" in rep.error, rep
+        with svc.registry.get("r").lock:
+            assert svc.registry.get("r").objects["box"].mesh.sha256 == sha
+        [(ok, rep)] = get(s, remove_key("r", "box"), RemoveRequest(object="box"))
+        assert ok and rep.ok, rep
+        [(ok, rep)] = get(s, init_key("r", "box"), init_request("box", rig.now(),
+                                                                catalogue="cracker_box"))
+        assert ok and rep.ok, rep
 
 
 def test_zz_bounded_hostile_run(env):
