@@ -56,6 +56,8 @@ from vipose.protocol import (
     codec,
 )
 from vipose.protocol.keys import (
+    KeyKind,
+    attachment_instance,
     init_key,
     objects_key,
     parse_key,
@@ -168,6 +170,13 @@ class PoseWatch:
     (``queue_size``). When the consumer falls behind, the *oldest* queued pose is
     dropped so the newest always gets through (latest wins); ``dropped`` counts
     them. Undecodable samples are counted in ``decode_errors`` and skipped.
+    With ``require_service``, only samples whose attachment names a live service
+    instance (one whose liveliness token ``<prefix>/@service/<instance>`` is up)
+    are taken; the others are counted in ``untrusted`` and skipped. That stops
+    samples from other peers that do not claim to be the service (a replayed
+    recording, a test tool, a naive forger); Zenoh does not authenticate the
+    attachment, so only access control stops a peer that copies it
+    (docs/security.md).
     With a callback, poses are handed to it on Zenoh's thread: keep it short
     (no blocking, no Zenoh calls); its exceptions are logged and counted in
     ``callback_errors``.
@@ -178,6 +187,7 @@ class PoseWatch:
         dropped: poses dropped because the queue was full.
         decode_errors: samples that were not valid ObjectPose payloads.
         callback_errors: exceptions raised by the callback.
+        untrusted: samples refused by ``require_service``.
     """
 
     def __init__(
@@ -187,6 +197,7 @@ class PoseWatch:
         prefix: str,
         callback: Callable[[ObjectPose], Any] | None,
         queue_size: int,
+        require_service: bool = False,
     ) -> None:
         if queue_size < 1:
             raise ValueError("queue_size must be >= 1")
@@ -200,7 +211,27 @@ class PoseWatch:
         self.dropped = 0
         self.decode_errors = 0
         self.callback_errors = 0
+        self.untrusted = 0
+        self._live: set[str] | None = None
+        self._tokens = None
+        if require_service:
+            self._live = set()
+            # history: the tokens already up are delivered first, then changes
+            self._tokens = session.liveliness().declare_subscriber(
+                f"{prefix}/@service/*", self._on_token, history=True)
         self._sub = session.declare_subscriber(key, self._on_sample)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        try:
+            parsed = parse_key(str(sample.key_expr), prefix=self._prefix)
+        except ProtocolError:
+            return
+        if parsed.kind is not KeyKind.SERVICE or self._live is None:
+            return
+        if sample.kind == zenoh.SampleKind.PUT:
+            self._live.add(str(parsed.instance))
+        else:
+            self._live.discard(str(parsed.instance))
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if sample.kind != zenoh.SampleKind.PUT:
@@ -215,6 +246,13 @@ class PoseWatch:
             self.decode_errors += 1
             log.debug("dropped a bad pose sample on %s: %s", sample.key_expr, exc)
             return
+        if self._live is not None:
+            att = sample.attachment
+            if attachment_instance(att.to_bytes() if att is not None else None) \
+                    not in self._live:
+                self.untrusted += 1
+                log.debug("dropped a pose on %s not from a live service", sample.key_expr)
+                return
         self.received += 1
         if self._callback is not None:
             try:
@@ -258,10 +296,12 @@ class PoseWatch:
                 return
             self._closed = True
             self._cond.notify_all()
-        try:
-            self._sub.undeclare()
-        except Exception:  # session already closed
-            pass
+        for declared in (self._sub, self._tokens):
+            try:
+                if declared is not None:
+                    declared.undeclare()
+            except Exception:  # session already closed
+                pass
 
     @property
     def closed(self) -> bool:
@@ -494,17 +534,20 @@ class PoseClient:
         callback: Callable[[ObjectPose], Any] | None = None,
         *,
         queue_size: int = 16,
+        require_service: bool = False,
     ) -> PoseWatch:
         """Subscribe to the pose stream of ``obj`` on ``rig`` (None: every object of
         the rig). Returns a :class:`PoseWatch`: iterate it, or pass ``callback``.
-        Close it (or use ``with``); :meth:`close` closes the client's watches."""
+        ``require_service``: take only poses a live service instance published
+        (:class:`PoseWatch`). Close it (or use ``with``); :meth:`close` closes the
+        client's watches."""
         if self._closed:
             raise RuntimeError("PoseClient is closed")
         validate_id(rig, "rig")
         if obj is not None:
             validate_id(obj, "object")
         key = wildcard("pose", rig=rig, obj=obj, prefix=self.prefix)
-        w = PoseWatch(self.session, key, self.prefix, callback, queue_size)
+        w = PoseWatch(self.session, key, self.prefix, callback, queue_size, require_service)
         self._watches.append(w)
         return w
 

@@ -70,6 +70,8 @@ __all__ = [
     "pose_selector",
     "remove_key",
     "reset_key",
+    "service_attachment",
+    "attachment_instance",
     "service_token_key",
     "stats_key",
     "validate_id",
@@ -311,6 +313,27 @@ def stats_key(instance: str, *, prefix: str = DEFAULT_PREFIX) -> str:
 def service_token_key(instance: str, *, prefix: str = DEFAULT_PREFIX) -> str:
     """``<prefix>/@service/<instance>``: the service's liveliness token."""
     return build_key(KeyKind.SERVICE, instance=instance, prefix=prefix)
+
+
+SERVICE_ATTACHMENT = b"vipose-service="
+"""Start of the Zenoh attachment a service puts on its poses and events."""
+
+
+def service_attachment(instance: str) -> bytes:
+    """The attachment of a service's poses and events: names its instance (the one
+    of its liveliness token), so a client can tell them from other peers' samples."""
+    return SERVICE_ATTACHMENT + validate_id(instance, "instance").encode()
+
+
+def attachment_instance(attachment: bytes | None) -> str | None:
+    """The instance a sample's attachment names, or None (no attachment, or not a
+    service's). Zenoh does not authenticate it: see docs/security.md."""
+    if not attachment or not attachment.startswith(SERVICE_ATTACHMENT):
+        return None
+    try:
+        return validate_id(attachment[len(SERVICE_ATTACHMENT):].decode("ascii"), "instance")
+    except (UnicodeDecodeError, ProtocolError):
+        return None
 
 
 def pose_selector(

@@ -39,6 +39,7 @@ from vipose.protocol.keys import (
     event_key,
     parse_key,
     pose_key,
+    service_attachment,
     service_token_key,
     stats_key,
     wildcard,
@@ -78,12 +79,15 @@ class ServiceError(RuntimeError):
 
 class _Publishers:
     """Publishers declared once per key; poses drop under congestion (a newer pose
-    follows), events block (a lost event must not vanish)."""
+    follows), events block (a lost event must not vanish). Every sample carries
+    ``attachment`` (the instance's :func:`~vipose.protocol.keys.service_attachment`)."""
 
-    def __init__(self, session: zenoh.Session, prefix: str, stopping: threading.Event) -> None:
+    def __init__(self, session: zenoh.Session, prefix: str, stopping: threading.Event,
+                 attachment: bytes | None = None) -> None:
         self.session = session
         self.prefix = prefix
         self.stopping = stopping
+        self.attachment = attachment
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._lock = threading.Lock()
 
@@ -102,7 +106,7 @@ class _Publishers:
 
     def _put(self, key: str, payload: bytes, block: bool) -> None:
         try:
-            self._get(key, block).put(payload)
+            self._get(key, block).put(payload, attachment=self.attachment)
         except Exception:
             if not self.stopping.is_set():  # after close, puts fail by design
                 raise
@@ -208,7 +212,8 @@ class Service:
                 raise ServiceError(f"cannot open the Zenoh session: {e}. Check the endpoints "
                                    "(--listen/--connect: is the port free, the address "
                                    "local?) and the [zenoh] settings") from None
-            self._publishers = _Publishers(self._session, self.prefix, self._stopping)
+            self._publishers = _Publishers(self._session, self.prefix, self._stopping,
+                                           service_attachment(self.instance))
             self._handlers = QueryHandlers(cfg, self.registry, self.catalogue, self.models,
                                            self.store, self.stats, self._publish_event,
                                            self.save_state, self.stats_snapshot,

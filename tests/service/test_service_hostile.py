@@ -30,6 +30,7 @@ from service_testlib import (
     wait_for,
 )
 
+from vipose.clients.pose_client import PoseClient
 from vipose.protocol import codec
 from vipose.protocol.keys import (
     camera_image_key,
@@ -38,6 +39,7 @@ from vipose.protocol.keys import (
     init_key,
     pose_key,
     remove_key,
+    service_attachment,
     stats_key,
 )
 from vipose.protocol.messages import (
@@ -45,6 +47,7 @@ from vipose.protocol.messages import (
     ErrorReply,
     ImuBatch,
     InitRequest,
+    ObjectPose,
     RemoveRequest,
     ServiceStats,
 )
@@ -65,6 +68,7 @@ class Env:
     s: zenoh.Session
     rig: FakeRig
     poses: Collector
+    svc_endpoint: str
 
     def counter(self, name: str) -> int:
         return self.svc.stats.counter(name)
@@ -84,7 +88,7 @@ def env(tmp_path_factory, still_model):
         wait_for(lambda: svc.registry.known(LEGIT), 5, "the legit rig heard")
         [(ok, rep)] = get(s, init_key(LEGIT, OBJ), init_request(OBJ, rig.now()))
         assert ok and rep.ok, rep
-        e = Env(svc, s, rig, poses)
+        e = Env(svc, s, rig, poses, ep)
         wait_for(lambda: e.processed() >= 5, 20, "the legit rig tracked")
         yield e
 
@@ -256,6 +260,29 @@ def test_implausible_imu_poses_and_meshes_are_refused(env):
     state = env.svc.registry.get(LEGIT)
     with state.lock:
         assert set(state.objects) == {OBJ}
+
+
+def test_pose_client_rejects_forged_poses(env):
+    """Poses put on the legit rig's pose key by another peer, 4.7 m off, without an
+    attachment or naming an instance that is not live: a watch with
+    require_service counts them untrusted and keeps taking the service's poses."""
+    forged = codec.encode(ObjectPose(rig=LEGIT, object=OBJ, stamp_ns=env.rig.now(),
+                                     frame_id="cam", position=[4.7, 0.0, 0.5],
+                                     orientation=[0.0, 0.0, 0.0, 1.0], status="tracking",
+                                     confidence=1.0))
+    with client(env.svc_endpoint) as forger, PoseClient(env.s) as pc:
+        w = pc.watch(LEGIT, OBJ, require_service=True, queue_size=1000)
+        wait_for(lambda: w.received >= 3, 10, "the service's poses through the watch")
+        for i in range(50):
+            forger.put(pose_key(LEGIT, OBJ), forged,
+                       attachment=None if i % 2 else service_attachment("evil"))
+        wait_for(lambda: w.untrusted == 50, 10, "the forged poses counted")
+        n = w.received
+        wait_for(lambda: w.received >= n + 3, 10, "the service's poses still taken")
+        taken = []
+        while (p := w.get(0)) is not None:
+            taken.append(p)
+        assert taken and all(abs(p.position[0]) < 1.0 for p in taken)
 
 
 def test_reinit_of_a_tracking_object_only_when_allowed(tmp_path, still_model):
