@@ -112,10 +112,20 @@ class SynthSummary:
 
 def resolve_objects(names: Sequence[str]) -> list[SceneObject]:
     """Built-in names, ``procedural:<seed>`` names (or ``procedural:<a>-<b>`` ranges) or
-    mesh file paths -> scene objects with unique key-safe ids (``procedural_<seed>``)."""
+    mesh file paths (``ID=PATH`` names the object ``ID``; else the file's stem) -> scene
+    objects with unique key-safe ids (``procedural_<seed>``)."""
     out: list[SceneObject] = []
     seen: set[str] = set()
-    for name in expand_object_names(list(names)):
+    labels: dict[str, str] = {}
+    plain: list[str] = []
+    for name in names:
+        label, sep, path = name.partition("=")
+        if sep and label and Path(path).is_file():
+            labels[path] = label
+            plain.append(path)
+        else:
+            plain.append(name)
+    for name in expand_object_names(plain):
         if is_named_object(name):
             oid, model, glb = _ID_BAD.sub("_", name), named_model(name), named_glb(name)
         else:
@@ -125,7 +135,7 @@ def resolve_objects(names: Sequence[str]) -> list[SceneObject]:
                                  f"({', '.join(BUILTIN_OBJECTS)}), procedural:<seed> nor a "
                                  "mesh file")
             model = load_mesh(path)
-            oid = _ID_BAD.sub("_", path.stem)[:48] or "mesh"
+            oid = _ID_BAD.sub("_", labels.get(name, path.stem))[:48] or "mesh"
             glb = model.mesh.export(file_type="glb")
         base, k = oid, 1
         while oid in seen:

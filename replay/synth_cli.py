@@ -42,7 +42,8 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="NAME_OR_MESH_PATH",
                    help=f"built-in names ({', '.join(BUILTIN_OBJECTS)}), procedural objects "
                    "(procedural:<seed>, or a range procedural:<a>-<b>) or mesh files "
-                   "(OBJ, PLY, GLB/GLTF, STL in metres); default: the five built-ins")
+                   "(OBJ, PLY, GLB/GLTF, STL in metres; ID=PATH names the object ID, else it "
+                   "is named after the file); default: the five built-ins")
     p.add_argument("--seconds", type=float, default=10.0, help="camera seconds (default 10)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--occlusion", choices=OCCLUSION_LEVELS, default="medium",

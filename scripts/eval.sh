@@ -1,19 +1,58 @@
 #!/usr/bin/env bash
-# The evaluation behind the README's accuracy table: the fixed synthetic test
-# recordings (5 built-in objects, heavy occlusion, both motion profiles, seeds 1
-# and 2; no training run uses seeds below 1000), made deterministically if
-# missing, then vipose-eval with the shipped weights and every baseline.
-# Output: the table on stdout, out/eval/eval.json, out/eval/*.png.
+# The evaluation behind the README's and docs/accuracy.md's tables, tracking
+# protocol first (never reset), the paper's beside it, with the shipped weights
+# and every baseline. Recordings are made deterministically if missing; no
+# training run uses any of them (training seeds are 1000+, training objects the
+# built-ins and procedural:0-299, never 900+ and never a mesh folder given here).
+#
+#   seen:     the five built-in objects (in training), heavy occlusion, calm and
+#             aggressive (seeds 1, 2): data/test/
+#   unseen:   procedural:900-904 (in no training set), medium occlusion + calm
+#             (seed 103) and heavy + aggressive (seed 104): data/heldout/
+#   scans:    with VIPOSE_HELDOUT_MESHES=DIR (each DIR/<name>/ holding one OBJ,
+#             PLY, GLB or STL in metres, e.g. scanned household objects), the same
+#             two scenes with those meshes (seeds 101, 102): data/heldout/
+#
+# Output: the tables on stdout, out/eval/<set>.json, out/eval/<set>/*.png.
+# Extra arguments go to every vipose-eval call (e.g. --methods fused visual prior).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
 export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-egl}"
-mkdir -p data/test out/eval
-synth() {  # out seed motion
-  [ -f "$1" ] || .venv/bin/vipose-synth --out "$1" --seed "$2" --occlusion heavy \
-    --motion "$3" --seconds 20 --quiet
+mkdir -p data/test data/heldout out/eval
+synth() {  # out seed occlusion motion objects...
+  local out=$1 seed=$2 occ=$3 motion=$4
+  shift 4
+  [ -f "$out" ] || .venv/bin/vipose-synth --out "$out" --seed "$seed" --occlusion "$occ" \
+    --motion "$motion" --seconds 20 --quiet --objects "$@"
 }
-synth data/test/test_heavy_calm.mcap 1 calm
-synth data/test/test_heavy_aggressive.mcap 2 aggressive
-exec .venv/bin/vipose-eval data/test/test_heavy_calm.mcap data/test/test_heavy_aggressive.mcap \
-  --json out/eval/eval.json --plots out/eval "$@"
+evaluate() {  # set recordings...
+  local name=$1
+  shift
+  echo "### $name"
+  .venv/bin/vipose-eval "$@" --json "out/eval/$name.json" --plots "out/eval/$name" \
+    --quiet "${EXTRA[@]}"
+  echo
+}
+EXTRA=("$@")
+BUILTINS=(cracker_box sugar_box tomato_soup_can mustard_bottle large_clamp)
+synth data/test/test_heavy_calm.mcap 1 heavy calm "${BUILTINS[@]}"
+synth data/test/test_heavy_aggressive.mcap 2 heavy aggressive "${BUILTINS[@]}"
+synth data/heldout/proc_medium_calm.mcap 103 medium calm procedural:900-904
+synth data/heldout/proc_heavy_aggressive.mcap 104 heavy aggressive procedural:900-904
+evaluate seen data/test/test_heavy_calm.mcap data/test/test_heavy_aggressive.mcap
+evaluate unseen_medium_calm data/heldout/proc_medium_calm.mcap
+evaluate unseen_heavy_aggressive data/heldout/proc_heavy_aggressive.mcap
+if [ -n "${VIPOSE_HELDOUT_MESHES:-}" ]; then
+  meshes=()
+  for d in "$VIPOSE_HELDOUT_MESHES"/*/; do
+    f=$(find "$d" -maxdepth 1 -type f \( -name '*.obj' -o -name '*.ply' -o -name '*.glb' \
+      -o -name '*.stl' \) | sort | head -1)
+    [ -n "$f" ] && meshes+=("$(basename "$d")=$f")
+  done
+  [ ${#meshes[@]} -gt 0 ] || { echo "no meshes under $VIPOSE_HELDOUT_MESHES/*/" >&2; exit 2; }
+  synth data/heldout/scans_medium_calm.mcap 101 medium calm "${meshes[@]}"
+  synth data/heldout/scans_heavy_aggressive.mcap 102 heavy aggressive "${meshes[@]}"
+  evaluate scans_medium_calm data/heldout/scans_medium_calm.mcap
+  evaluate scans_heavy_aggressive data/heldout/scans_heavy_aggressive.mcap
+fi

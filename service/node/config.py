@@ -222,6 +222,10 @@ class TrackingConfig:
             sensor clock (its newest IMU sample or last processed frame, carried
             forward by the time since it arrived) is dropped (``ahead``) without
             moving the rig's clock, seconds.
+        recover_s: a track the loss criterion declared lost is still stepped this
+            long and comes back to ``tracking`` by itself when the criterion passes
+            a full window again; then it holds its pose until an init or reset.
+            Seconds; 0 = hold at once (the paper).
         gyro_prior: start each step from the gyro prior (the previous pose with
             its orientation turned by the camera rotation the gyro measured since,
             its position kept in the camera frame) instead of the previous pose;
@@ -244,6 +248,7 @@ class TrackingConfig:
     max_frame_lead_s: float = 0.5
     revalidate_frames: int = 10
     gyro_prior: bool = DEFAULT_GYRO_PRIOR
+    recover_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -304,6 +309,8 @@ class ServiceConfig:
         stats_interval_s: period of the stats publication, seconds (0: never).
         persist_interval_s: period of saving last poses, seconds.
         log_level, log_format: logging (text or one JSON object per line).
+        gravity_pose: also publish every pose in a gravity-aligned frame (z up, from
+            the rig's IMU attitude and T_cam_imu) on ``.../objects/<obj>/gravity_pose``.
     """
 
     instance: str | None = None
@@ -317,6 +324,7 @@ class ServiceConfig:
     persist_interval_s: float = 2.0
     log_level: str = "INFO"
     log_format: str = "text"
+    gravity_pose: bool = False
     zenoh: ZenohConfig = field(default_factory=ZenohConfig)
     models: ModelsConfig = field(default_factory=ModelsConfig)
     limits: LimitsConfig = field(default_factory=LimitsConfig)
@@ -418,7 +426,7 @@ def _validate(cfg: ServiceConfig) -> None:
     _positive("tracking", tr, ("imu_window", "imu_rate_hz", "imu_capacity_s", "imu_max_gap_s",
                                "face_budget", "stale_after_s", "rig_idle_s", "clock_reset_s",
                                "frame_queue", "max_frame_lead_s"))
-    _positive("tracking", tr, ("revalidate_frames",), allow_zero=True)
+    _positive("tracking", tr, ("revalidate_frames", "recover_s"), allow_zero=True)
     if tr.imu_capacity_s * tr.imu_rate_hz < tr.imu_window:
         raise ConfigError(
             f"tracking.imu_capacity_s: {tr.imu_capacity_s} s at {tr.imu_rate_hz} Hz holds fewer "
@@ -584,6 +592,7 @@ stats_interval_s = 5.0     # publish <prefix>/@service/<instance>/stats (0: neve
 persist_interval_s = 2.0   # save last poses this often (inits and resets: at once)
 log_level = "INFO"         # DEBUG, INFO, WARNING, ERROR
 log_format = "text"        # text, or json (one object per line)
+gravity_pose = false       # also <prefix>/<rig>/objects/<obj>/gravity_pose: the pose, z up
 
 [zenoh]
 # Passed through to zenoh: any key of zenoh's own config, nested as there, e.g.
@@ -639,7 +648,8 @@ clock_reset_s = 5.0        # a frame this much older = the sensor clock restarte
 frame_queue = 2            # frames waiting per rig (1 = latest-frame-wins); full: oldest dropped
 max_frame_lead_s = 0.5     # a frame this far ahead of the rig's clock is dropped ("ahead")
 revalidate_frames = 10     # after a gap: "stale" until the loss criterion passed this many
-gyro_prior = true          # start each step from the gyro-rotated previous pose (rigs with IMU)
+gyro_prior = false         # true: start each step from the gyro-rotated previous pose (IMU rigs)
+recover_s = 1.0            # a lost object is still tracked this long and may come back by itself
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

@@ -312,8 +312,7 @@ class RigWorker(threading.Thread):
                   and (clock_reset or stamp - s.stamp_ns > gap_ns)}
         self._sync_trackers(snaps, intr, info_seq, stamp, clock_reset)
         for tracker in self._trackers.values():
-            active = [o for o, tr in tracker.tracks.items()
-                      if tr.status is TrackStatus.TRACKING and tr.stamp_ns < stamp]
+            active = [o for o, tr in tracker.tracks.items() if tracker.steppable(tr, stamp)]
             if not active:
                 continue
             tm = tracker.step(image, stamp, None if camera_only else window, objects=active,
@@ -349,7 +348,8 @@ class RigWorker(threading.Thread):
             if self._renderer is None:
                 self._renderer = Renderer()  # GL context made on first render, here
             tracker = Tracker(net.predict, self._renderer, intr,
-                              TrackerConfig(net_hw=net.net_hw))
+                              TrackerConfig(net_hw=net.net_hw,
+                                            recover_s=self.config.tracking.recover_s))
             self._trackers[net.path] = tracker
         return tracker
 
@@ -418,6 +418,8 @@ class RigWorker(threading.Thread):
                     if e.obj in gapped:
                         e.unconfirmed = revalidate
                     e.unconfirmed = max(0, e.unconfirmed - 1) if e.state == "tracking" else 0
+                    if e.state == "tracking" and was == "lost":
+                        self.stats.inc("objects_recovered", rig=rig_id)
                     if e.state == "lost" and was != "lost":
                         e.lost_reason = tr.lost_reason
                         events.append(ObjectEvent(rig=rig_id, object=e.obj,
@@ -435,8 +437,10 @@ class RigWorker(threading.Thread):
         for pose in results:
             self.outputs.pose(rig_id, pose.object, codec.encode(pose))
         for ev in events:
-            log.warning("rig %s: object %s lost at %d: %s. Send a reset (or init) query to "
-                        "re-initialise it", rig_id, ev.object, ev.stamp_ns, ev.reason)
+            log.warning("rig %s: object %s lost at %d: %s. It is still tracked for "
+                        "tracking.recover_s = %g s and may come back by itself; else send a "
+                        "reset (or init) query to re-initialise it", rig_id, ev.object,
+                        ev.stamp_ns, ev.reason, self.config.tracking.recover_s)
             self.stats.inc("objects_lost", rig=rig_id)
             self.outputs.event(ev)
         t_end = time.perf_counter()

@@ -31,7 +31,8 @@ Scores: ADD and ADD-S per object-frame, AUC up to 10 cm the YCB-Video way, per
 object and pooled, also by visible fraction (>75%, 25-75%, <25%), re-inits,
 loss declarations judged against ground truth (false: declared lost while the
 estimate was within :data:`FALSE_LOSS_M` ADD-S; missed: object-frames reported
-tracking with ADD-S above :data:`MISSED_LOSS_M`), and speed (tracking time per
+tracking with ADD-S above :data:`MISSED_LOSS_M`), recoveries (a lost track back
+to tracking by itself, :class:`.tracker.TrackerConfig` ``recover_s``), and speed (tracking time per
 object-frame: crop + render + network + update; decoding reported apart).
 """
 
@@ -122,6 +123,7 @@ class ObjectScores:
     tracking: list[bool] = field(default_factory=list)  # reported status was tracking
     reinits: int = 0
     losses: int = 0  # loss declarations
+    recoveries: int = 0  # lost tracks that came back by themselves (tracker.recover_s)
     false_losses: int = 0  # ... while the estimate was within FALSE_LOSS_M
     poses: dict[int, np.ndarray] = field(default_factory=dict)  # frame -> estimate (drawing)
 
@@ -204,8 +206,7 @@ def _run(seq: Sequence, spec: MethodSpec, predict: Predictor | None, renderer: R
             if oid not in started and np.all(np.isfinite(T_gt)):
                 tracker.init(oid, seq.models[oid], T_gt, stamp)
                 started.add(oid)
-        active = [o for o in ids if o in started and tracker.tracks[o].stamp_ns < stamp
-                  and tracker.tracks[o].status is TrackStatus.TRACKING]
+        active = [o for o in ids if o in started and tracker.steppable(tracker.tracks[o], stamp)]
         was_tracking = {o: tracker.tracks[o].status is TrackStatus.TRACKING for o in started}
         image, scale = None, 1
         if spec.head is not None:
@@ -234,6 +235,8 @@ def _run(seq: Sequence, spec: MethodSpec, predict: Predictor | None, renderer: R
             if oid not in started:
                 continue
             tr = tracker.tracks[oid]
+            if tr.status is TrackStatus.TRACKING and was_tracking.get(oid) is False:
+                res.objects[f"{seq.name}/{oid}"].recoveries += 1
             T_gt = seq.gt[oid][f]
             sc = res.objects[f"{seq.name}/{oid}"]
             if not np.all(np.isfinite(T_gt)):
@@ -317,6 +320,7 @@ def summarize(results: dict[str, MethodResult]) -> dict[str, dict]:
                        "reinits_per_1000": 1000.0 * reinits / frames if frames else None,
                        "frames": frames},
             "losses": {"declared": losses,
+                       "recovered": int(sum(sc.recoveries for sc in r.objects.values())),
                        "false": int(sum(sc.false_losses for sc in r.objects.values())),
                        "missed_frames": int(np.sum(trk & (adds > MISSED_LOSS_M))),
                        "lost_frames": int(np.sum(~trk)),

@@ -23,6 +23,11 @@ For each new frame I_t and each tracked object (pose xi_{t-1}):
    stamps, so a 5 Hz and a 50 Hz stream are judged alike): a prediction across
    skipped frames is divided by the periods it spans. With the prior, what is
    judged is the residual: the correction vision had to make beyond the gyro.
+7. recovery (beyond the paper): a track the criterion declared lost is still
+   stepped (from the prior) for ``recover_s`` seconds; ``loss_window`` frames in
+   a row that pass the criterion again bring it back to *tracking* (counted in
+   ``Track.recoveries``). After ``recover_s`` it holds its last pose until it is
+   initialised again. ``recover_s = 0`` is the paper's behaviour.
 
 Rendering the previous *estimate* (not the previous frame) is the method's
 point: drift does not compound through mismatched observations.
@@ -90,6 +95,8 @@ class TrackerConfig:
     frame_period_s: float = 0.04
     rot_limit: float = float(np.deg2rad(10.0))  # rad
     trans_limit: float = 0.01  # m
+    # Seconds a lost track keeps being stepped, to come back by itself (0 = never).
+    recover_s: float = 1.0
     light: Light = field(default_factory=Light)
     # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
     # (camera.decode_reduction); beyond the paper, for speed.
@@ -110,6 +117,8 @@ class Track:
     frames: int = 0
     last_delta: np.ndarray = field(default_factory=lambda: np.zeros(6))
     lost_reason: str = ""
+    lost_at_ns: int | None = None  # stamp of the loss, while recovery may bring it back
+    recoveries: int = 0
 
 
 @dataclass
@@ -179,10 +188,22 @@ class Tracker:
             self.intr, [(tr.model, tr.T_co, self.config.net_hw) for tr in self._active(objects)],
             encoding, self.config.lam)
 
-    def _active(self, objects: Iterable[str] | None) -> list[Track]:
+    def steppable(self, tr: Track, stamp_ns: int | None = None) -> bool:
+        """Whether :meth:`step` moves ``tr`` on a frame at ``stamp_ns`` (None: any
+        later frame): tracking, or lost less than ``config.recover_s`` ago."""
+        if stamp_ns is not None and tr.stamp_ns >= stamp_ns:
+            return False
+        if tr.status is TrackStatus.TRACKING:
+            return True
+        if tr.status is not TrackStatus.LOST or tr.lost_at_ns is None:
+            return False
+        return stamp_ns is None or (stamp_ns - tr.lost_at_ns) <= self.config.recover_s * 1e9
+
+    def _active(self, objects: Iterable[str] | None, stamp_ns: int | None = None
+                ) -> list[Track]:
         ids = list(self.tracks) if objects is None else list(objects)
         return [self.tracks[i] for i in ids
-                if i in self.tracks and self.tracks[i].status is TrackStatus.TRACKING]
+                if i in self.tracks and self.steppable(self.tracks[i], stamp_ns)]
 
     def start_pose(self, tr: Track, stamp_ns: int,
                    camera_rotation: CameraRotation | None) -> np.ndarray:
@@ -256,7 +277,7 @@ class Tracker:
         starts from the previous estimates.
         """
         self._observe_stamp(int(stamp_ns))
-        active = self._active(objects)
+        active = self._active(objects, int(stamp_ns))
         starts = {tr.id: self.start_pose(tr, stamp_ns, camera_rotation) for tr in active}
         ok, img_t, img_r, _, tm = self.crops(image, active, image_scale,
                                              [starts[tr.id] for tr in active])
@@ -289,17 +310,29 @@ class Tracker:
         rot, trans = mean_motion(np.array(tr.deltas))
         cfg = self.config
         ratio = max(rot / cfg.rot_limit, trans / cfg.trans_limit)
+        if tr.status is TrackStatus.LOST:  # recovering: a full window that passes
+            if ratio <= 1.0 and len(tr.deltas) == tr.deltas.maxlen:
+                tr.status, tr.lost_reason, tr.lost_at_ns = TrackStatus.TRACKING, "", None
+                tr.recoveries += 1
+                tr.confidence = float(np.clip(1.0 - ratio, 0.0, 1.0))
+            return
         tr.confidence = float(np.clip(1.0 - ratio, 0.0, 1.0))
         if ratio > 1.0:
             self._lose(tr, f"mean motion over {len(tr.deltas)} frames "
                            f"{np.degrees(rot):.1f} deg / {trans * 100:.1f} cm exceeds "
-                           f"{np.degrees(cfg.rot_limit):.0f} deg / {cfg.trans_limit * 100:.0f} cm")
+                           f"{np.degrees(cfg.rot_limit):.0f} deg / {cfg.trans_limit * 100:.0f} cm",
+                       stamp_ns if cfg.recover_s > 0 else None)
 
     @staticmethod
-    def _lose(tr: Track, reason: str) -> None:
+    def _lose(tr: Track, reason: str, recover_from_ns: int | None = None) -> None:
+        """Mark ``tr`` lost; with ``recover_from_ns`` it may recover (see step 7 of
+        the module docstring), its motion window starting afresh."""
         tr.status = TrackStatus.LOST
         tr.confidence = 0.0
         tr.lost_reason = reason
+        tr.lost_at_ns = None if recover_from_ns is None else int(recover_from_ns)
+        if recover_from_ns is not None:
+            tr.deltas.clear()
 
 
 def frame_decode_reduction(intr: Intrinsics,

@@ -163,3 +163,20 @@ def test_cli_foxglove_views_on_the_live_view_topics(tmp_path):
     assert counts["/rig0/sugar_box/gt"] == 5
     with RecordingReader(out) as r:  # to the vipose reader the views are foreign channels
         assert all(m.key.startswith("vipose/") == bool(m.type_name) for m in r.messages())
+
+
+def test_mesh_objects_are_named_after_the_file_or_an_id(tmp_path):
+    """Two scans that share a file name (as YCB's textured_simple.obj do) get the ids
+    the user gives them with ID=PATH; without one, the stem (made unique)."""
+    import trimesh
+
+    from vipose.replay.synth import resolve_objects
+
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        trimesh.creation.box((0.1, 0.05, 0.03)).export(tmp_path / d / "scan.ply")
+    a, b = str(tmp_path / "a" / "scan.ply"), str(tmp_path / "b" / "scan.ply")
+    assert [o.id for o in resolve_objects([f"mug={a}", f"jar={b}"])] == ["mug", "jar"]
+    assert [o.id for o in resolve_objects([a, b])] == ["scan", "scan_2"]
+    with pytest.raises(ValueError):
+        resolve_objects([f"mug={tmp_path / 'missing.ply'}"])  # not a file: not an ID=PATH

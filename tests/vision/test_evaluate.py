@@ -43,7 +43,7 @@ def test_oracle_scores_perfectly_and_baselines_do_not(seq):
     s = summarize(res)
     assert s["fused"]["pooled"]["add_auc"] > 99.9
     assert s["fused"]["pooled"]["reinits"] == 0
-    assert s["fused"]["losses"] == {"declared": 0, "false": 0, "missed_frames": 0,
+    assert s["fused"]["losses"] == {"declared": 0, "recovered": 0, "false": 0, "missed_frames": 0,
                                     "lost_frames": 0, "false_within_m": 0.02,
                                     "missed_beyond_m": 0.1}
     assert s["fused"]["pooled"]["frames"] == 2 * (seq.n_frames - 1)

@@ -1,0 +1,92 @@
+"""The tracking step's state machine: loss, recovery, the gyro prior's start pose."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vipose.service.vision.builtin_objects import builtin_model
+from vipose.service.vision.camera import Intrinsics
+from vipose.service.vision.geometry import axis_angle_to_matrix, make_pose
+from vipose.service.vision.imu_propagation import rotation_prior
+from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus
+
+pytestmark = pytest.mark.render
+
+INTR = Intrinsics(320, 240, 300, 300, 159.5, 119.5)
+PERIOD = 40_000_000  # ns
+
+
+class Scripted:
+    """A predictor returning ``big`` for the frames in ``bad`` (by call), else zero."""
+
+    def __init__(self, bad: set[int], big: float = 0.05) -> None:
+        self.bad, self.big, self.calls = bad, big, 0
+
+    def __call__(self, img_t, img_r, imu):
+        k, self.calls = self.calls, self.calls + 1
+        out = np.zeros((len(img_t), 6))
+        if k in self.bad:
+            out[:, 0] = self.big  # 5 cm a frame: over the 1 cm limit
+        return out
+
+
+def _run(tracker: Tracker, frames: int) -> list[TrackStatus]:
+    img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    out = []
+    for f in range(1, frames + 1):
+        tracker.step(img, f * PERIOD)
+        out.append(tracker.tracks["box"].status)
+    return out
+
+
+def test_a_lost_track_recovers_after_a_full_window_that_passes(renderer):
+    predict = Scripted(bad={0, 1})
+    tracker = Tracker(predict, renderer, INTR, TrackerConfig(recover_s=1.0))
+    tracker.init("box", builtin_model("sugar_box"), make_pose(np.eye(3), [0, 0, 0.6]), 0)
+    status = _run(tracker, 14)
+    assert status[0] is TrackStatus.LOST  # 5 cm in one frame
+    # stepped on while lost: its window starts afresh with the 2nd (bad) frame; once
+    # it is full (frames 2..11: a mean of 0.5 cm, under the limit) the track is back
+    assert predict.calls == 14
+    assert all(s is TrackStatus.LOST for s in status[:10])
+    assert status[10] is TrackStatus.TRACKING and tracker.tracks["box"].recoveries == 1
+    assert tracker.tracks["box"].lost_reason == ""
+
+
+def test_recovery_gives_up_after_recover_s_and_zero_holds_at_once(renderer):
+    model = builtin_model("sugar_box")
+    T = make_pose(np.eye(3), [0, 0, 0.6])
+    late = Tracker(Scripted(bad=set(range(12))), renderer, INTR,
+                   TrackerConfig(recover_s=0.2))  # 5 periods
+    late.init("box", model, T, 0)
+    _run(late, 20)
+    assert late.tracks["box"].status is TrackStatus.LOST
+    assert late.predict.calls == 6  # the loss frame + 5 frames of recovery, then held
+    held = Tracker(Scripted(bad={0}), renderer, INTR, TrackerConfig(recover_s=0.0))
+    held.init("box", model, T, 0)
+    assert _run(held, 12)[-1] is TrackStatus.LOST and held.predict.calls == 1
+
+
+def test_the_step_starts_from_the_gyro_prior(renderer):
+    """A zero residual leaves the object at the prior: orientation turned by the
+    camera rotation, position kept; the render is made there too."""
+    seen = []
+
+    def predict(img_t, img_r, imu):
+        seen.append(img_r.copy())
+        return np.zeros((len(img_t), 6))
+
+    R = axis_angle_to_matrix([0.0, 0.3, 0.0])
+    T = make_pose(np.eye(3), [0.0, 0.0, 0.6])
+    model = builtin_model("sugar_box")
+    img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    with_prior = Tracker(predict, renderer, INTR)
+    with_prior.init("box", model, T, 0)
+    with_prior.step(img, PERIOD, camera_rotation=lambda t0, t1: R)
+    np.testing.assert_allclose(with_prior.tracks["box"].T_co, rotation_prior(T, R), atol=1e-12)
+    without = Tracker(predict, renderer, INTR)
+    without.init("box", model, T, 0)
+    without.step(img, PERIOD, camera_rotation=lambda t0, t1: None)  # gyro does not cover it
+    np.testing.assert_allclose(without.tracks["box"].T_co, T)
+    assert not np.array_equal(seen[0], seen[1])  # rendered at the prior, not at T
