@@ -20,6 +20,7 @@ encoded with :func:`vipose.protocol.codec.encode`; ``<p>`` is the prefix):
 | `<p>/<rig>/objects/<obj>/reset` | queryable | service | query `ResetRequest`, reply `Reply` |
 | `<p>/<rig>/objects/<obj>/remove` | queryable | service | query `RemoveRequest`, reply `Reply` |
 | `<p>/<rig>/objects/<obj>/event` | pub/sub | service | `ObjectEvent` (lost, reset, ...) |
+| `<p>/<rig>/objects/<obj>/gravity_pose` | pub/sub | service (opt.) | `ObjectPose`, z-up frame |
 | `<p>/<rig>/objects/<obj>/gt` | pub/sub | replay | `GroundTruth` (recordings only) |
 | `<p>/<rig>/objects` | queryable | service | `ObjectList` |
 | `<p>/@service/<instance>/stats` | pub/sub + queryable | service | `ServiceStats` |
@@ -59,6 +60,7 @@ __all__ = [
     "camera_image_key",
     "camera_info_key",
     "event_key",
+    "gravity_pose_key",
     "gt_key",
     "imu_key",
     "init_key",
@@ -106,6 +108,7 @@ class KeyKind(str, Enum):
     REMOVE = "remove"
     EVENT = "event"
     GT = "gt"
+    GRAVITY_POSE = "gravity_pose"
     STATS = "stats"
     SERVICE = "service"
 
@@ -124,6 +127,7 @@ _OBJECT_KINDS = {
     KeyKind.REMOVE: "remove",
     KeyKind.EVENT: "event",
     KeyKind.GT: "gt",
+    KeyKind.GRAVITY_POSE: "gravity_pose",
 }
 _OBJECT_LEAVES = {leaf: kind for kind, leaf in _OBJECT_KINDS.items()}
 _INSTANCE_KINDS = (KeyKind.STATS, KeyKind.SERVICE)
@@ -305,6 +309,11 @@ def gt_key(rig: str, obj: str, *, prefix: str = DEFAULT_PREFIX) -> str:
     return build_key(KeyKind.GT, rig=rig, obj=obj, prefix=prefix)
 
 
+def gravity_pose_key(rig: str, obj: str, *, prefix: str = DEFAULT_PREFIX) -> str:
+    """``<prefix>/<rig>/objects/<obj>/gravity_pose``: the pose in a z-up frame (``ObjectPose``)."""
+    return build_key(KeyKind.GRAVITY_POSE, rig=rig, obj=obj, prefix=prefix)
+
+
 def stats_key(instance: str, *, prefix: str = DEFAULT_PREFIX) -> str:
     """``<prefix>/@service/<instance>/stats``: service counters (``ServiceStats``)."""
     return build_key(KeyKind.STATS, instance=instance, prefix=prefix)
@@ -399,7 +408,7 @@ def parse_key(key: object, *, prefix: str = DEFAULT_PREFIX) -> ParsedKey:
         return ParsedKey(_OBJECT_LEAVES[rest[2]], rig, validate_id(rest[1], "obj"))
     raise ProtocolError(
         f"unknown key {text!r}: expected <prefix>/<rig>/camera/image|camera/info|imu|objects, "
-        "<prefix>/<rig>/objects/<obj>/pose|init|reset|remove|event|gt or "
+        "<prefix>/<rig>/objects/<obj>/pose|init|reset|remove|event|gt|gravity_pose or "
         "<prefix>/@service/<instance>",
         "key",
     )

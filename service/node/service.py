@@ -30,6 +30,7 @@ import cv2
 import torch
 import zenoh
 
+from vipose.clients.gravity_output import GravityPoseOutput
 from vipose.clients.ros2_bridge import Ros2PoseOutput
 from vipose.protocol import codec
 from vipose.protocol.errors import ProtocolError
@@ -169,6 +170,7 @@ class Service:
         self._declared: list = []
         self._token = None
         self._ros2: Ros2PoseOutput | None = None
+        self._gravity: GravityPoseOutput | None = None
         self._control: queue.Queue = queue.Queue(maxsize=lim.query_queue)
         self._read: queue.Queue = queue.Queue(maxsize=lim.query_queue)
         self._threads: list[threading.Thread] = []
@@ -223,6 +225,10 @@ class Service:
                 self._ros2 = Ros2PoseOutput(self._session, prefix=self.prefix,
                                             namespace=cfg.ros2.namespace, tf=cfg.ros2.tf,
                                             local_only=True)
+            if cfg.gravity_pose:  # the same poses in a z-up frame, beside them
+                self._gravity = GravityPoseOutput(self._session, prefix=self.prefix,
+                                                  max_gap_s=cfg.tracking.imu_max_gap_s,
+                                                  local_only=True)
         except BaseException:
             self._teardown()
             raise
@@ -343,9 +349,10 @@ class Service:
         log.info("vipose-service %s stopped", self.instance)
 
     def _teardown(self) -> None:
-        if self._ros2 is not None:
-            self._ros2.close()
-            self._ros2 = None
+        for output in (self._ros2, self._gravity):
+            if output is not None:
+                output.close()
+        self._ros2 = self._gravity = None
         if self._publishers is not None:
             self._publishers.close()
         if self._token is not None:

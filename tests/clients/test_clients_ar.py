@@ -97,3 +97,22 @@ def test_scipy_agrees_on_the_quaternions() -> None:
         pos, q = ar.unity_local_pose(pose(R, rng.normal(size=3)))
         want = np.diag([1, -1, 1]) @ R @ np.diag([-1, 1, 1])
         np.testing.assert_allclose(Rotation.from_quat(q).as_matrix(), want, atol=1e-9)
+
+
+def test_attitude_at_the_nearest_sample() -> None:
+    from vipose.clients.gravity_output import AttitudeRing, attitude_at
+    from vipose.protocol.messages import ImuBatch
+
+    st = np.array([100, 200, 300])
+    q = np.array([[0, 0, 0, 1.0], [0, 0, S, S], [0, 0, 1.0, 0]])
+    assert attitude_at(st, q, 240, 50).tolist() == [0, 0, S, S]
+    assert attitude_at(st, q, 260, 50).tolist() == [0, 0, 1, 0]
+    assert attitude_at(st, q, 0, 100).tolist() == [0, 0, 0, 1]
+    assert attitude_at(st, q, 351, 50) is None  # beyond the gap
+    assert attitude_at(st[:0], q[:0], 100, 50) is None
+    ring = AttitudeRing(capacity=3)
+    for stamps in ([300, 100], [200, 400]):  # out of order; the oldest falls out
+        n = len(stamps)
+        ring.add(ImuBatch(frame_id="imu", stamp_ns=stamps, accel=np.zeros((n, 3)),
+                          gyro=np.zeros((n, 3)), orientation=np.tile([0, 0, 0, 1.0], (n, 1))))
+    assert ring.stamps.tolist() == [200, 300, 400]

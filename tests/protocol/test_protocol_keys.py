@@ -54,7 +54,8 @@ def test_wildcards_match_their_keys_in_zenoh() -> None:
             kind,
             rig="r1" if kind not in (k.KeyKind.STATS, k.KeyKind.SERVICE) else None,
             obj="box" if kind in (k.KeyKind.POSE, k.KeyKind.INIT, k.KeyKind.RESET,
-                                  k.KeyKind.REMOVE, k.KeyKind.EVENT, k.KeyKind.GT) else None,
+                                  k.KeyKind.REMOVE, k.KeyKind.EVENT, k.KeyKind.GT,
+                                  k.KeyKind.GRAVITY_POSE) else None,
             instance="s1" if kind in (k.KeyKind.STATS, k.KeyKind.SERVICE) else None,
         )
         pattern = zenoh.KeyExpr(k.wildcard(kind))
@@ -82,7 +83,7 @@ def test_build_parse_round_trip(rig: str, obj: str, instance: str, prefix: str) 
         (k.KeyKind.POSE, k.pose_key), (k.KeyKind.INIT, k.init_key),
         (k.KeyKind.RESET, k.reset_key), (k.KeyKind.REMOVE, k.remove_key),
         (k.KeyKind.EVENT, k.event_key),
-        (k.KeyKind.GT, k.gt_key),
+        (k.KeyKind.GT, k.gt_key), (k.KeyKind.GRAVITY_POSE, k.gravity_pose_key),
     ]:
         parsed = k.parse_key(fn(rig, obj, prefix=prefix), prefix=prefix)
         assert parsed == (kind, rig, obj, None)
