@@ -11,6 +11,8 @@ AR / robot side:
 - ``vipose-pose`` (:mod:`vipose.clients.pose_cli`).
 - :mod:`vipose.clients.ar`: ``T_co`` in OpenGL / ARKit / WebXR / Unity
   conventions, and gravity-aligned (z up) from the IMU attitude.
+- ROS 2: :mod:`vipose.clients.ros2` (CDR conversions, rosbags),
+  :mod:`vipose.clients.ros2_bridge` (poses out, bridged sensor topics in).
 
 Drone side:
 
