@@ -60,8 +60,10 @@ def _models(seq, n: int) -> list[tuple[str, str]]:
              names[i % len(names)]) for i in range(n)]
 
 
-def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> dict[str, Any]:
-    """Time every stage of ``frames`` tracking steps of ``n_objects`` objects."""
+def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
+                iterations: int = 1) -> dict[str, Any]:
+    """Time every stage of ``frames`` tracking steps of ``n_objects`` objects
+    (``iterations`` network passes per frame: the tracker's test-time refinement)."""
     from vipose.protocol import codec
     from vipose.protocol.keys import pose_key
     from vipose.service.vision.imu_window import ImuBuffer
@@ -79,7 +81,8 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None) -> di
     imu = ImuBuffer(capacity_s=2.0)
     reinits = reduced = 0
     with Renderer() as renderer:
-        tracker = Tracker(predictor, renderer, seq.intr, TrackerConfig(net_hw=predictor.input_hw))
+        tracker = Tracker(predictor, renderer, seq.intr,
+                          TrackerConfig(net_hw=predictor.input_hw, iterations=iterations))
         for obj, src in objs:
             tracker.init(obj, seq.models[src], seq.gt[src][0], int(seq.frame_stamps[0]))
         prev = int(seq.frame_stamps[0])
@@ -291,6 +294,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vipose-bench", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", choices=("lite", "paper", "both"), default="both")
+    p.add_argument("--iterations", type=int, default=1, metavar="N",
+                   help="network passes per frame, as the service's tracking.iterations "
+                   "(default 1)")
     p.add_argument("--objects", type=int, nargs="+", default=[1, 2, 5, 8], metavar="N",
                    help="object counts on one rig (default 1 2 5 8)")
     p.add_argument("--frames", type=int, default=60, help="tracking steps per count")
@@ -307,7 +313,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="where synthesized recordings are kept")
     add_json_option(p, "every figure too")
     args = p.parse_args(argv)
-    if any(n < 1 for n in args.objects) or args.frames < 2 or args.threads < 1:
+    if any(n < 1 for n in args.objects) or args.frames < 2 or args.threads < 1 \
+            or args.iterations < 1:
         p.error("--objects, --frames and --threads must be positive (--frames >= 2)")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     from vipose.service.vision.renderer import rasterize_inline
@@ -358,7 +365,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             for n in args.objects:
                 print(f"[{key}] {n} object(s), {args.frames} frames ...", file=sys.stderr,
                       flush=True)
-                r["offline"].append(offline_run(seq, pred, n, args.frames, pub_session))
+                r["offline"].append(offline_run(seq, pred, n, args.frames, pub_session,
+                                                args.iterations))
             if not args.no_service:
                 print(f"[{key}] end to end through the service ...", file=sys.stderr,
                       flush=True)

@@ -226,6 +226,9 @@ class TrackingConfig:
             long and comes back to ``tracking`` by itself when the criterion passes
             a full window again; then it holds its pose until an init or reset.
             Seconds; 0 = hold at once (the paper).
+        iterations: network passes per frame: 2 or more renders again at the
+            estimate and lets the visual head correct it (a render and a forward
+            each; see docs/accuracy.md for what it buys).
         gyro_prior: start each step from the gyro prior (the previous pose with
             its orientation turned by the camera rotation the gyro measured since,
             its position kept in the camera frame) instead of the previous pose;
@@ -249,6 +252,7 @@ class TrackingConfig:
     revalidate_frames: int = 10
     gyro_prior: bool = DEFAULT_GYRO_PRIOR
     recover_s: float = 1.0
+    iterations: int = 1
 
 
 @dataclass(frozen=True)
@@ -425,7 +429,7 @@ def _validate(cfg: ServiceConfig) -> None:
     tr = cfg.tracking
     _positive("tracking", tr, ("imu_window", "imu_rate_hz", "imu_capacity_s", "imu_max_gap_s",
                                "face_budget", "stale_after_s", "rig_idle_s", "clock_reset_s",
-                               "frame_queue", "max_frame_lead_s"))
+                               "frame_queue", "max_frame_lead_s", "iterations"))
     _positive("tracking", tr, ("revalidate_frames", "recover_s"), allow_zero=True)
     if tr.imu_capacity_s * tr.imu_rate_hz < tr.imu_window:
         raise ConfigError(
@@ -650,6 +654,7 @@ max_frame_lead_s = 0.5     # a frame this far ahead of the rig's clock is droppe
 revalidate_frames = 10     # after a gap: "stale" until the loss criterion passed this many
 gyro_prior = false         # true: start each step from the gyro-rotated previous pose (IMU rigs)
 recover_s = 1.0            # a lost object is still tracked this long and may come back by itself
+iterations = 1             # network passes per frame (2+: render again at the estimate, correct)
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

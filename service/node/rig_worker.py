@@ -248,8 +248,11 @@ class RigWorker(threading.Thread):
                             "rig %s: frame %d dropped: not newer than the last processed "
                             "frame %d (out of order or duplicated)", rig_id, stamp, last_stamp)
                 return
+            if not frame.clock_step:  # (the callback drops these: its clock is ahead)
+                drop_frame(self.stats, rig_id, "out_of_order")
+                return
             clock_reset = True
-        elif frame.clock_step:  # frames stamped ahead were checked by the callback
+        elif frame.clock_step:  # frames stamped off the clock were checked by the callback
             clock_reset = True
         # Decoded (with nothing to track, its header was checked by the callback)
         # before the frame may move the rig's clock: a garbage frame stamped ahead
@@ -349,7 +352,8 @@ class RigWorker(threading.Thread):
                 self._renderer = Renderer()  # GL context made on first render, here
             tracker = Tracker(net.predict, self._renderer, intr,
                               TrackerConfig(net_hw=net.net_hw,
-                                            recover_s=self.config.tracking.recover_s))
+                                            recover_s=self.config.tracking.recover_s,
+                                            iterations=self.config.tracking.iterations))
             self._trackers[net.path] = tracker
         return tracker
 

@@ -71,6 +71,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--full-decode", action="store_true",
                    help="decode every JPEG frame at full size (default: at 1/2 or 1/4 where "
                    "every crop allows, as the service's tracking.reduced_decode does)")
+    p.add_argument("--iterations", type=int, default=1, metavar="N",
+                   help="network passes per frame, as the service's tracking.iterations: 2+ "
+                   "renders again at the estimate and corrects it with the visual head "
+                   "(default 1)")
+    p.add_argument("--recover-s", type=float, default=1.0, metavar="S",
+                   help="seconds a lost object is still tracked and may come back, as the "
+                   "service's tracking.recover_s (tracking protocol; default 1.0)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     p.add_argument("--json", metavar="OUT", help="write every figure as JSON ('-' = stdout)")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
@@ -80,7 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``vipose-eval``."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.iterations < 1 or args.recover_s < 0:
+        parser.error("--iterations must be at least 1 and --recover-s not negative")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     import torch
@@ -145,7 +155,8 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     results, summaries = {}, {}
     with Renderer() as renderer:
-        config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode)
+        config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode,
+                               iterations=args.iterations, recover_s=args.recover_s)
         for protocol in protocols:
             results[protocol] = evaluate(seqs, args.methods, predictors, renderer, config,
                                          progress=bar.update, keep_poses=bool(args.plots),

@@ -55,7 +55,7 @@ from .camera import (
     decode_reduction,
     enlarged_box,
 )
-from .geometry import apply_relative, mean_motion
+from .geometry import apply_relative, mean_motion, relative_label
 from .imu_propagation import rotation_prior
 from .meshes import ObjectModel
 from .renderer import Light, Renderer
@@ -97,6 +97,9 @@ class TrackerConfig:
     trans_limit: float = 0.01  # m
     # Seconds a lost track keeps being stepped, to come back by itself (0 = never).
     recover_s: float = 1.0
+    # Network passes per frame (beyond the paper): 2+ renders again at the estimate
+    # and lets the visual head correct it, at the cost of a render + forward each.
+    iterations: int = 1
     light: Light = field(default_factory=Light)
     # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
     # (camera.decode_reduction); beyond the paper, for speed.
@@ -221,7 +224,7 @@ class Tracker:
         return rotation_prior(tr.T_co, R)
 
     def crops(self, image: np.ndarray, tracks: Iterable[Track], image_scale: float = 1.0,
-              poses: Iterable[np.ndarray] | None = None,
+              poses: Iterable[np.ndarray] | None = None, lose_uncroppable: bool = True,
               ) -> tuple[list[Track], np.ndarray, np.ndarray, list[CropBox], StepTimings]:
         """Crop the frame and render each track at its start pose into the same window.
 
@@ -229,8 +232,8 @@ class Tracker:
         track's previous estimate. ``image`` may be decoded at ``1 / image_scale``
         of the camera resolution (JPEG reduced decoding); boxes are in
         full-resolution pixels. Returns the tracks that could be cropped (the others
-        are marked lost), img_t and img_r batches (B, H, W, 3) uint8, the boxes, and
-        timings.
+        are marked lost, unless ``lose_uncroppable`` is False), img_t and img_r
+        batches (B, H, W, 3) uint8, the boxes, and timings.
         """
         h, w = self.config.net_hw
         tm = StepTimings()
@@ -248,7 +251,8 @@ class Tracker:
                 box = enlarged_box(self.intr, T, tr.model.bbox_corners, tr.model.centre,
                                    self.config.lam)
             except ValueError as e:
-                self._lose(tr, f"no crop box: {e}")
+                if lose_uncroppable:
+                    self._lose(tr, f"no crop box: {e}")
                 continue
             sbox = box if image_scale == 1.0 else _scale_box(box, image_scale)
             img_t.append(crop_image(image, sbox, w, h))
@@ -287,12 +291,37 @@ class Tracker:
         # One window for the whole rig: the network's inertial branch runs once.
         imu_1 = None if imu is None else np.asarray(imu, np.float32)[None]
         deltas = np.asarray(self.predict(img_t, img_r, imu_1), dtype=np.float64)
+        tm.network_s = time.perf_counter() - t0
+        if self.config.iterations > 1:
+            deltas = self._refine(image, ok, starts, deltas, image_scale, tm)
         t1 = time.perf_counter()
         for tr, d in zip(ok, deltas, strict=True):
             self._update(tr, d, stamp_ns, starts[tr.id])
-        tm.network_s = t1 - t0
         tm.update_s = time.perf_counter() - t1
         return tm
+
+    def _refine(self, image: np.ndarray, tracks: list[Track], starts: dict[str, np.ndarray],
+                deltas: np.ndarray, image_scale: float, tm: StepTimings) -> np.ndarray:
+        """Test-time iterations (``config.iterations``, beyond the paper): crop and
+        render again at each estimate, predict a correction with the visual head
+        (the IMU's motion is already in the first one), and compose. Returns each
+        track's total relative pose from its start pose (what the loss criterion
+        judges)."""
+        poses = [apply_relative(starts[tr.id], d) for tr, d in zip(tracks, deltas, strict=True)]
+        for _ in range(self.config.iterations - 1):
+            ok, img_t, img_r, _, tmi = self.crops(image, tracks, image_scale, poses,
+                                                  lose_uncroppable=False)
+            tm.crop_s += tmi.crop_s
+            tm.render_s += tmi.render_s
+            if len(ok) != len(tracks):  # a pose left the image: keep the last estimates
+                break
+            t0 = time.perf_counter()
+            d2 = np.asarray(self.predict(img_t, img_r, None), dtype=np.float64)
+            tm.network_s += time.perf_counter() - t0
+            poses = [apply_relative(T, d) if np.all(np.isfinite(d)) else T
+                     for T, d in zip(poses, d2, strict=True)]
+        return np.stack([relative_label(starts[tr.id], T)
+                         for tr, T in zip(tracks, poses, strict=True)])
 
     def _update(self, tr: Track, delta: np.ndarray, stamp_ns: int,
                 start: np.ndarray | None = None) -> None:

@@ -90,3 +90,24 @@ def test_the_step_starts_from_the_gyro_prior(renderer):
     without.step(img, PERIOD, camera_rotation=lambda t0, t1: None)  # gyro does not cover it
     np.testing.assert_allclose(without.tracks["box"].T_co, T)
     assert not np.array_equal(seen[0], seen[1])  # rendered at the prior, not at T
+
+
+def test_iterations_render_again_at_the_estimate_and_compose(renderer):
+    """Two passes: the second renders at the first estimate and its correction is
+    composed on top; the loss criterion judges the total."""
+    calls = []
+
+    def predict(img_t, img_r, imu):
+        calls.append(imu)
+        out = np.zeros((len(img_t), 6))
+        out[:, 0] = 0.002  # 2 mm along x each pass
+        return out
+
+    img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    T = make_pose(np.eye(3), [0.0, 0.0, 0.6])
+    tracker = Tracker(predict, renderer, INTR, TrackerConfig(iterations=2))
+    tracker.init("box", builtin_model("sugar_box"), T, 0)
+    tracker.step(img, PERIOD, imu=np.zeros((6, 200), np.float32))
+    np.testing.assert_allclose(tracker.tracks["box"].T_co[:3, 3], [0.004, 0.0, 0.6], atol=1e-12)
+    np.testing.assert_allclose(tracker.tracks["box"].last_delta[:3], [0.004, 0, 0], atol=1e-12)
+    assert calls[0] is not None and calls[1] is None  # the IMU only in the first pass
