@@ -93,31 +93,37 @@ def sensor_clock_ns(refs: list[tuple[int | None, float | None]], now: float) -> 
 
 
 class LeadGuard:
-    """Frames stamped ahead of the rig's clock (:func:`sensor_clock_ns`).
+    """Frames stamped off the rig's clock (:func:`sensor_clock_ns`): more than
+    ``lead_s`` ahead of it, or more than ``behind_s`` behind it.
 
-    A frame more than ``lead_s`` ahead is dropped, so one forged or broken frame
-    cannot move the rig's clock (and turn the camera's real frames into
-    out-of-order drops). A sensor clock that really stepped forward shows as
-    frames ahead that agree with each other (each no further ahead of the one
-    before than the wall time between them allows) with no frame on the old
-    clock between them: ``confirm`` of them spanning ``confirm_s`` of wall time
-    are taken as the new clock (the last one is accepted). A live camera on the
-    old clock breaks the chain with every frame, so a forger cannot confirm one
-    while the real camera runs.
+    Such a frame is dropped, so one forged or broken frame cannot move the rig's
+    clock (and turn the camera's real frames into out-of-order drops, or take a
+    restart of the sensor clock for granted). A sensor clock that really stepped
+    (forward, or back to zero after a restart) shows as off-clock frames that
+    agree with each other (each no further ahead of the one before than the wall
+    time between them allows) with no frame on the old clock between them:
+    ``confirm`` of them spanning ``confirm_s`` of wall time are taken as the new
+    clock (the last one is accepted). A live camera on the old clock breaks the
+    chain with every frame, so a forger cannot confirm one while the camera runs.
     """
 
-    def __init__(self, lead_s: float, confirm: int = 3, confirm_s: float = 1.0) -> None:
+    def __init__(self, lead_s: float, confirm: int = 3, confirm_s: float = 1.0,
+                 behind_s: float | None = None) -> None:
         self.lead_ns = int(round(lead_s * 1e9))
+        self.behind_ns = None if behind_s is None else int(round(behind_s * 1e9))
         self.confirm = int(confirm)
         self.confirm_s = float(confirm_s)
         # (last stamp, its time, frames in the chain, the chain's first time)
         self._candidate: tuple[int, float, int, float] | None = None
 
     def check(self, stamp: int, clock_ns: int | None, now: float) -> str:
-        """``ok`` (not ahead), ``ahead`` (drop it) or ``jump`` (the clock stepped:
-        accept it) for a frame stamped ``stamp`` when the rig's clock reads
-        ``clock_ns`` (None: no reference yet) at monotonic time ``now``, s."""
-        if clock_ns is None or stamp - clock_ns <= self.lead_ns:
+        """``ok`` (on the clock), ``ahead`` / ``behind`` (drop it) or ``jump`` (the
+        clock stepped: accept it) for a frame stamped ``stamp`` when the rig's clock
+        reads ``clock_ns`` (None: no reference yet) at monotonic time ``now``, s."""
+        ahead = clock_ns is not None and stamp - clock_ns > self.lead_ns
+        behind = (clock_ns is not None and self.behind_ns is not None
+                  and clock_ns - stamp > self.behind_ns)
+        if not (ahead or behind):
             self._candidate = None
             return "ok"
         n, first = 1, now
@@ -129,7 +135,7 @@ class LeadGuard:
             self._candidate = None
             return "jump"
         self._candidate = (stamp, now, n, first)
-        return "ahead"
+        return "ahead" if ahead else "behind"
 
 
 def implausible_imu_rows(accel: np.ndarray, gyro: np.ndarray, max_accel: float,

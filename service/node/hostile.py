@@ -1,9 +1,9 @@
 """``vipose-soak --hostile``: hostile peers against a service while a legitimate rig tracks.
 
-A service runs in this process (its counters and memory read directly) with a
-legitimate rig (``legit``: 25 Hz JPEG frames, 200 Hz IMU, one object) fed by a
-thread over Zenoh on loopback; an attacker session then sends phases of hostile
-cases (:data:`PHASES`): random bytes and mutated messages on every sensor key,
+A service runs in this process (its counters and memory read directly); a
+child process runs a legitimate rig (``legit``: 25 Hz JPEG frames, 200 Hz IMU,
+one object) and an attacker session, over Zenoh on loopback, which sends
+phases of hostile cases (:data:`PHASES`): random bytes and mutated messages on every sensor key,
 the legitimate rig's included; bomb frames, camera infos and meshes; frames
 stamped ahead on the legitimate key; a churn of bogus rig ids; implausible IMU;
 bad queries on concrete and wildcard keys; a burst of inits.
@@ -247,72 +247,131 @@ def _answer(session: Any, selector: str, payload: bytes) -> str:
     return outcome
 
 
-def run_hostile(svc: Any, session: Any, *, cases_per_phase: int = 200,
-                phases: Sequence[str] = PHASES, seed: int = 0, legit: str = LEGIT,
-                rss_mb: Callable[[], float] | None = None,
-                progress: Callable[[str], None] | None = None) -> HostileResult:
-    """Send the phases' cases through ``session`` (linked to ``svc``, a started
-    :class:`~vipose.service.node.service.Service` in this process) while a
-    legitimate rig tracks, and report (see the module docstring)."""
-    from vipose.protocol import codec
-    from vipose.protocol.keys import init_key, stats_key
-    from vipose.protocol.messages import InitRequest, ServiceStats
+def _session(endpoint: str) -> Any:
+    """A loopback peer linked to ``endpoint``, multicast scouting off."""
+    import zenoh
 
-    if rss_mb is None:
-        from .soak import _rss_mb as rss_mb
-    rng = np.random.default_rng(seed)
-    res = HostileResult()
-    rig = _LegitRig(session, legit)
-    rig.start()
-    poses: list[float] = []
-    sub = session.declare_subscriber(f"vipose/{legit}/objects/*/pose",
-                                     lambda _s: poses.append(time.monotonic()))
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+    session = zenoh.open(conf)
+    deadline = time.monotonic() + 10
+    while not list(session.info.peers_zid()):
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"no link to {endpoint}")
+        time.sleep(0.01)
+    return session
+
+
+def _attack(endpoint: str, phases: Sequence[str], cases_per_phase: int, seed: int,
+            legit: str, conn: Any) -> None:
+    """The child process: the legitimate rig and the attacker, reporting each phase's
+    start and end to the parent through ``conn`` (a multiprocessing pipe end)."""
+    from vipose.protocol import codec
+    from vipose.protocol.keys import init_key
+    from vipose.protocol.messages import InitRequest
+
     try:
-        deadline = time.monotonic() + 10
-        while not svc.registry.known(legit):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the legitimate rig was not heard within 10 s")
-            time.sleep(0.05)
+        session = _session(endpoint)
+        rig = _LegitRig(session, legit)
+        rig.start()
         req = InitRequest(object=OBJ, stamp_ns=time.monotonic_ns(),
                           position=np.array([0.0, 0.0, 0.5]),
                           orientation=np.array([0.0, 0.0, 0.0, 1.0]), catalogue=OBJ)
-        if _answer(session, init_key(legit, OBJ), codec.encode(req)) != "ok":
-            raise RuntimeError("the legitimate rig's init was refused")
+        deadline = time.monotonic() + 15
+        while _answer(session, init_key(legit, OBJ), codec.encode(req)) != "ok":
+            if time.monotonic() > deadline:  # refused while the rig is not heard yet
+                raise RuntimeError("the legitimate rig's init was refused for 15 s")
+            time.sleep(0.2)
         time.sleep(1.0)
+        rng = np.random.default_rng(seed)
         for phase in phases:
-            t0 = time.monotonic()
-            n0 = len(poses)
+            conn.send(("start", phase))
             kinds: Counter = Counter()
             answers: Counter = Counter()
             for kind, key, payload, query in _cases(phase, cases_per_phase, rng, rig):
                 kinds[kind] += 1
                 if query:
-                    a = _answer(session, key, payload)
-                    answers[a] += 1
-                    res.internal_replies += a == "error:internal"
+                    answers[_answer(session, key, payload)] += 1
                 else:
                     session.put(key, payload)
                     if phase == "bombs":
                         time.sleep(0.01)  # a bomb per 10 ms at most: a flood is "random"
             time.sleep(0.5)  # the last cases handled
+            conn.send(("end", phase, dict(kinds), dict(answers)))
+        rig.stop()
+        session.close()
+        conn.send(("done",))
+    except Exception as e:  # reported, not raised: the parent says what failed
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+
+
+def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
+                phases: Sequence[str] = PHASES, seed: int = 0, legit: str = LEGIT,
+                rss_mb: Callable[[], float] | None = None,
+                progress: Callable[[str], None] | None = None,
+                timeout_s: float = 3600.0) -> HostileResult:
+    """Run the phases against ``svc`` (a started
+    :class:`~vipose.service.node.service.Service` in this process, listening on
+    ``endpoint``) and report (see the module docstring). The legitimate rig and the
+    attacker run in a child process, so that their Python work does not compete
+    with the service for this process's GIL; the legitimate rig's poses, the
+    memory and the stats are measured here."""
+    import multiprocessing
+
+    from vipose.protocol import codec
+    from vipose.protocol.keys import stats_key
+    from vipose.protocol.messages import ServiceStats
+
+    if rss_mb is None:
+        from .soak import _rss_mb as rss_mb
+    res = HostileResult()
+    session = _session(endpoint)
+    poses: list[float] = []
+    sub = session.declare_subscriber(f"vipose/{legit}/objects/*/pose",
+                                     lambda _s: poses.append(time.monotonic()))
+    ctx = multiprocessing.get_context("spawn")
+    here, there = ctx.Pipe()
+    child = ctx.Process(target=_attack, args=(endpoint, list(phases), cases_per_phase, seed,
+                                              legit, there), daemon=True)
+    child.start()
+    deadline = time.monotonic() + timeout_s
+    try:
+        t0, n0 = time.monotonic(), 0
+        while True:
+            if not here.poll(max(0.0, deadline - time.monotonic())):
+                raise RuntimeError(f"the hostile run did not finish within {timeout_s:g} s")
+            msg = here.recv()
+            if msg[0] == "error":
+                raise RuntimeError(f"the hostile run failed: {msg[1]}")
+            if msg[0] == "done":
+                break
+            if msg[0] == "start":
+                t0, n0 = time.monotonic(), len(poses)
+                continue
+            _, phase, kinds, answers = msg
             dt = time.monotonic() - t0
             rate = (len(poses) - n0) / dt if dt > 0 else 0.0
-            res.phases[phase] = {"cases": dict(kinds), "answers": dict(answers),
-                                 "seconds": round(dt, 2), "legit_pose_hz": round(rate, 1),
-                                 "rss_mb": round(rss_mb(), 1)}
+            res.phases[phase] = {"cases": kinds, "answers": answers, "seconds": round(dt, 2),
+                                 "legit_pose_hz": round(rate, 1), "rss_mb": round(rss_mb(), 1)}
             res.cases.update(kinds)
             res.answers.update(answers)
+            res.internal_replies += answers.get("error:internal", 0)
             if progress:
                 progress(f"{phase}: {sum(kinds.values())} cases in {dt:.1f} s, legit "
-                         f"{rate:.1f} poses/s, RSS {rss_mb():.0f} MB, answers {dict(answers)}")
+                         f"{rate:.1f} poses/s, RSS {rss_mb():.0f} MB, answers {answers}")
         for rep in session.get(stats_key(svc.instance), timeout=5.0):
             if rep.ok is not None:
                 stats = codec.decode(rep.ok.payload.to_bytes(), ServiceStats)
                 res.stats_decodes = True
                 res.stats_counters = len(stats.counters)
     finally:
+        child.join(5)
+        if child.is_alive():
+            child.terminate()
         sub.undeclare()
-        rig.stop()
+        session.close()
     return res
 
 
@@ -344,20 +403,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                             models=ModelsConfig(default=args.model),
                             limits=LimitsConfig(rig_release_s=2.0))
         ep = f"tcp/127.0.0.1:{_free_port()}"
-        import zenoh
-
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("connect/endpoints", f'["{ep}"]')
         with Service(cfg, listen=[ep]) as svc:
-            session = zenoh.open(conf)
-            try:
-                res = run_hostile(svc, session, cases_per_phase=args.cases_per_phase,
-                                  phases=phases, seed=args.seed,
-                                  progress=lambda line: print(line, flush=True))
-            finally:
-                session.close()
+            res = run_hostile(svc, ep, cases_per_phase=args.cases_per_phase,
+                              phases=phases, seed=args.seed,
+                              progress=lambda line: print(line, flush=True))
     fig = res.figures()
     worst = min(ph["legit_pose_hz"] for ph in res.phases.values())
     peak = max(ph["rss_mb"] for ph in res.phases.values())

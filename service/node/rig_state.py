@@ -285,7 +285,8 @@ class RigState:
         self.imu_heard: float | None = None  # time.monotonic() of the last IMU batch taken
         self.heard = False  # any message (image, info, IMU) received from this rig
         self.last_heard = time.monotonic()  # when the last message was (or it was made)
-        self.lead = LeadGuard(cfg.max_frame_lead_s)  # frames stamped ahead (callback's)
+        # frames stamped off the clock, checked by the callback
+        self.lead = LeadGuard(cfg.max_frame_lead_s, behind_s=cfg.clock_reset_s)
         self.released = False  # dropped from the registry (idle): a new state replaces it
         self.frames_without_info = 0
 

@@ -480,14 +480,17 @@ class Service:
                 has_info = state.info is not None
                 clock = state.clock_ns(time.monotonic())
                 verdict = state.lead.check(int(msg.stamp_ns), clock, time.monotonic())
-            if verdict == "ahead":
+            if verdict in ("ahead", "behind"):
                 # Here, not in the worker: a flood of them never pushes the camera's
                 # real frames out of the slot, nor moves the rig's clock.
-                drop_frame(self.stats, rig, "ahead")
-                _rl.warning(self._log_key("ahead", rig), "rig %s: frame %d dropped: stamped "
-                            "%.3f s ahead of the rig's clock (its newest IMU sample or last "
-                            "frame); the clock is not moved. Camera and IMU must share one "
-                            "clock", rig, msg.stamp_ns, (msg.stamp_ns - (clock or 0)) / 1e9)
+                drop_frame(self.stats, rig, "ahead" if verdict == "ahead" else "out_of_order")
+                _rl.warning(self._log_key(verdict, rig), "rig %s: frame %d dropped: stamped "
+                            "%.3f s %s the rig's clock (its newest IMU sample or last "
+                            "frame); the clock is not moved (a restarted or stepped sensor "
+                            "clock is followed once its frames have come for 1 s with none "
+                            "on the old clock). Camera and IMU must share one clock", rig,
+                            msg.stamp_ns, abs(msg.stamp_ns - (clock or 0)) / 1e9,
+                            "ahead of" if verdict == "ahead" else "behind")
                 return
             if not has_info:
                 # Dropped here, not in the worker: no thread (and no GL context) for a

@@ -135,6 +135,17 @@ def test_lead_guard_drops_one_frame_ahead_and_follows_a_real_step():
         assert g.check((12 if i % 2 else 19) * s, 10 * s, now=5.0 + i / 20) == "ahead"
 
 
+def test_lead_guard_frames_far_behind_need_the_same_confirmation():
+    g = LeadGuard(lead_s=0.5, confirm=3, confirm_s=1.0, behind_s=5.0)
+    s = 1_000_000_000
+    assert g.check(996 * s, 1000 * s, now=0.0) == "ok"  # 4 s back: the worker's out_of_order
+    assert g.check(0, 1000 * s, now=0.0) == "behind"  # one forged frame stamped 0: dropped
+    assert g.check(1000 * s + 40_000_000, 1000 * s, now=0.04) == "ok"
+    # a restarted sensor clock: 0.5 s apart on both clocks, none on the old one
+    assert [g.check(i * s // 2, 1000 * s, now=1.0 + i / 2) for i in range(1, 4)] == [
+        "behind", "behind", "jump"]
+
+
 def test_implausible_imu_rows():
     accel = np.array([[0, 0, 9.81], [0, 0, 1e30], [0, 0, 9.81], [np.nan, 0, 0]])
     gyro = np.array([[0.1, 0, 0], [0, 0, 0], [0, -1e6, 0], [0, 0, 0]])

@@ -403,8 +403,9 @@ def test_camera_pause(tmp_path, still_model):
 
 def test_clock_jump_backwards(tmp_path, still_model):
     """Frame stamps going back by less than tracking.clock_reset_s (5 s) are dropped as
-    out_of_order; a sensor clock restarted far back is taken as such (clock_resets,
-    and for the IMU imu_clock_resets: the old clock's samples are forgotten instead
+    out_of_order; a sensor clock restarted far back is taken as such once its frames
+    have come for 1 s with none on the old clock (clock_resets, and for the IMU
+    imu_clock_resets: the old clock's samples are forgotten instead
     of every new sample being refused as too old): tracking goes on on the new clock,
     with full IMU windows again after a window's worth of new samples."""
     with hand_service(tmp_path, still_model) as (svc, s, rig, poses):
@@ -416,37 +417,42 @@ def test_clock_jump_backwards(tmp_path, still_model):
         assert rig.counter("frames_dropped_out_of_order") == 2
         assert rig.counter("clock_resets") == 0
 
-        # the sensor restarts: its clock starts again near 0 (1000 s back)
+        # the sensor restarts: its clock starts again near 0 (1000 s back). One frame
+        # that far back is dropped (out_of_order: it could be forged); frames on the
+        # new clock, agreeing with each other and with none on the old clock between
+        # them, are followed once they have come for 1 s (at the camera's pace here).
         t1 = 5_000 * MS
         rig.imu_next = t1
-        new = frames(t1 + 50 * MS, t1 + 1450 * MS)
-        rig.frame(new[0])
+        new = frames(t1 + 50 * MS, t1 + 2450 * MS)
+        for f in new[:-2]:
+            rig.frame(f)
+            time.sleep(0.1)  # the camera's 10 Hz
         assert rig.counter("clock_resets") == 1
         assert rig.counter("imu_clock_resets") == 1
         assert rig.counter("imu_too_old") == 0
-        for f in new[1:-2]:
-            rig.frame(f)
         c_late = svc.stats_snapshot().counters
         for f in new[-2:]:  # a window's worth of new-clock samples before these
             rig.frame(f)
         c = svc.stats_snapshot().counters
         for name in ("imu_windows_partial--hand", "imu_windows_empty--hand"):
             assert c.get(name, 0) == c_late.get(name, 0), name
+        skipped = c["frames_dropped_out_of_order--hand"] - 2  # before the new clock was taken
+        assert 2 <= skipped <= len(new) - 12, skipped
         assert c["clock_resets--hand"] == 1
-        assert c["frames_dropped_out_of_order--hand"] == 2
-        assert c["frames_dropped--hand"] == 2
+        assert c["frames_dropped--hand"] == 2 + skipped
         assert c["imu_too_old--hand"] == 0
-        assert c["frames_processed--hand"] == len(old) + len(new)
+        accepted = new[skipped:]
+        assert c["frames_processed--hand"] == len(old) + len(accepted)
         imu = svc.registry.get("hand").imu
         assert imu.oldest_ns >= t1 and imu.newest_ns == new[-1]
 
-        wait_poses(poses, len(old) + len(new), 5, "a pose per accepted frame")
+        wait_poses(poses, len(old) + len(accepted), 5, "a pose per accepted frame")
         msgs = poses.messages()
-        assert [p.stamp_ns for p in msgs] == old + new
+        assert [p.stamp_ns for p in msgs] == old + accepted
         # the clock reset is a gap: the track is re-validated (stale) before tracking
         revalidate = svc.config.tracking.revalidate_frames
         assert [p.status for p in msgs] == (["tracking"] * len(old) + ["stale"] * (revalidate - 1)
-                                            + ["tracking"] * (len(new) - revalidate + 1))
+                                            + ["tracking"] * (len(accepted) - revalidate + 1))
         pose = pose_status(s, "hand", "box")
         assert pose.status == "tracking" and pose.stamp_ns == new[-1]
         assert list_statuses(s, "hand") == {"box": "tracking"}

@@ -315,7 +315,8 @@ def test_zz_bounded_hostile_run(env):
     before = {k: env.counter(k) for k in ("frames_dropped_ahead", "imu_samples_implausible",
                                           "frames_dropped_too_large", "camera_info_errors")}
     n = env.processed()
-    res = run_hostile(env.svc, env.s, cases_per_phase=40, legit="legit2")
+    res = run_hostile(env.svc, env.svc_endpoint, cases_per_phase=40, legit="legit2",
+                      timeout_s=100)
     assert res.internal_replies == 0 and "error:internal" not in res.answers
     assert res.stats_decodes and res.stats_counters < 2000
     assert set(res.phases) == set(PHASES) and sum(res.cases.values()) == 40 * len(PHASES)
