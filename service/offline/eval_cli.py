@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.precision import PRECISIONS
 
 log = logging.getLogger("vipose.eval")
@@ -79,7 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds a lost object is still tracked and may come back, as the "
                    "service's tracking.recover_s (tracking protocol; default 1.0)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
-    p.add_argument("--json", metavar="OUT", help="write every figure as JSON ('-' = stdout)")
+    add_json_option(p, "every figure")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
@@ -173,13 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     for protocol in protocols:
         print(format_table(summaries[protocol], protocol))
         print()
-    if args.json:
-        text = json.dumps(out, indent=2, default=float)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.json).write_text(text + "\n")
+    # numpy scalars -> plain JSON numbers
+    write_json(json.loads(json.dumps(out, default=float)), args.json)
     if args.plots:
         write_plots(Path(args.plots), results[protocols[0]], seqs)
     return 0

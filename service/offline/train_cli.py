@@ -20,6 +20,8 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, IterableDataset, get_worker_info
 
+from vipose.protocol.cli_args import add_json_option, write_json
+
 log = logging.getLogger("vipose.train")
 
 EXAMPLES = """\
@@ -191,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-every", type=int, default=200, help="steps")
     p.add_argument("--resume", action="store_true", help="continue from the stage checkpoints")
     p.add_argument("--fp16", action="store_true", help="store the final weights in float16")
-    p.add_argument("--json", metavar="OUT", help="write the final report as JSON")
+    add_json_option(p, "the final report")
     p.add_argument("--quiet", action="store_true")
     return p
 
@@ -357,8 +359,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     meta["stage"] = stages[-1].name
     netm.save_checkpoint(out, model, meta, dtype=torch.float16 if args.fp16 else torch.float32)
     log.info("wrote %s (%.1f MB)", out, out.stat().st_size / 1e6)
-    if args.json:
-        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+    write_json(report, args.json)
     return 0
 
 

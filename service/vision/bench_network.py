@@ -33,7 +33,6 @@ Usage: ``vipose-bench-network [--json OUT] [--threads 2] [--batch 1 5] [--profil
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -44,6 +43,7 @@ from typing import Any
 
 import torch
 
+from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.network import (
     NetConfig,
     VIPoseNet,
@@ -340,7 +340,7 @@ def _print_result(r: dict[str, Any]) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="vipose-bench-network", description=__doc__.split("\n")[0])
-    ap.add_argument("--json", metavar="OUT", help="write the results as JSON to OUT")
+    add_json_option(ap)
     ap.add_argument("--threads", type=int, default=2, help="torch CPU threads (default 2)")
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 5], help="forward batch sizes")
     ap.add_argument("--presets", nargs="+", default=["paper", "lite"], choices=sorted(_PRESETS))
@@ -426,10 +426,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             results.append(r)
     env["loadavg_after"] = round(os.getloadavg()[0], 2)
     print(f"\nload average after: {env['loadavg_after']}")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"env": env, "results": results}, f, indent=2)
-        print(f"wrote {args.json}")
+    write_json({"env": env, "results": results}, args.json)
     return 0
 
 

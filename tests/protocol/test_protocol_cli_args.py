@@ -59,11 +59,6 @@ def test_write_json_and_json_lines(tmp_path, capsys):
     assert [json.loads(x) for x in lines.read_text().splitlines()] == [{"i": 0}, {"i": 1}]
 
 
-# The offline tools keep their own `--json OUT` for now (same meaning, no bare form).
-JSON_OPTION_PENDING = {"service/vision/bench_network.py", "service/offline/train_cli.py",
-                       "service/offline/eval_cli.py"}
-
-
 def test_every_command_takes_the_one_json_option():
     from pathlib import Path
 
@@ -72,7 +67,7 @@ def test_every_command_takes_the_one_json_option():
     for part in ("clients", "replay", "service", "protocol"):
         for path in sorted((repo / part).rglob("*.py")):
             rel = str(path.relative_to(repo))
-            if rel == "protocol/cli_args.py" or rel in JSON_OPTION_PENDING:
+            if rel == "protocol/cli_args.py":
                 continue
             if 'add_argument("--json"' in path.read_text():
                 own.append(rel)
