@@ -70,15 +70,20 @@ class Registry:
                 state = self._rigs[rig] = RigState(rig, self.config.tracking)
                 self.stats.track_rig(rig)
         if full:
-            self.stats.inc("rigs_refused")
-            _rl.warning("rigs-full", "rig %s ignored: this instance already tracks "
-                        "limits.max_rigs=%d rigs; raise the limit, give the rig to another "
-                        "instance (rigs = [...]), or wait: rigs without objects are released "
-                        "after limits.rig_release_s=%g s without a message", rig, limit,
-                        self.config.limits.rig_release_s)
+            self.refuse(rig)
             return None
         _rl.log(logging.INFO, "new-rig", "rig %s: new rig", rig)
         return state
+
+    def refuse(self, rig: str) -> None:
+        """Count (``rigs_refused``) and log (rate-limited) a message of a rig that got
+        no slot."""
+        self.stats.inc("rigs_refused")
+        _rl.warning("rigs-full", "rig %s ignored: this instance already tracks "
+                    "limits.max_rigs=%d rigs; raise the limit, give the rig to another "
+                    "instance (rigs = [...]), or wait: rigs without objects are released "
+                    "after limits.rig_release_s=%g s without a message", rig,
+                    self.config.limits.max_rigs, self.config.limits.rig_release_s)
 
     def full(self) -> bool:
         """Whether ``limits.max_rigs`` rigs are held."""

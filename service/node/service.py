@@ -439,6 +439,14 @@ class Service:
             state = self.registry.get_or_create(rig)
         return state
 
+    def _no_slot(self, rig: str | None) -> bool:
+        """A message of a rig that is not live while every slot is held: dropped
+        before it is decoded (a flood of bogus ids costs a key parse each)."""
+        if rig is None or self.registry.get(rig) is not None or not self.registry.full():
+            return False
+        self.registry.refuse(rig)
+        return True
+
     def _log_key(self, kind: str, rig: str | None) -> str:
         """A rate-limited log's key: per rig for a live rig, one for every other id
         (a churn of bogus ids logs once per interval, not once per id)."""
@@ -448,6 +456,10 @@ class Service:
         try:
             t = time.perf_counter()
             rig = self._rig_of(sample)
+            if self._no_slot(rig):
+                self.stats.inc("frames_in")
+                drop_frame(self.stats, None, "rig_limit")
+                return
             try:
                 msg = codec.decode(sample.payload.to_bytes(), CameraImage, limits=self._limits)
             except ProtocolError as e:
@@ -530,6 +542,10 @@ class Service:
         rig = None
         try:
             rig = self._rig_of(sample)
+            if self._no_slot(rig):  # (its samples are not counted: it was not decoded)
+                self.stats.inc("imu_batches_in")
+                self.stats.inc("imu_dropped_rig_limit")
+                return
             try:
                 msg = codec.decode(sample.payload.to_bytes(), ImuBatch, limits=self._limits)
             except ProtocolError as e:
@@ -582,6 +598,10 @@ class Service:
             rig = parse_key(key, prefix=self.prefix).rig
         except ProtocolError:
             rig = None
+        if self._no_slot(rig):
+            self.stats.inc("camera_info_in")
+            self.stats.inc("camera_info_dropped_rig_limit")
+            return
         try:
             msg = codec.decode(data, CameraInfo, limits=self._limits)
             over = pixels_problem(msg.width, msg.height, self.config.limits.max_frame_pixels,

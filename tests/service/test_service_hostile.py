@@ -186,14 +186,18 @@ def test_a_churn_of_bogus_rig_ids_leaves_bookkeeping_bounded(env, caplog):
     decodable by the project's codec (default limits) and small, the log does not
     get a line per id, slots free again once idle, and a new rig can then start."""
     before = len(env.svc.stats.counters())
+    frames0, infos0 = env.counter("frames_in"), env.counter("camera_info_in")
     info = codec.encode(camera_info(1))
     n = 3000
     with caplog.at_level("INFO", logger="vipose"):
         for i in range(n):
             env.s.put(camera_info_key(f"bogus{i}"), info)
             env.s.put(camera_image_key(f"bogus{i}"), b"\x00garbage")
-        wait_for(lambda: env.counter("frames_dropped_decode") >= n, 30, "garbage counted")
-        wait_for(lambda: env.counter("camera_info_in") >= n, 30, "infos counted")
+        # (legit's frames count too: at least n more)
+        wait_for(lambda: env.counter("frames_in") >= frames0 + n, 30, "garbage counted")
+        wait_for(lambda: env.counter("camera_info_in") >= infos0 + n, 30, "infos counted")
+    # with every slot held, the rest were dropped before decoding
+    assert env.counter("camera_info_dropped_rig_limit") > 0
     lines = [r for r in caplog.records if "bogus" in r.getMessage()]
     assert len(lines) < 50, len(lines)
     [(ok, stats)] = get(env.s, stats_key("svc"))
