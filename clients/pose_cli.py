@@ -9,13 +9,14 @@ from typing import Any
 
 import numpy as np
 
-from vipose.protocol import ObjectList, ObjectPose, ProtocolError, Reply
+from vipose.protocol import ObjectList, ObjectPose, ProtocolError, Reply, ServiceStats
 from vipose.protocol.cli_args import JSON_STDOUT, add_json_option, append_json_line, positive
 from vipose.protocol.keys import validate_id
 from vipose.protocol.poses import quat_to_matrix
 from vipose.protocol.session_options import add_zenoh_arguments
 
-__all__ = ["EXIT_CODES", "build_parser", "main", "pose_dict", "pose_line", "rpy_degrees"]
+__all__ = ["EXIT_CODES", "build_parser", "main", "pose_dict", "pose_line", "rpy_degrees",
+           "stats_dict", "stats_text"]
 
 PROG = "vipose-pose"
 EXIT_OK, EXIT_SERVICE_ERROR, EXIT_USAGE, EXIT_NO_SERVICE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
@@ -34,6 +35,8 @@ Poses are T_co (object -> camera) in the rig's camera optical frame (x right,
 y down, z forward): position in metres, orientation as a quaternion
 [qx, qy, qz, qw], also shown as roll / pitch / yaw in degrees (R = Rz(yaw)
 Ry(pitch) Rx(roll)). Stamps are integer nanoseconds on the rig's sensor clock.
+Positions and meshes are in metres: a mesh in millimetres (most CAD exports)
+needs --mesh-scale 0.001.
 --json prints machine-readable output (watch: one JSON object per line).
 """
 
@@ -44,9 +47,11 @@ examples:
   vipose-pose get drone1 mug --at 1403636579763555584
   vipose-pose watch drone1 mug --count 10
   vipose-pose init drone1 mug --mesh mug.glb --pose 0 0 0.5 0 0 0 1
+  vipose-pose init drone1 mug --mesh mug_mm.stl --mesh-scale 0.001 --pose 0 0 0.5 0 0 0 1
   vipose-pose init drone1 box --catalogue cracker_box --pose 0.1 0 0.6 0 0 0 1 --model lite
   vipose-pose reset drone1 mug --pose 0 0.02 0.48 0 0 0 1
   vipose-pose remove drone1 mug
+  vipose-pose stats --json
 
 exit codes: 0 ok, 1 the service answered with an error, 2 bad arguments,
 3 no service answered within --timeout (is `vipose-service start` running
@@ -176,7 +181,44 @@ def build_parser() -> argparse.ArgumentParser:
     pose_arg(r)
     rm = command("remove", "stop tracking an object; the service forgets it")
     rm.add_argument("--reason", default="", help="why (in the service log and the event)")
+    st = sub.add_parser("stats", help=STATS_HELP, description=STATS_HELP, epilog=EPILOG,
+                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    st.add_argument("instance", metavar="INSTANCE", type=_id("instance"), nargs="?",
+                    default=None, help="service instance id (default: every instance)")
+    add_json_option(st, "the stats: a list of {instance, stamp_ns, counters, latencies}")
+    st.add_argument("--timeout", metavar="S", type=positive(float), default=2.0,
+                    help="seconds to wait for the service(s) (default 2)")
+    add_zenoh_arguments(st)
     return p
+
+
+STATS_HELP = ("print a running service's counters (frames in / dropped, IMU windows, "
+              "inits, ...) and per-stage latencies")
+
+
+def stats_dict(stats: ServiceStats) -> dict[str, Any]:
+    """One service's stats as plain JSON data (latencies in seconds)."""
+    return {"instance": stats.instance, "stamp_ns": stats.stamp_ns,
+            "counters": dict(sorted(stats.counters.items())),
+            "latencies": {k: dict(v) for k, v in sorted(stats.latencies.items())}}
+
+
+def stats_text(stats: ServiceStats) -> str:
+    """Human-readable stats: one counter a line, then a latency table in ms."""
+    lines = [f"service {stats.instance}  (stats taken at {stats.stamp_ns} ns, wall clock)",
+             "counters:"]
+    width = max((len(k) for k in stats.counters), default=0)
+    lines += [f"  {k:<{width}}  {v}" for k, v in sorted(stats.counters.items())]
+    if stats.latencies:
+        cols = sorted({c for v in stats.latencies.values() for c in v})
+        sw = max(len(k) for k in stats.latencies)
+        lines.append("latencies (ms):")
+        lines.append("  " + " " * sw + "".join(f"  {c:>9}" for c in cols))
+        for stage, vals in sorted(stats.latencies.items()):
+            cells = "".join(f"  {vals[c] * 1e3:9.2f}" if c in vals else f"  {'-':>9}"
+                            for c in cols)
+            lines.append(f"  {stage:<{sw}}{cells}")
+    return "\n".join(lines)
 
 
 def _emit(args: argparse.Namespace, human: str, data: Any) -> None:
@@ -226,6 +268,10 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _command(args: argparse.Namespace, client: Any) -> int:
+    if args.command == "stats":
+        found = client.service_stats(args.instance, timeout=args.timeout)
+        _emit(args, "\n\n".join(stats_text(x) for x in found), [stats_dict(x) for x in found])
+        return EXIT_OK
     if args.command == "list":
         lst = client.list_objects(args.rig)
         lines = [f"rig {lst.rig}: {len(lst.objects)} object(s)"]

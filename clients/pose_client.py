@@ -10,7 +10,8 @@ float64). Stamps are integer nanoseconds on the rig's sensor clock.
 
 Keys used (``<p>`` the prefix): ``<p>/<rig>/objects`` (list),
 ``<p>/<rig>/objects/<obj>/pose`` (get with optional ``?at=<stamp_ns>``, and
-the stream :meth:`PoseClient.watch` subscribes to), ``.../init``, ``.../reset``.
+the stream :meth:`PoseClient.watch` subscribes to), ``.../init``, ``.../reset``;
+``<p>/@service/<instance>/stats`` (:meth:`PoseClient.service_stats`).
 
 Errors (both subclasses of :class:`PoseClientError`):
 
@@ -53,6 +54,7 @@ from vipose.protocol import (
     RemoveRequest,
     Reply,
     ResetRequest,
+    ServiceStats,
     codec,
 )
 from vipose.protocol.keys import (
@@ -373,13 +375,25 @@ class PoseClient:
         timeout: float | None,
     ) -> Message:
         """Send one query once a queryable matches; decode the first answer."""
+        timeout = self.timeout if timeout is None else float(timeout)
+        remaining = self._wait_for_queryable(key, timeout)
+        kwargs: dict[str, Any] = {"timeout": remaining}
+        if payload is not None:
+            kwargs["payload"] = payload
+        for reply in self.session.get(selector, **kwargs):
+            return _decode_reply(reply, key, expected)
+        raise NoServiceError(key, timeout)
+
+    def _wait_for_queryable(self, key: str, timeout: float) -> float:
+        """Wait until a queryable matches ``key``; the seconds left of ``timeout``.
+
+        A querier knows whether any queryable matches. Waiting for one (a service
+        starting, routes still propagating after the session opened) lets the
+        query go out exactly once instead of being retried. Raises NoServiceError.
+        """
         if self._closed:
             raise RuntimeError("PoseClient is closed")
-        timeout = self.timeout if timeout is None else float(timeout)
         deadline = time.monotonic() + timeout
-        # A querier knows whether any queryable matches. Waiting for one (a
-        # service starting, routes still propagating after the session opened)
-        # lets the query go out exactly once instead of being retried.
         querier = self.session.declare_querier(key)
         try:
             while not matching(querier) and time.monotonic() < deadline:
@@ -389,12 +403,7 @@ class PoseClient:
         remaining = deadline - time.monotonic()
         if remaining <= 0:
             raise NoServiceError(key, timeout)
-        kwargs: dict[str, Any] = {"timeout": remaining}
-        if payload is not None:
-            kwargs["payload"] = payload
-        for reply in self.session.get(selector, **kwargs):
-            return _decode_reply(reply, key, expected)
-        raise NoServiceError(key, timeout)
+        return remaining
 
     def list_objects(self, rig: str, *, timeout: float | None = None) -> ObjectList:
         """The objects registered on ``rig`` with their status (``ObjectList``).
@@ -524,6 +533,33 @@ class PoseClient:
         out = self._query(key, key, Reply, codec.encode(req), timeout)
         assert isinstance(out, Reply)
         return out
+
+    def service_stats(self, instance: str | None = None, *,
+                      timeout: float | None = None) -> list[ServiceStats]:
+        """The counters and per-stage latencies (seconds) of the service ``instance``
+        (None: of every instance that answers within ``timeout``), sorted by instance.
+
+        Raises NoServiceError (none answered), ServiceError (a bad answer).
+        """
+        if instance is not None:
+            validate_id(instance, "instance")
+        if self._closed:
+            raise RuntimeError("PoseClient is closed")
+        key = wildcard(KeyKind.STATS, instance=instance, prefix=self.prefix)
+        timeout = self.timeout if timeout is None else float(timeout)
+        deadline = time.monotonic() + timeout
+        out: dict[str, ServiceStats] = {}
+        # A querier never reports a match for a wildcard under ``@service``, so the
+        # query (read-only, safe to repeat) is sent again until someone answers.
+        while not out:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise NoServiceError(key, timeout)
+            for reply in self.session.get(key, timeout=min(remaining, 0.5)):
+                msg = _decode_reply(reply, key, ServiceStats)
+                assert isinstance(msg, ServiceStats)
+                out[msg.instance] = msg
+        return [out[k] for k in sorted(out)]
 
     # ---------------------------------------------------------- subscription
 

@@ -42,6 +42,7 @@ from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_glb
 from vipose.service.vision.meshes import MeshError, ObjectModel, load_mesh
 
 from .budgets import mesh_counts, mesh_problem
+from .units import MESH_SCALE_FIX
 
 __all__ = ["CATALOGUE_SUFFIXES", "CatalogueError", "LoadedMesh", "MeshCatalogue", "model_bytes"]
 
@@ -259,8 +260,7 @@ class MeshCatalogue:
         side = float(np.max(model.extent))
         if not side <= self.max_extent_m:
             raise CatalogueError(f"mesh is {side:.4g} m across, above limits.max_mesh_extent_m="
-                                 f"{self.max_extent_m} (is it in millimetres? send mesh_scale "
-                                 "= 0.001)")
+                                 f"{self.max_extent_m}: {MESH_SCALE_FIX}")
 
     @property
     def cached(self) -> int:

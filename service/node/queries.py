@@ -72,6 +72,7 @@ from .replies import error_payload, pose_message, reply_payload
 from .rig_state import ObjectEntry, RigState
 from .state_store import QuotaError, StateStore
 from .stats import Stats
+from .units import millimetre_hint
 
 __all__ = ["QueryHandlers", "Refused"]
 
@@ -213,15 +214,20 @@ class QueryHandlers:
         query.reply(key, reply_payload(True, **details))
 
     def _check_pose(self, T: np.ndarray, mesh: LoadedMesh) -> None:
+        hint = millimetre_hint(float(np.max(mesh.model.extent)), T)
+        also = f"; {hint}" if hint else ""
         implausible = pose_problem(T, self.config.limits.max_distance_m)
         if implausible is not None:
-            raise Refused(f"{implausible}. The pose must be T_co (object -> camera), in metres")
+            raise Refused(f"{implausible}. The pose must be T_co (object -> camera), in "
+                          f"metres{also}")
         corners = mesh.model.bbox_corners @ T[:3, :3].T + T[:3, 3]
         if not np.all(corners[:, 2] > 1e-3):
             raise Refused(
                 f"the pose puts the object (partly) behind the camera: bounding-box corners at "
                 f"z = {corners[:, 2].min():.3f}..{corners[:, 2].max():.3f} m. The pose must be "
-                "T_co (object -> camera, OpenCV optical frame, z forward), in metres")
+                f"T_co (object -> camera, OpenCV optical frame, z forward), in metres{also}")
+        if hint:
+            raise Refused(hint)
 
     def _load_mesh(self, req: InitRequest) -> LoadedMesh:
         try:

@@ -131,6 +131,16 @@ def test_init_reset_pose_objects_and_errors(tmp_path, still_model):
         assert not ok and err.code == "bad_request" and "max_payload_bytes" in err.message
         ok, rep = _init(s, "junk", init_request("junk", 1, catalogue="sugar_box", z=-0.5))
         assert ok and not rep.ok and "behind the camera" in rep.error
+        # millimetres: a 6 cm cube sent in mm (60 "m" > limits.max_mesh_extent_m), one of
+        # 6 mm in mm (6 "m" at 0.5 m: behind the camera), a position in mm (500 "m" deep)
+        mm_box = trimesh.creation.box(extents=(60.0, 60.0, 60.0)).export(file_type="glb")
+        small_mm = trimesh.creation.box(extents=(6.0, 6.0, 6.0)).export(file_type="glb")
+        for req, says in ((init_request("junk", 1, mesh=mm_box), "--mesh-scale 0.001"),
+                          (init_request("junk", 1, mesh=small_mm), "--mesh-scale 0.001"),
+                          (init_request("junk", 1, mesh=box, z=500.0), "millimetres"),
+                          (init_request("junk", 1, mesh=box, z=50.0), "in metres")):
+            ok, rep = _init(s, "junk", req)
+            assert ok and not rep.ok and says in rep.error, (says, rep.error)
         ok, rep = get_one(s, init_key("drnoe1", "junk"), init_request("junk", 1))
         assert ok and not rep.ok and "unknown rig" in rep.error
         ok, rep = _init(s, "junk", init_request("junk", 1, catalogue="sugar_box",
@@ -226,3 +236,28 @@ def test_remove_forgets_the_object_and_its_state_and_keeps_the_others(tmp_path, 
     with running(cfg) as (svc, ep), client(ep) as s:
         ok, lst = get_one(s, objects_key("rig0"))
         assert ok and [o.object for o in lst.objects] == ["sugar_box"]
+
+
+def test_vipose_pose_stats_prints_counters_and_latencies(tmp_path, still_model, capsys):
+    import json
+
+    from vipose.clients.pose_cli import main as pose_main
+
+    cfg = service_config(tmp_path, still_model)
+    with running(cfg) as (svc, ep), client(ep) as s, FakeRig(s) as rig:
+        wait_for(lambda: svc.registry.known("rig0"), 5, "the rig heard")
+        ok, rep = _init(s, "sugar_box", init_request("sugar_box", rig.now(), catalogue="sugar_box"))
+        assert ok and rep.ok, rep
+        wait_for(lambda: svc.stats.counters().get("frames_processed", 0) >= 3, 10, "frames")
+        out = tmp_path / "stats.json"
+        assert pose_main(["stats", "--json", str(out), "--connect", ep]) == 0
+        [st] = json.loads(out.read_text())
+        assert st["instance"] == svc.instance and st["counters"]["frames_processed"] >= 3
+        assert st["latencies"] and all(v >= 0 for d in st["latencies"].values()
+                                       for v in d.values())
+        text = capsys.readouterr().out
+        assert f"service {svc.instance}" in text and "frames_processed" in text
+        assert "latencies (ms):" in text
+        assert pose_main(["stats", svc.instance, "--connect", ep]) == 0
+        # an instance nobody runs: exit 3, "no service answered"
+        assert pose_main(["stats", "nobody", "--timeout", "0.5", "--connect", ep]) == 3
