@@ -265,7 +265,7 @@ def _session(endpoint: str) -> Any:
 
 
 def _attack(endpoint: str, phases: Sequence[str], cases_per_phase: int, seed: int,
-            legit: str, conn: Any) -> None:
+            legit: str, conn: Any, rate_hz: float = 0.0) -> None:
     """The child process: the legitimate rig and the attacker, reporting each phase's
     start and end to the parent through ``conn`` (a multiprocessing pipe end)."""
     from vipose.protocol import codec
@@ -290,7 +290,11 @@ def _attack(endpoint: str, phases: Sequence[str], cases_per_phase: int, seed: in
             conn.send(("start", phase))
             kinds: Counter = Counter()
             answers: Counter = Counter()
-            for kind, key, payload, query in _cases(phase, cases_per_phase, rng, rig):
+            t_phase = time.monotonic()
+            for i, (kind, key, payload, query) in enumerate(
+                    _cases(phase, cases_per_phase, rng, rig)):
+                if rate_hz > 0:  # paced: case i not before i / rate_hz into the phase
+                    time.sleep(max(0.0, t_phase + i / rate_hz - time.monotonic()))
                 kinds[kind] += 1
                 if query:
                     answers[_answer(session, key, payload)] += 1
@@ -311,13 +315,14 @@ def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
                 phases: Sequence[str] = PHASES, seed: int = 0, legit: str = LEGIT,
                 rss_mb: Callable[[], float] | None = None,
                 progress: Callable[[str], None] | None = None,
-                timeout_s: float = 3600.0) -> HostileResult:
+                timeout_s: float = 3600.0, rate_hz: float = 0.0) -> HostileResult:
     """Run the phases against ``svc`` (a started
     :class:`~vipose.service.node.service.Service` in this process, listening on
     ``endpoint``) and report (see the module docstring). The legitimate rig and the
     attacker run in a child process, so that their Python work does not compete
     with the service for this process's GIL; the legitimate rig's poses, the
-    memory and the stats are measured here."""
+    memory and the stats are measured here. ``rate_hz`` > 0 paces the cases
+    (per second); 0 sends them as fast as the attacker can."""
     import multiprocessing
 
     from vipose.protocol import codec
@@ -334,7 +339,7 @@ def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
     ctx = multiprocessing.get_context("spawn")
     here, there = ctx.Pipe()
     child = ctx.Process(target=_attack, args=(endpoint, list(phases), cases_per_phase, seed,
-                                              legit, there), daemon=True)
+                                              legit, there, rate_hz), daemon=True)
     child.start()
     deadline = time.monotonic() + timeout_s
     try:
@@ -388,6 +393,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="resident memory budget of this process (default 2500 MB)")
     p.add_argument("--model", help="network checkpoint (default: the shipped weights)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--rate", type=float, default=0.0,
+                   help="cases per second (default 0: as fast as the attacker can)")
     add_json_option(p, "every figure")
     args = p.parse_args(argv)
     phases = [x for x in args.phases.split(",") if x]
@@ -405,7 +412,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ep = f"tcp/127.0.0.1:{_free_port()}"
         with Service(cfg, listen=[ep]) as svc:
             res = run_hostile(svc, ep, cases_per_phase=args.cases_per_phase,
-                              phases=phases, seed=args.seed,
+                              phases=phases, seed=args.seed, rate_hz=args.rate,
                               progress=lambda line: print(line, flush=True))
     fig = res.figures()
     worst = min(ph["legit_pose_hz"] for ph in res.phases.values())
