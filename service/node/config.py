@@ -650,6 +650,7 @@ stale_after_s = 1.0        # no frame for this long: status "stale"
 rig_idle_s = 60.0          # no frame for this long: worker + GL context released
 clock_reset_s = 5.0        # a frame this much older = the sensor clock restarted
 frame_queue = 2            # frames waiting per rig (1 = latest-frame-wins); full: oldest dropped
+reduced_decode = true      # JPEG at 1/2 or 1/4 size when every crop window allows
 max_frame_lead_s = 0.5     # a frame this far ahead of the rig's clock is dropped ("ahead")
 revalidate_frames = 10     # after a gap: "stale" until the loss criterion passed this many
 gyro_prior = false         # true: start each step from the gyro-rotated previous pose (IMU rigs)

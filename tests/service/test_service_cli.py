@@ -84,3 +84,16 @@ def test_router_down_at_start_is_retried(tmp_path, still_model):
                 wait_for(answered, 15, "the service reachable through the router", step=0.2)
         finally:
             router.close()
+
+
+def test_the_documented_config_is_the_default_one():
+    """docs/service.md's TOML block says the same keys and values as the defaults."""
+    import re
+    from pathlib import Path
+
+    from vipose.service.node.config import tomllib
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "service.md").read_text()
+    block = re.search(r"```toml\n(.*?)```", doc, re.S)
+    assert block, "docs/service.md has no toml block"
+    assert tomllib.loads(block.group(1)) == tomllib.loads(DEFAULT_CONFIG_TOML)
