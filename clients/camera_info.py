@@ -25,12 +25,18 @@ Three layouts are recognised by their keys (:func:`load_camera_info` picks one):
 Units: pixels for K and sizes, metres for translations; frames are OpenCV
 optical frames (x right, y down, z forward), as the protocol's CameraInfo.
 Files are read with :mod:`vipose.clients.yaml_lite` (no PyYAML needed); JSON
-files with the same keys work too.
+files with the same keys work too; a UTF-8 byte-order mark is skipped.
+
+Kalibr's ``timeshift_cam_imu`` (seconds, ``t_imu = t_cam + shift``) is read by
+:func:`load_timeshift`; :func:`imu_stamps_on_camera_clock` applies it.
+Intrinsics typed on a command line (``--K fx fy cx cy --size W H [--D ...]``):
+:func:`add_intrinsics_arguments` and :func:`camera_info_from_args`.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import argparse
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,9 +48,15 @@ from .yaml_lite import YamlLiteError, loads
 
 __all__ = [
     "CalibrationError",
+    "add_intrinsics_arguments",
+    "camera_info_from_args",
+    "camera_info_from_intrinsics",
     "camera_info_from_mapping",
+    "imu_stamps_on_camera_clock",
     "load_body_transform",
     "load_camera_info",
+    "load_timeshift",
+    "timeshift_from_mapping",
 ]
 
 
@@ -238,14 +250,7 @@ def load_camera_info(
     unusable file; the message names the file.
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise CalibrationError(f"{path}: cannot read: {exc.strerror or exc}") from None
-    try:
-        doc = loads(text)
-    except YamlLiteError as exc:
-        raise CalibrationError(f"{path}: {exc}") from None
+    doc = _read_doc(path)
     try:
         return camera_info_from_mapping(
             doc, camera=camera, frame_id=frame_id, stamp_ns=stamp_ns, T_body_imu=T_body_imu
@@ -257,10 +262,158 @@ def load_camera_info(
 def load_body_transform(path: str | Path) -> np.ndarray:
     """``T_BS`` (sensor -> body, 4x4 float64) of an EuRoC ``sensor.yaml``."""
     path = Path(path)
-    try:
-        doc = loads(path.read_text(encoding="utf-8"))
-    except (OSError, YamlLiteError) as exc:
-        raise CalibrationError(f"{path}: {exc}") from None
+    doc = _read_doc(path)
     if not isinstance(doc, Mapping) or "T_BS" not in doc:
         raise CalibrationError(f"{path}: no T_BS")
     return _matrix(doc["T_BS"], 4, 4, f"{path}: T_BS")
+
+
+def _read_doc(path: Path) -> Any:
+    """The parsed YAML / JSON document of ``path`` (a UTF-8 BOM skipped)."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as exc:
+        raise CalibrationError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise CalibrationError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}): "
+                               "save it as UTF-8") from None
+    try:
+        return loads(text)
+    except YamlLiteError as exc:
+        raise CalibrationError(f"{path}: {exc}") from None
+
+
+# ------------------------------------------------------------- Kalibr time shift
+
+
+def timeshift_from_mapping(doc: Any, *, camera: str | None = None) -> float:
+    """Kalibr's ``timeshift_cam_imu`` of a parsed camchain (seconds; 0.0 when absent).
+
+    Kalibr's convention: ``t_imu = t_cam + timeshift_cam_imu``; ``camera`` as in
+    :func:`camera_info_from_mapping` (default ``cam0``, else the only camera).
+    """
+    if not isinstance(doc, Mapping):
+        return 0.0
+    entry: Any = doc
+    if "timeshift_cam_imu" not in doc:
+        cams = {k: v for k, v in doc.items() if isinstance(v, Mapping) and "intrinsics" in v}
+        name = camera or ("cam0" if "cam0" in cams else next(iter(cams), None))
+        entry = cams.get(name, {}) if name is not None else {}
+    value = entry.get("timeshift_cam_imu", 0.0)
+    try:
+        shift = float(value)
+    except (TypeError, ValueError):
+        raise CalibrationError(f"timeshift_cam_imu: expected seconds, got {value!r}") from None
+    if not np.isfinite(shift) or abs(shift) > 10.0:
+        raise CalibrationError(f"timeshift_cam_imu: {shift!r} s is not a plausible camera-IMU "
+                               "time shift (Kalibr's are milliseconds); check the file")
+    return shift
+
+
+def load_timeshift(path: str | Path, *, camera: str | None = None) -> float:
+    """``timeshift_cam_imu`` (seconds) of a Kalibr camchain file; 0.0 for other layouts."""
+    path = Path(path)
+    return timeshift_from_mapping(_read_doc(path), camera=camera)
+
+
+def imu_stamps_on_camera_clock(stamps_ns: np.ndarray, timeshift_cam_imu_s: float) -> np.ndarray:
+    """IMU stamps moved onto the camera's clock: ``t_cam = t_imu - timeshift_cam_imu``
+    (Kalibr's ``t_imu = t_cam + shift``), integer ns (int64)."""
+    shift_ns = int(round(float(timeshift_cam_imu_s) * 1e9))
+    return np.asarray(stamps_ns, dtype=np.int64) - np.int64(shift_ns)
+
+
+# ------------------------------------------------------- intrinsics from numbers
+
+# coefficient count -> model, when --distortion-model is left out
+_MODEL_BY_COUNT = {0: "none", 5: "plumb_bob", 8: "rational_polynomial"}
+
+
+def camera_info_from_intrinsics(
+    K: Sequence[float],
+    size: Sequence[int],
+    D: Sequence[float] = (),
+    *,
+    distortion_model: str | None = None,
+    T_cam_imu: np.ndarray | None = None,
+    frame_id: str = "camera",
+    stamp_ns: int = 0,
+) -> CameraInfo:
+    """CameraInfo from ``K = (fx, fy, cx, cy)`` (pixels), ``size = (width, height)``
+    and distortion coefficients ``D`` in ROS order.
+
+    ``distortion_model`` None: from the count (0 none, 5 plumb_bob, 8
+    rational_polynomial; 4 is ambiguous between plumb_bob without k3 and
+    equidistant and must be named). Raises CalibrationError naming the fix.
+    """
+    if len(K) != 4:
+        raise CalibrationError(f"--K takes fx fy cx cy (4 numbers), got {len(K)}")
+    if len(size) != 2:
+        raise CalibrationError(f"--size takes W H (2 integers), got {len(size)}")
+    coeffs = np.asarray(list(D), dtype=np.float64)
+    model = distortion_model
+    if model is None:
+        if coeffs.size not in _MODEL_BY_COUNT:
+            raise CalibrationError(
+                f"{coeffs.size} distortion coefficients: name the model with "
+                "--distortion-model (plumb_bob: k1 k2 p1 p2 [k3]; equidistant: k1 k2 k3 k4; "
+                "rational_polynomial: k1 k2 p1 p2 k3 k4 k5 k6)")
+        model = _MODEL_BY_COUNT[coeffs.size]
+    fx, fy, cx, cy = (float(v) for v in K)
+    doc = {"image_width": int(size[0]), "image_height": int(size[1]),
+           "camera_matrix": [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0],
+           "distortion_model": model, "distortion_coefficients": coeffs.tolist()}
+    fields = _ros(doc)
+    if T_cam_imu is not None:
+        fields["T_cam_imu"] = _orthonormalise(_matrix(T_cam_imu, 4, 4, "T_cam_imu"))
+    try:
+        return CameraInfo(stamp_ns=stamp_ns, frame_id=frame_id, **fields)
+    except ProtocolError as exc:
+        raise CalibrationError(f"--K / --size: not a valid camera: {exc}") from None
+
+
+def add_intrinsics_arguments(parser: argparse.ArgumentParser, *, file_option: bool = True
+                             ) -> None:
+    """Add ``--camera-info FILE`` (unless ``file_option`` is False), ``--camera-name``,
+    ``--K fx fy cx cy``, ``--size W H``, ``--D k1 ...`` and ``--distortion-model``."""
+    g = parser.add_argument_group("camera intrinsics (a file, or --K and --size)")
+    if file_option:
+        g.add_argument("--camera-info", metavar="YAML",
+                       help="intrinsics file: ROS camera_info, Kalibr camchain (its T_cam_imu "
+                       "and timeshift_cam_imu are applied) or EuRoC sensor.yaml")
+        g.add_argument("--camera-name", metavar="NAME", default=None,
+                       help="camera of a Kalibr camchain (default cam0)")
+    g.add_argument("--K", metavar=("FX", "FY", "CX", "CY"), nargs=4, type=float, default=None,
+                   help="pinhole intrinsics in pixels (with --size)")
+    g.add_argument("--size", metavar=("W", "H"), nargs=2, type=int, default=None,
+                   help="image width and height in pixels (with --K)")
+    g.add_argument("--D", metavar="K", nargs="+", type=float, default=None,
+                   help="distortion coefficients, ROS order (5: plumb_bob, 8: "
+                   "rational_polynomial; 4: say --distortion-model)")
+    g.add_argument("--distortion-model", choices=sorted(_ROS_MODELS), default=None,
+                   help="model of --D (default: from the number of coefficients)")
+
+
+def camera_info_from_args(args: argparse.Namespace, *, frame_id: str = "camera"
+                          ) -> CameraInfo | None:
+    """The CameraInfo of :func:`add_intrinsics_arguments`' options (None: none given).
+
+    Raises CalibrationError for a file that does not load, or options that do
+    not go together (``--K`` without ``--size``, ``--K`` with ``--camera-info``).
+    """
+    path = getattr(args, "camera_info", None)
+    K, size = getattr(args, "K", None), getattr(args, "size", None)
+    D, model = getattr(args, "D", None), getattr(args, "distortion_model", None)
+    if K is None:
+        if size is not None or D is not None or model is not None:
+            raise CalibrationError("--size / --D / --distortion-model go with --K fx fy cx cy")
+        if path is None:
+            return None
+        return load_camera_info(path, camera=getattr(args, "camera_name", None),
+                                frame_id=frame_id)
+    if path is not None:
+        raise CalibrationError("--K and --camera-info: give the intrinsics one way")
+    if size is None:
+        raise CalibrationError("--K needs the image size: add --size W H (pixels)")
+    return camera_info_from_intrinsics(K, size, D or (), distortion_model=model,
+                                       frame_id=frame_id)

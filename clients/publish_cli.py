@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from dataclasses import replace
 from typing import Any
 
 from vipose.protocol import ProtocolError
@@ -18,7 +19,14 @@ from vipose.protocol.cli_args import (
 )
 from vipose.protocol.session_options import add_zenoh_arguments
 
-from .camera_info import CalibrationError, load_camera_info
+from .camera_info import (
+    CalibrationError,
+    add_intrinsics_arguments,
+    camera_info_from_args,
+    imu_stamps_on_camera_clock,
+    load_camera_info,
+    load_timeshift,
+)
 from .image_codec import MissingDependency
 from .sources import (
     CameraSource,
@@ -31,6 +39,7 @@ from .sources import (
     imu_orientation,
     open_euroc,
     read_imu_csv,
+    read_stamps_file,
 )
 
 __all__ = ["build_parser", "main"]
@@ -49,8 +58,9 @@ Sources (exactly one):
   --camera INDEX  live camera (OpenCV); stamps = time.time_ns() at grab
                   (--clock device: the driver's CAP_PROP_POS_MSEC)
   --video FILE    video file; stamps = --start-ns + frame index / fps
-  --images DIR    image folder, sorted; stamps = file names when they are all
-                  integer nanoseconds (EuRoC style), else --start-ns + index / --fps
+  --images DIR    image folder in name order; stamps = --start-ns + index / --fps
+                  (default 30), or --stamps FILE, or the file names with
+                  --stamps-from-names (integer ns, EuRoC style)
   --euroc DIR     EuRoC / ASL sequence (mav0/cam0/data.csv + data/*.png,
                   mav0/imu0/data.csv, mav0/cam0/sensor.yaml for intrinsics)
   --ros2          live ROS 2 topics bridged into Zenoh (zenoh-bridge-ros2dds:
@@ -74,13 +84,16 @@ examples:
   vipose-publish drone1 --euroc ~/data/MH_01_easy --connect tcp/127.0.0.1:7447
   vipose-publish cam0 --camera 0 --camera-info ost.yaml --jpeg-quality 85
   vipose-publish rig0 --images frames/ --fps 25 --imu-csv imu.csv --camera-info camchain.yaml
+  vipose-publish rig0 --images frames/ --fps 10 --K 615.2 615.0 320.1 240.3 --size 640 480
+      --D -0.28 0.07 0.0002 0.00002 0
   vipose-publish rig0 --video clip.mp4 --camera-info cam.yaml --speed 0 --max-frames 100 --json
   vipose-publish drone1 --ros2 --image-topic /camera/image_raw --imu-topic /imu/data
       --info-topic /camera/camera_info --connect tcp/127.0.0.1:7447
 
 camera info files: ROS camera_info YAML (image_width, camera_matrix, ...),
 Kalibr camchain YAML (cam0: intrinsics, resolution, distortion_coeffs,
-T_cam_imu) or EuRoC sensor.yaml.
+T_cam_imu, timeshift_cam_imu: applied to the IMU stamps) or EuRoC
+sensor.yaml; or the numbers: --K fx fy cx cy --size W H [--D k1 k2 p1 p2 k3].
 IMU CSV: EuRoC columns: timestamp [ns], gyro x y z [rad/s], accel x y z
 [m/s^2], optionally qx qy qz qw (the device's attitude, IMU -> world, z up).
 
@@ -114,18 +127,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imu-csv", metavar="FILE",
                    help="IMU samples (EuRoC CSV layout) on the frames' clock; "
                    "default for --euroc: mav0/imu0/data.csv")
-    p.add_argument("--camera-info", metavar="YAML",
-                   help="intrinsics (ROS camera_info or Kalibr camchain YAML); "
-                   "default for --euroc: mav0/cam0/sensor.yaml")
-    p.add_argument("--camera-name", metavar="NAME", default=None,
-                   help="camera of a Kalibr camchain (default cam0)")
+    add_intrinsics_arguments(p)
     p.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg",
                    help="image encoding on the wire (default jpeg)")
     p.add_argument("--jpeg-quality", metavar="Q", type=int_in(1, 100), default=90,
                    help="JPEG quality 1..100 (default 90)")
     p.add_argument("--fps", metavar="F", type=positive(float), default=None,
-                   help="frame rate: for --images without stamp names (default 30), "
-                   "a --video without one, or to ask a --camera for")
+                   help="frame rate: of --images (default 30), a --video without one, "
+                   "or to ask a --camera for")
+    p.add_argument("--stamps-from-names", action="store_true",
+                   help="--images: the file names are integer ns stamps (EuRoC style)")
+    p.add_argument("--stamps", metavar="FILE", default=None,
+                   help="--images: one stamp per image in name order (integer ns, or "
+                   "seconds with a decimal point; first field of each line)")
     p.add_argument("--start-ns", metavar="NS", type=int, default=0,
                    help="stamp of the first frame when stamps come from --fps (default 0)")
     p.add_argument("--speed", metavar="X", type=non_negative(float), default=1.0,
@@ -162,14 +176,23 @@ def _source(args: argparse.Namespace) -> tuple[FrameSource, ImuSamples | None, A
     elif args.video is not None:
         src = VideoFileSource(args.video, fps=args.fps, start_ns=args.start_ns)
     elif args.images is not None:
-        src = ImageFolderSource(args.images, fps=args.fps, start_ns=args.start_ns)
+        src = ImageFolderSource(args.images, fps=args.fps, start_ns=args.start_ns,
+                                stamps_from_names=args.stamps_from_names,
+                                stamps_ns=read_stamps_file(args.stamps) if args.stamps else None)
     else:
         ds = open_euroc(args.euroc)
         src, imu, info = ds.frames, ds.imu, ds.camera_info
+    if args.images is None and (args.stamps_from_names or args.stamps):
+        raise SourceError("--stamps-from-names / --stamps go with --images")
     if args.imu_csv:
         imu = read_imu_csv(args.imu_csv)
-    if args.camera_info:
-        info = load_camera_info(args.camera_info, camera=args.camera_name)
+    info = camera_info_from_args(args) or info
+    if imu is not None and args.camera_info:
+        shift = load_timeshift(args.camera_info, camera=args.camera_name)
+        if shift:
+            log.info("IMU stamps moved onto the camera clock by Kalibr's timeshift_cam_imu "
+                     "= %+.6f s", shift)
+            imu = replace(imu, stamp_ns=imu_stamps_on_camera_clock(imu.stamp_ns, shift))
     return src, imu, info
 
 

@@ -14,9 +14,9 @@ Where the stamps come from:
   (V4L2's buffer time), else the wall clock.
 - :class:`VideoFileSource`: ``start_ns + round(i * 1e9 / fps)``, fps from the
   file or ``fps=``.
-- :class:`ImageFolderSource`: the file name when every name is an integer
-  (ns, as EuRoC's ``1403636579763555584.png``), else ``start_ns + i / fps`` in
-  natural name order.
+- :class:`ImageFolderSource`: ``start_ns + i / fps`` in natural name order;
+  the file names (integer ns, as EuRoC's ``1403636579763555584.png``) only
+  when asked (``stamps_from_names``), or a stamps file (:func:`read_stamps_file`).
 - :class:`EurocSource`: the ``#timestamp [ns]`` column of ``mav0/cam0/data.csv``.
 
 File sources are not paced here: :mod:`vipose.clients.streamer` publishes them
@@ -63,9 +63,13 @@ __all__ = [
     "SourceUnavailable",
     "VideoFileSource",
     "find_euroc",
+    "fps_stamps",
     "imu_orientation",
+    "name_stamp_problem",
+    "name_stamps",
     "open_euroc",
     "read_imu_csv",
+    "read_stamps_file",
 ]
 
 log = logging.getLogger(__name__)
@@ -232,20 +236,90 @@ def _read_image(path: Path) -> np.ndarray:
     return img
 
 
+def name_stamps(stems: list[str]) -> list[int]:
+    """File names (without suffix) read as integer nanosecond stamps.
+
+    Raises SourceError naming the first name that is not an integer.
+    """
+    bad = next((st for st in stems if not (st.isascii() and st.isdigit())), None)
+    if bad is not None:
+        raise SourceError(f"--stamps-from-names: file name {bad!r} is not an integer stamp "
+                          "in ns; give --fps (or a stamps file) instead")
+    return [int(st) for st in stems]
+
+
+def name_stamp_problem(stamps: list[int]) -> str | None:
+    """Why integer name stamps (ns, sorted) do not look like capture times; None if they do.
+
+    Consecutive frames of a camera are 1 ms .. 10 s apart: a median gap below
+    that (``0000.png``, ``0001.png``: 1 ns) means the names are frame indices.
+    """
+    if len(stamps) < 2:
+        return None
+    gap = float(np.median(np.diff(np.asarray(stamps, dtype=np.float64))))
+    if 1e6 <= gap <= 1e10:
+        return None
+    return (f"file names as ns stamps put frames a median {gap:.4g} ns apart ("
+            f"{1e9 / gap if gap > 0 else float('inf'):.4g} fps): they look like frame "
+            "numbers, not stamps; drop --stamps-from-names and give --fps")
+
+
+def fps_stamps(n: int, fps: float, start_ns: int = 0) -> list[int]:
+    """``n`` stamps ``start_ns + round(i * 1e9 / fps)``, integer ns."""
+    if not fps > 0:
+        raise SourceError(f"--fps must be > 0, got {fps}")
+    return [int(start_ns) + int(round(i * 1e9 / fps)) for i in range(int(n))]
+
+
+def read_stamps_file(path: str | Path) -> list[int]:
+    """Frame stamps from a text / CSV file, one a line (first field), in integer ns.
+
+    A field with a decimal point or exponent is seconds (TUM, ``1403636579.7635``);
+    ``#`` lines and a header that is not a number are skipped. Raises SourceError.
+    """
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8-sig").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SourceError(f"{path}: cannot read stamps: {exc}") from None
+    out: list[int] = []
+    for n, line in enumerate(lines, 1):
+        field = re.split(r"[,\s]+", line.strip())[0] if line.strip() else ""
+        if not field or field.startswith("#"):
+            continue
+        try:
+            out.append(int(field) if field.isdigit() else int(round(float(field) * 1e9)))
+        except ValueError:
+            if out:  # a header before the first stamp is skipped
+                raise SourceError(f"{path}:{n}: {field!r} is not a stamp (integer ns, "
+                                  "or seconds with a decimal point)") from None
+    if not out:
+        raise SourceError(f"{path}: no stamps in it")
+    if np.any(np.diff(np.asarray(out, dtype=np.int64)) <= 0):
+        raise SourceError(f"{path}: stamps must increase strictly")
+    return out
+
+
 class ImageFolderSource:
-    """Images of a folder in order; stamps from integer file names (ns) or ``fps``."""
+    """Images of a folder in natural name order; stamps from ``fps`` (default), a
+    list of stamps, or integer file names (ns) when asked."""
 
     live = False
 
     def __init__(
-        self, folder: str | Path, *, fps: float | None = None, start_ns: int = 0
+        self, folder: str | Path, *, fps: float | None = None, start_ns: int = 0,
+        stamps_from_names: bool = False, stamps_ns: list[int] | None = None,
     ) -> None:
         """
         Args:
             folder: directory with image files (:data:`IMAGE_SUFFIXES`).
-            fps: frame rate for names that are not stamps (default 30, with a
-                warning); ignored when every name is an integer stamp in ns.
+            fps: frame rate (default 30, with a warning), always honoured.
             start_ns: stamp of the first image when stamps come from ``fps``.
+            stamps_from_names: take integer file names as ns stamps (EuRoC's
+                ``1403636579763555584.png``); warns when they make no sense.
+            stamps_ns: one stamp per image, in name order (a stamps file).
+
+        Raises SourceError: no folder or images, or options that do not go together.
         """
         self.folder = Path(folder)
         if not self.folder.is_dir():
@@ -254,21 +328,37 @@ class ImageFolderSource:
                  if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
         if not files:
             raise SourceError(f"{self.folder}: no image files ({', '.join(IMAGE_SUFFIXES)})")
-        if all(p.stem.isdigit() for p in files):
-            files.sort(key=lambda p: int(p.stem))
-            self.stamps = [int(p.stem) for p in files]
+        given = [w for w, on in (("--fps", fps is not None), ("--stamps-from-names",
+                 stamps_from_names), ("a stamps file", stamps_ns is not None)) if on]
+        if len(given) > 1:
+            raise SourceError(f"{' and '.join(given)}: give the frame stamps one way")
+        files.sort(key=lambda p: _natural_key(p.name))
+        if stamps_from_names:
+            stamps = name_stamps([p.stem for p in files])
+            order = np.argsort(stamps, kind="stable")
+            files, stamps = [files[k] for k in order], [stamps[k] for k in order]
+            problem = name_stamp_problem(stamps)
+            if problem is not None:
+                log.warning("%s: %s", self.folder, problem)
             self.stamps_from = "names"
+        elif stamps_ns is not None:
+            if len(stamps_ns) != len(files):
+                raise SourceError(f"{len(stamps_ns)} stamps for {len(files)} images in "
+                                  f"{self.folder}: give one stamp per image")
+            stamps = [int(t) for t in stamps_ns]
+            self.stamps_from = "file"
         else:
-            files.sort(key=lambda p: _natural_key(p.name))
             if fps is None:
-                log.warning("%s: file names are not ns stamps and no --fps given: using 30 fps",
-                            self.folder)
+                hint = ""
+                if all(p.stem.isdigit() for p in files) and name_stamp_problem(
+                        name_stamps([p.stem for p in files])) is None:
+                    hint = " (the names look like ns stamps: --stamps-from-names uses them)"
+                log.warning("%s: no --fps given: using 30 fps%s", self.folder, hint)
                 fps = 30.0
-            if fps <= 0:
-                raise SourceError(f"fps must be > 0, got {fps}")
-            self.stamps = [int(start_ns) + int(round(i * 1e9 / fps)) for i in range(len(files))]
-            self.stamps_from = "fps"
+            stamps = fps_stamps(len(files), fps, start_ns)
+            self.stamps_from = f"{fps:g} fps"
         self.files = files
+        self.stamps = stamps
 
     def describe(self) -> str:
         return f"images {self.folder} ({len(self.files)} files, stamps from {self.stamps_from})"
