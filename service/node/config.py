@@ -653,7 +653,7 @@ frame_queue = 2            # frames waiting per rig (1 = latest-frame-wins); ful
 reduced_decode = true      # JPEG at 1/2 or 1/4 size when every crop window allows
 max_frame_lead_s = 0.5     # a frame this far ahead of the rig's clock is dropped ("ahead")
 revalidate_frames = 10     # after a gap: "stale" until the loss criterion passed this many
-gyro_prior = false         # true: start each step from the gyro-rotated previous pose (IMU rigs)
+gyro_prior = true          # start each step from the gyro-rotated previous pose (IMU rigs)
 recover_s = 1.0            # a lost object is still tracked this long and may come back by itself
 iterations = 1             # network passes per frame (2+: render again at the estimate, correct)
 

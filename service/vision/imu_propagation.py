@@ -28,11 +28,9 @@ __all__ = ["DEFAULT_GYRO_PRIOR", "camera_rotation", "gyro_camera_rotation", "int
 
 
 #: Whether the tracker starts each step from the gyro prior by default (the
-#: service's ``tracking.gyro_prior`` and the evaluator's ``vipose`` method). Off:
-#: the shipped fused head was trained from the previous pose, its inertial branch
-#: already predicting the rotation, and measured worse with the prior (the rotation
-#: counted twice; docs/accuracy.md).
-DEFAULT_GYRO_PRIOR = False
+#: service's ``tracking.gyro_prior`` and the evaluator's ``vipose`` method): on,
+#: chosen on held-out recordings (docs/accuracy.md).
+DEFAULT_GYRO_PRIOR = True
 
 
 def integrate_gyro(stamps_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: int
