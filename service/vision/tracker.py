@@ -15,10 +15,12 @@ For each new frame I_t and each tracked object (pose xi_{t-1}):
    ending at the frame's stamp, one for the whole rig, so the inertial branch
    runs once; or without it for the visual-only model);
 5. xi_t = Delta (x) start pose (:func:`geometry.apply_relative`): the network
-   predicts the residual from where the gyro already put the object;
+   predicts the residual from where the gyro already put the object; with
+   ``iterations`` > 1 (beyond the paper) the object is rendered again at xi_t
+   and the visual head's correction composed on top, each pass;
 6. the paper's loss criterion: the mean predicted relative pose over the last
-   ``loss_window`` frames above 10 deg or 1 cm -> the object is *lost* and stops
-   updating until it is initialised again. It is judged per camera period, the
+   ``loss_window`` frames above 10 deg or 1 cm -> the object is *lost* (see 7
+   for what follows). It is judged per camera period, the
    median interval between the frames this tracker has stepped (from their
    stamps, so a 5 Hz and a 50 Hz stream are judged alike): a prediction across
    skipped frames is divided by the periods it spans. With the prior, what is
