@@ -320,9 +320,10 @@ class QueryHandlers:
             return
         with state.lock:
             old = state.objects.get(obj)
-            status = None if old is None else old.reported_status(
-                time.monotonic(), self.config.tracking.stale_after_s)
-        if status == "tracking":
+            # tracking, or stale while tracking (a pause of its rig); a restored object
+            # waits for an init to confirm it, a lost one for an init to bring it back
+            taken = old is not None and old.state == "tracking" and not old.restored
+        if taken:
             raise Refused(f"object {obj!r} on rig {rig!r} is tracking and "
                           "limits.reinit_tracking is false: remove it first (or reset it) "
                           "to re-initialise it")

@@ -287,6 +287,8 @@ class RigState:
         self.last_heard = time.monotonic()  # when the last message was (or it was made)
         # frames stamped off the clock, checked by the callback
         self.lead = LeadGuard(cfg.max_frame_lead_s, behind_s=cfg.clock_reset_s)
+        # IMU batches: further ahead than the buffer holds, or a clock reset back
+        self.imu_lead = LeadGuard(cfg.imu_capacity_s, behind_s=cfg.clock_reset_s)
         self.released = False  # dropped from the registry (idle): a new state replaces it
         self.frames_without_info = 0
 

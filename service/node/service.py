@@ -579,10 +579,26 @@ class Service:
             with state.lock:
                 state.heard = True
                 state.last_heard = time.monotonic()
-                if len(stamps):
+                now = time.monotonic()
+                clock = state.clock_ns(now)
+                verdict = state.imu_lead.check(int(stamps.max()), clock, now) \
+                    if len(stamps) else "ok"
+                if verdict in ("ok", "jump") and len(stamps):
                     state.imu.add(stamps, accel, gyro, quat)
                     state.gyro.add(stamps, gyro)
-                state.imu_heard = time.monotonic()
+                    state.imu_heard = now
+            if verdict in ("ahead", "behind"):
+                # A batch far ahead would push every held sample out (a forged one
+                # stamped +4 s made the real ones too old for 4 s); one far behind
+                # would be taken as a restarted IMU clock. Followed once confirmed.
+                self.stats.inc("imu_dropped_off_clock", rig=rig)
+                self.stats.inc("imu_samples_dropped_off_clock", len(stamps), rig=rig)
+                _rl.warning(self._log_key("imuclock", rig), "%s: IMU batch dropped: stamped "
+                            "%.3f s %s the rig's clock (its newest IMU sample or last frame; a "
+                            "stepped or restarted clock is followed once its batches have "
+                            "come for 1 s with none on the old clock)", sample.key_expr,
+                            abs(int(stamps.max()) - (clock or 0)) / 1e9,
+                            "ahead of" if verdict == "ahead" else "behind")
         except Exception:
             self.stats.inc("imu_callback_errors", rig=rig)  # a batch lost to a bug: counted
             log.exception("IMU callback failed")

@@ -104,7 +104,10 @@ class HandRig:
         for i in range(0, len(stamps), 4):
             self.send_imu(stamps[i:i + 4])
         target = self.imu_sent
-        wait_for(lambda: self.counter("imu_received") >= target, 5, "IMU received")
+        # taken by the buffer, or dropped off the clock (a restarted clock, until the
+        # service follows it): every sample accounted for
+        wait_for(lambda: self.counter("imu_received")
+                 + self.counter("imu_samples_dropped_off_clock") >= target, 5, "IMU received")
 
     def send_imu(self, stamps: np.ndarray) -> None:
         n = len(stamps)

@@ -266,6 +266,25 @@ def test_implausible_imu_poses_and_meshes_are_refused(env):
         assert set(state.objects) == {OBJ}
 
 
+def test_imu_batch_stamped_off_the_clock_is_dropped(env):
+    """One IMU batch stamped 4 s ahead (it would make every real sample 'too old' for
+    4 s) and one stamped 0 (it would be taken as a restarted IMU clock) on the legit
+    rig's key: both dropped and counted; the real IMU goes on into the buffer."""
+    t = env.rig.now()
+    n = env.counter(f"imu_dropped_off_clock--{LEGIT}")
+    resets = env.svc.stats_snapshot().counters.get(f"imu_clock_resets--{LEGIT}", 0)
+    for stamp in (t + 4 * 10**9, 0):
+        env.s.put(imu_key(LEGIT), codec.encode(env.rig._imu_batch(np.array([stamp]))))
+    wait_for(lambda: env.counter(f"imu_dropped_off_clock--{LEGIT}") == n + 2, 10, "counted")
+    c0 = env.svc.stats_snapshot().counters
+    wait_for(lambda: env.svc.stats_snapshot().counters[f"imu_added--{LEGIT}"]
+             >= c0[f"imu_added--{LEGIT}"] + 40, 10, "real IMU still added")
+    c = env.svc.stats_snapshot().counters
+    assert c[f"imu_too_old--{LEGIT}"] == c0[f"imu_too_old--{LEGIT}"]
+    assert c.get(f"imu_clock_resets--{LEGIT}", 0) == resets
+    still_tracked(env)
+
+
 def test_pose_client_rejects_forged_poses(env):
     """Poses put on the legit rig's pose key by another peer, 4.7 m off, without an
     attachment or naming an instance that is not live: a watch with
