@@ -186,11 +186,14 @@ _GLB_MAGIC = b"glTF"
 
 
 def _obj_counts(data: bytes) -> MeshCounts:
-    def lines(tag: bytes) -> int:
-        return (data.count(b"\n" + tag + b" ") + data.count(b"\n" + tag + b"\t")
-                + int(data.startswith(tag + b" ") or data.startswith(tag + b"\t")))
-
-    return MeshCounts(vertices=lines(b"v"), faces=lines(b"f"))
+    """Lines starting ``v`` / ``f`` + a blank (numpy: its comparisons leave the GIL
+    to the rig workers while a 30 MB file is counted)."""
+    a = np.frombuffer(b"\n" + data + b"\n\n", np.uint8)
+    starts = np.flatnonzero(a[:-2] == 10) + 1
+    first, second = a[starts], a[starts + 1]
+    blank = (second == 32) | (second == 9)
+    return MeshCounts(vertices=int(np.count_nonzero((first == ord("v")) & blank)),
+                      faces=int(np.count_nonzero((first == ord("f")) & blank)))
 
 
 def _ply_counts(data: bytes) -> MeshCounts:
