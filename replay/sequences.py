@@ -25,7 +25,9 @@ def load_sequence(path: str | Path, rig: str | None = None, prefix: str = "vipos
     """One rig of a vipose recording (the only rig, or ``rig``), fully in memory
     (JPEG bytes stay encoded; about 60 kB per frame).
 
-    Raises RecordingError for files without frames, camera info, IMU or meshes.
+    Lens distortion in the camera info is kept in ``intr`` (frames are undistorted
+    as they are decoded); a recording without IMU has empty IMU arrays.
+    Raises RecordingError for files without frames, camera info or meshes.
     """
     path = Path(path)
     with RecordingReader(path, prefix=prefix) as r:
@@ -63,16 +65,17 @@ def load_sequence(path: str | Path, rig: str | None = None, prefix: str = "vipos
                 gt_raw.setdefault(g.object, {})[g.stamp_ns] = (g.matrix(), g.visible_fraction)
         attachments = r.attachments()
         meta = r.metadata()
-    if info is None or not frames or not imu:
-        raise RecordingError(f"{path}: rig {rig!r} needs camera info, frames and IMU")
+    if info is None or not frames:
+        raise RecordingError(f"{path}: rig {rig!r} needs camera info and frames")
     order = np.argsort(np.array(stamps), kind="stable")
     frame_stamps = np.array(stamps, dtype=np.int64)[order]
     frames = [frames[i] for i in order]
-    st = np.concatenate([b.stamp_ns for b in imu])
+    # a recording without IMU (a camera alone) gives empty IMU arrays
+    st = np.concatenate([b.stamp_ns for b in imu] or [np.zeros(0, np.int64)])
     o = np.argsort(st, kind="stable")
-    acc = np.concatenate([b.accel for b in imu])[o]
-    gyr = np.concatenate([b.gyro for b in imu])[o]
-    ori = np.concatenate([b.orientation for b in imu])[o]
+    acc = np.concatenate([b.accel for b in imu] or [np.zeros((0, 3))])[o]
+    gyr = np.concatenate([b.gyro for b in imu] or [np.zeros((0, 3))])[o]
+    ori = np.concatenate([b.orientation for b in imu] or [np.zeros((0, 4))])[o]
     st = st[o]
     keep = np.concatenate([[True], np.diff(st) > 0])  # drop duplicated samples
     models, gt, vis = {}, {}, {}
@@ -89,7 +92,7 @@ def load_sequence(path: str | Path, rig: str | None = None, prefix: str = "vipos
                 T[i], v[i] = per[int(s)]
         gt[oid], vis[oid] = T, v
     return Sequence(
-        name=path.stem, intr=Intrinsics.from_K(info.K, info.width, info.height),
+        name=path.stem, intr=Intrinsics.from_camera_info(info),  # distortion included
         T_cam_imu=None if info.T_cam_imu is None else np.array(info.T_cam_imu),
         frame_stamps=frame_stamps, frames=frames, frame_encoding=encoding or "jpeg",
         imu_stamps=st[keep], imu_accel=acc[keep], imu_gyro=gyr[keep],

@@ -8,7 +8,10 @@ frame is rendered at 640 x 480 with a world-fixed lamp whose intensity drifts,
 lens blur, motion blur from the rig's rotation during the exposure, sensor noise
 and JPEG compression; 200 Hz IMU samples come from the trajectory's exact
 derivatives with EuRoC-grade noise (:mod:`.imu_synth`); ground truth is each
-object's ``T_co`` and visible fraction per frame.
+object's ``T_co`` and visible fraction per frame. With ``distortion`` the lens
+bends the frames (plumb_bob): each is rendered pinhole on a canvas large enough
+for the distorted view and remapped into it (the camera info says so, unless
+``distortion_in_info`` is False); ground truth stays in the optical frame.
 
 Timing: the IMU starts ``imu_lead_s`` (1 s) before the first frame, so the
 first frame already has a full K = 200 window. Frames are exposed 1 ms after an
@@ -48,6 +51,7 @@ from vipose.service.vision.procedural_objects import (
     named_model,
 )
 from vipose.service.vision.renderer import Light, Renderer
+from vipose.service.vision.undistort import distort_maps, distortion_coefficients, undistort_pixels
 
 __all__ = ["SceneObject", "SynthConfig", "SynthSummary", "resolve_objects", "synthesize"]
 
@@ -81,11 +85,17 @@ class SynthConfig:
     pixel_noise: float = 2.0  # std of additive sensor noise, 8-bit levels
     imu_noise: ImuNoise = field(default_factory=lambda: EUROC_ADIS16448)
     stamp0_ns: int = 1_000_000_000
+    # Lens distortion of the frames, plumb_bob k1 k2 p1 p2 k3 (() none); with
+    # distortion_in_info False the camera info claims none (an uncalibrated lens).
+    distortion: tuple[float, ...] = ()
+    distortion_in_info: bool = True
 
     def intrinsics(self) -> Intrinsics:
-        """The rig camera: principal point at the image centre."""
+        """The rig camera: principal point at the image centre, ``distortion``."""
+        model = "plumb_bob" if any(self.distortion) else "none"
+        D = tuple(float(x) for x in self.distortion) if model != "none" else ()
         return Intrinsics(self.width, self.height, self.fx, self.fy,
-                          (self.width - 1) / 2, (self.height - 1) / 2, "none", ())
+                          (self.width - 1) / 2, (self.height - 1) / 2, model, D)
 
 
 @dataclass(frozen=True)
@@ -201,6 +211,7 @@ def synthesize(
                              target_centre=(centre[0], centre[1], 0.05))
     intr = config.intrinsics()
     K = intr.K
+    lens = _lens(intr)
     total_s = config.imu_lead_s + config.seconds
     imu = synthesize_imu(traj, 0.0, total_s, config.imu_rate, config.imu_noise,
                          np.random.default_rng([config.seed, 5]), config.stamp0_ns)
@@ -214,9 +225,11 @@ def synthesize(
     srng = np.random.default_rng([config.seed, 7])
 
     rig, pfx = config.rig, config.prefix
+    told = lens is not None and config.distortion_in_info
     info = CameraInfo(stamp_ns=int(imu.stamp_ns[0]), frame_id=f"{rig}_camera",
-                      width=intr.width, height=intr.height, K=K, distortion_model="none",
-                      D=np.zeros(0), T_cam_imu=T_cb)
+                      width=intr.width, height=intr.height, K=K,
+                      distortion_model=intr.distortion_model if told else "none",
+                      D=np.array(intr.D if told else (), dtype=np.float64), T_cam_imu=T_cb)
     meta = {"generator": GENERATOR, "generator_version": GENERATOR_VERSION,
             "config": {k: v for k, v in asdict(config).items() if k != "imu_noise"},
             "objects": [o.id for o in objects], "rigs": [rig]}
@@ -244,7 +257,7 @@ def synthesize(
             while fi < n_frames and frame_stamps[fi] <= imu.stamp_ns[end]:
                 _write_frame(w, renderer, config, objects, placement.T_wo, distractors, env,
                              traj, frame_t[fi], int(frame_stamps[fi]), K, intr, lamp,
-                             light_base, light_phase, srng, vis_sum, vis_min)
+                             light_base, light_phase, srng, vis_sum, vis_min, lens)
                 fi += 1
                 if progress:
                     progress(fi, n_frames)
@@ -256,15 +269,35 @@ def synthesize(
         while fi < n_frames:  # (only if the IMU ended before the last frame)
             _write_frame(w, renderer, config, objects, placement.T_wo, distractors, env, traj,
                          frame_t[fi], int(frame_stamps[fi]), K, intr, lamp, light_base,
-                         light_phase, srng, vis_sum, vis_min)
+                         light_phase, srng, vis_sum, vis_min, lens)
             fi += 1
     return SynthSummary(str(out), n_frames, n_imu, [o.id for o in objects],
                         {k: v / max(n_frames, 1) for k, v in vis_sum.items()}, vis_min,
                         config.seconds)
 
 
+def _lens(intr: Intrinsics) -> tuple[np.ndarray, int, int, tuple[np.ndarray, np.ndarray]] | None:
+    """How to render a distorted camera: (K, width, height) of a pinhole canvas that
+    covers every pixel of the distorted frame, and the maps that distort it into
+    that frame. None for a pinhole camera."""
+    if distortion_coefficients(intr) is None:
+        return None
+    w, h = intr.width, intr.height
+    edge = np.concatenate([np.stack([np.arange(w), np.zeros(w)], 1),
+                           np.stack([np.arange(w), np.full(w, h - 1)], 1),
+                           np.stack([np.zeros(h), np.arange(h)], 1),
+                           np.stack([np.full(h, w - 1), np.arange(h)], 1)]).astype(np.float64)
+    ideal = undistort_pixels(intr, edge)
+    px = int(np.ceil(max(0.0, -ideal[:, 0].min(), ideal[:, 0].max() - (w - 1)))) + 2
+    py = int(np.ceil(max(0.0, -ideal[:, 1].min(), ideal[:, 1].max() - (h - 1)))) + 2
+    K_r = intr.K.copy()
+    K_r[0, 2] += px
+    K_r[1, 2] += py
+    return K_r, w + 2 * px, h + 2 * py, distort_maps(intr, K_r)
+
+
 def _write_frame(w, renderer, config, objects, T_wo, distractors, env, traj, t, stamp, K, intr,
-                 lamp, light_base, light_phase, srng, vis_sum, vis_min) -> None:
+                 lamp, light_base, light_phase, srng, vis_sum, vis_min, lens=None) -> None:
     T_wc = traj.T_wc(t)
     T_cw = invert(T_wc)
     scene = [(o.model, T_cw @ T) for o, T in zip(objects, T_wo, strict=True)]
@@ -275,11 +308,18 @@ def _write_frame(w, renderer, config, objects, T_wo, distractors, env, traj, t, 
         direction=tuple(float(x) for x in T_cw[:3, :3] @ lamp),
         ambient=float(0.3 + 0.1 * np.sin(2 * np.pi * t / 11.0 + 2 * light_phase)),
     )
-    res = renderer.render(scene, K, intr.width, intr.height, light=light, visibility=True)
+    if lens is None:
+        res = renderer.render(scene, K, intr.width, intr.height, light=light, visibility=True)
+        rgb = res.rgb
+    else:  # a pinhole render on a larger canvas, bent into the distorted frame
+        K_r, w_r, h_r, maps = lens
+        res = renderer.render(scene, K_r, w_r, h_r, light=light, visibility=True)
+        rgb = cv2.remap(res.rgb, maps[0], maps[1], cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     st = traj.state(np.array([t]))
     w_cam = traj.T_bc[:3, :3].T @ st.omega_b[0]
     gain = float(1.0 + srng.normal(0, 0.02))
-    img = _sensor(res.rgb, srng, gain, config.pixel_noise, w_cam, config.fx, config.exposure_s)
+    img = _sensor(rgb, srng, gain, config.pixel_noise, w_cam, config.fx, config.exposure_s)
     ok, jpg = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
                            [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
     if not ok:

@@ -22,6 +22,7 @@ examples:
   vipose-synth --out scene.mcap                      # 10 s, the 5 built-in objects
   vipose-synth --out hard.mcap --occlusion heavy --motion aggressive --seconds 30 --seed 7
   vipose-synth --out mine.mcap --objects cracker_box ./my_part.ply --seconds 5
+  vipose-synth --out lens.mcap --seed 1 --distortion -0.28 0.074 0.0002 0.00002 0
 """
 
 
@@ -50,6 +51,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how close the objects stand; heavy adds tall distractors (default medium)")
     p.add_argument("--motion", choices=tuple(MOTION_PROFILES), default="calm",
                    help="hand-held motion profile (default calm)")
+    p.add_argument("--distortion", nargs=5, type=float, default=None,
+                   metavar=("K1", "K2", "P1", "P2", "K3"),
+                   help="lens distortion of the frames (plumb_bob, OpenCV order; EuRoC's "
+                   "cam0: -0.28 0.074 0.0002 0.00002 0); the camera info carries it")
+    p.add_argument("--distortion-not-in-info", action="store_true",
+                   help="with --distortion: the camera info claims no distortion (what an "
+                   "uncalibrated lens looks like to the tracker)")
     p.add_argument("--rig", default="rig0", help="rig id in the keys (default rig0)")
     p.add_argument("--prefix", default="vipose", help="key prefix (default vipose)")
     p.add_argument("--foxglove", action="store_true",
@@ -77,12 +85,15 @@ def main(argv: list[str] | None = None) -> int:
         if args.seconds <= 0 or args.seconds > 3600:
             raise ValueError("--seconds must be in (0, 3600]")
         resolve_objects(args.objects)  # fail early, before any rendering
+        if args.distortion_not_in_info and not args.distortion:
+            raise ValueError("--distortion-not-in-info goes with --distortion K1 K2 P1 P2 K3")
     except (ValueError, MeshError) as e:
         print(f"vipose-synth: error: {e}", file=sys.stderr)
         return 2
     cfg = SynthConfig(objects=tuple(args.objects), seconds=args.seconds, seed=args.seed,
                       occlusion=args.occlusion, motion=args.motion, rig=args.rig,
-                      prefix=args.prefix)
+                      prefix=args.prefix, distortion=tuple(args.distortion or ()),
+                      distortion_in_info=not args.distortion_not_in_info)
     t0 = time.perf_counter()
     bar = tqdm(total=int(cfg.seconds * cfg.fps), unit="frame", desc="synthesizing",
                disable=args.quiet, file=sys.stderr)

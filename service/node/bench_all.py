@@ -9,7 +9,8 @@ One run measures, per preset (``--preset lite|paper|both``):
   render (each object's previous pose into its crop window at network size),
   crop (+ resize of the camera frame), network forward (one batched pass),
   pose update, msgpack encode of each pose, Zenoh publish of each pose (a
-  loopback peer with a subscriber);
+  loopback peer with a subscriber); and, apart, undistorting one frame of a
+  camera with lens distortion (the service does it once per frame);
 - **offline fps** for 1, 2, 5 and 8 objects on one rig (``--objects``): frames/s
   and object-frames/s of the whole step (decode .. publish), and the
   single-object fps as the issue counts it (render + crop + network + update);
@@ -200,6 +201,29 @@ def jpeg_decode_ms(seq: Any, frames: int = 50) -> dict[str, float]:
     return out
 
 
+def undistort_ms(seq: Any, frames: int = 20) -> dict[str, float]:
+    """Median ms to undistort one frame (``tracking``'s per-frame cost for a camera
+    with lens distortion: EuRoC's plumb_bob lens put on the recording's camera) at
+    full size and at 1/2 and 1/4 (a reduced decode), maps cached as in the service."""
+    from dataclasses import replace
+
+    from vipose.service.vision.undistort import undistort_image
+
+    lens = replace(seq.intr, distortion_model="plumb_bob",
+                   D=(-0.28, 0.074, 0.0002, 0.00002, 0.0))
+    out = {}
+    for r in (1, *sorted(JPEG_REDUCTIONS)):
+        images = [seq.image(i, reduced=r) for i in range(min(frames, seq.n_frames))]
+        undistort_image(images[0], lens)  # the maps, once
+        times = []
+        for img in images:
+            t0 = time.perf_counter()
+            undistort_image(img, lens)
+            times.append(time.perf_counter() - t0)
+        out[str(r)] = _median_ms(times)
+    return out
+
+
 def _table(res: dict[str, Any]) -> str:
     lines = [f"vipose-bench: {res['env']['cpu_count']} CPUs, torch {res['env']['torch']} "
              f"({res['env']['threads']} threads), device {res['env']['device']}"]
@@ -230,6 +254,10 @@ def _table(res: dict[str, Any]) -> str:
                      + ", ".join(f"1/{r} {d[r]:.2f} ms ({d[r] / d['1']:.2f}x)"
                                  for r in d if r != "1")
                      + " (reduced where every crop window allows: tracking.reduced_decode)")
+    u = res.get("undistort_ms")
+    if u:
+        lines.append(f"undistort, one {res['frame_size']} frame (a lens with distortion): "
+                     + ", ".join(f"{'full' if r == '1' else '1/' + r} {u[r]:.2f} ms" for r in u))
     for a, b in _precision_pairs(res["presets"]):
         ra, rb = res["presets"][a]["offline"], res["presets"][b]["offline"]
         lines.append(f"\n{b} / {a} step time: " + ", ".join(
@@ -379,6 +407,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     res["poses_received_by_subscriber"] = received[0]
     res["frame_size"] = f"{seq.intr.width}x{seq.intr.height}"
     res["jpeg_decode_ms"] = jpeg_decode_ms(seq)
+    res["undistort_ms"] = undistort_ms(seq)
     res["targets"] = targets(res["presets"])
     print(_table(res), flush=True)
     write_json(res, args.json, indent=1)

@@ -11,8 +11,11 @@ contexts are bound to the thread that made them current) and one
    last processed frame (else dropped and counted);
 3. bring the trackers in line with the rig's registry (inits / resets since the
    last frame, objects restored from the state directory);
-4. decode the image once; the IMU window of K samples ending at the frame's
-   stamp from samples stamped at or before it (causal, as the evaluator does);
+4. decode the image once and undo its lens distortion, if the camera info has
+   any (:mod:`~vipose.service.vision.undistort`: the rectified pinhole frame of
+   the same K, so poses stay in the optical frame); the IMU window of K
+   samples ending at the frame's stamp from samples stamped at or before it
+   (causal, as the evaluator does);
 5. ``Tracker.step`` per network (crop + render into the crop + one batched
    network pass + update + the paper's loss criterion);
 6. write the results back to the registry (unless an init/reset replaced the
@@ -50,6 +53,7 @@ from vipose.service.vision.tracker import (
     TrackStatus,
     frame_decode_reduction,
 )
+from vipose.service.vision.undistort import undistort_image
 
 from .budgets import pose_problem
 from .config import ServiceConfig
@@ -283,6 +287,11 @@ class RigWorker(threading.Thread):
         self.stats.observe("decode", t1 - t0)
         if scale > 1:
             self.stats.inc("frames_decoded_reduced", rig=rig_id)
+        if intr.distortion_model != "none" and any(intr.D):
+            # the tracker is pinhole: undo the lens distortion once, in the frame of K
+            image = undistort_image(image, intr)
+            t_u, t1 = t1, time.perf_counter()
+            self.stats.observe("undistort", t1 - t_u)
         trk = self.config.tracking
         n = int(np.searchsorted(imu_st, stamp, side="right"))
         window, winfo = imuw.imu_window(imu_st[:n], imu_six[:n], stamp, trk.imu_window,

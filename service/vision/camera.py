@@ -39,8 +39,9 @@ PAPER_LAMBDA = 1.4
 class Intrinsics:
     """Pinhole intrinsics in pixels, with the image size.
 
-    ``distortion_model`` and ``D`` follow sensor_msgs/CameraInfo; they are kept
-    for the record but not applied here (frames are expected rectified).
+    ``distortion_model`` and ``D`` follow sensor_msgs/CameraInfo; the geometry
+    here is pinhole: frames are undistorted into the frame of ``K`` before use
+    (:mod:`.undistort`).
     """
 
     width: int

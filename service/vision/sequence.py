@@ -16,6 +16,7 @@ import numpy as np
 
 from .camera import Intrinsics
 from .meshes import ObjectModel
+from .undistort import undistort_image
 
 __all__ = ["JPEG_HEADER_MARKERS", "Sequence", "decode_image", "encoded_size"]
 
@@ -123,6 +124,7 @@ class Sequence:
         models: object id -> mesh model.
         gt: object id -> (F, 4, 4) ground-truth ``T_co`` per frame (NaN where none).
         visible: object id -> (F,) visible fraction per frame.
+        undistort: :meth:`image` undoes the lens distortion of ``intr``.
     """
 
     name: str
@@ -139,6 +141,7 @@ class Sequence:
     gt: dict[str, np.ndarray]
     visible: dict[str, np.ndarray]
     meta: dict = field(default_factory=dict)
+    undistort: bool = True
 
     @property
     def n_frames(self) -> int:
@@ -146,6 +149,9 @@ class Sequence:
         return len(self.frame_stamps)
 
     def image(self, i: int, reduced: int = 1) -> np.ndarray:
-        """Frame ``i`` as RGB uint8 (H, W, 3)."""
-        return decode_image(self.frames[i], self.frame_encoding, self.intr.width,
-                            self.intr.height, reduced)
+        """Frame ``i`` as RGB uint8 (H, W, 3), in the pinhole frame of ``intr.K``: a
+        camera with lens distortion (``intr.distortion_model``, ``intr.D``) has it
+        undone (:mod:`.undistort`), unless ``undistort`` is False."""
+        img = decode_image(self.frames[i], self.frame_encoding, self.intr.width,
+                           self.intr.height, reduced)
+        return undistort_image(img, self.intr) if self.undistort else img

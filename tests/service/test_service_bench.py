@@ -36,6 +36,10 @@ def test_bench_reports_every_stage_for_each_object_count(tmp_path, capsys):
     assert set(d) == {"1", "2", "4"} and all(v > 0 for v in d.values())
     assert res["frame_size"] == "640x480" and "JPEG decode, one 640x480 frame" in table
     assert all(0 <= r["reduced_decodes"] <= r["frames"] for r in runs)
+    # undistortion of a frame of a lens with distortion, full and reduced
+    u = res["undistort_ms"]
+    assert set(u) == {"1", "2", "4"} and all(v > 0 for v in u.values())
+    assert "undistort, one 640x480 frame" in table
     # the targets it measured, each met or not by its own figure
     (t,) = res["targets"]  # 1 object offline (no 5-object row, no service, no paper)
     assert t["preset"] == "lite" and t["value"] == runs[0]["fps"]

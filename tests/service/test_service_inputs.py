@@ -23,7 +23,7 @@ from service_testlib import (
 
 from vipose.protocol import codec
 from vipose.protocol.keys import camera_image_key, camera_info_key, imu_key, init_key
-from vipose.protocol.messages import CameraImage, ImuBatch
+from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch
 from vipose.service.node.config import LimitsConfig
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(60)]
@@ -156,3 +156,27 @@ def test_malformed_and_missing_inputs_are_counted_drops(tmp_path, still_model):
         n = len(poses.messages())
         wait_for(lambda: len(poses.messages()) >= n + 3, 5, "rig0 still tracking")
         assert {p.status for p in poses.messages()} == {"tracking"}
+
+
+def test_a_distorted_camera_is_undistorted_once_per_frame(tmp_path, still_model):
+    # the service undoes the lens once per frame before tracking: its `undistort` stage
+    pin = camera_info()
+    info = CameraInfo(stamp_ns=0, frame_id="cam", width=pin.width, height=pin.height, K=pin.K,
+                      distortion_model="plumb_bob",
+                      D=np.array([-0.28, 0.074, 0.0002, 0.00002, 0.0]), T_cam_imu=np.eye(4))
+    with running(service_config(tmp_path, still_model)) as (svc, ep), client(ep) as s:
+        pub = s.declare_publisher(camera_info_key("rig0"))
+        with FakeRig(s, info=False) as rig:
+            deadline = time.monotonic() + 5
+            while not svc.registry.known("rig0") or svc.registry.get("rig0").intr is None:
+                pub.put(codec.encode(info))
+                assert time.monotonic() < deadline, "camera info not heard"
+                time.sleep(0.05)
+            assert svc.registry.get("rig0").intr.distortion_model == "plumb_bob"
+            ok, rep = get_one(s, init_key("rig0", "sugar_box"),
+                              init_request("sugar_box", rig.now(), catalogue="sugar_box"))
+            assert ok and rep.ok, rep
+            wait_for(lambda: svc.stats.counters().get("frames_processed", 0) >= 3, 10,
+                     "tracked frames")
+        stats = svc.stats_snapshot()
+        assert "undistort" in stats.latencies and stats.latencies["undistort"]["p50"] > 0
