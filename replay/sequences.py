@@ -77,7 +77,7 @@ def load_sequence(path: str | Path, rig: str | None = None, prefix: str = "vipos
     gyr = np.concatenate([b.gyro for b in imu] or [np.zeros((0, 3))])[o]
     ori = np.concatenate([b.orientation for b in imu] or [np.zeros((0, 4))])[o]
     st = st[o]
-    keep = np.concatenate([[True], np.diff(st) > 0])  # drop duplicated samples
+    keep = np.concatenate([[True], np.diff(st) > 0])[:len(st)]  # drop duplicated samples
     models, gt, vis = {}, {}, {}
     for oid, per in gt_raw.items():
         glb = attachments.get(f"objects/{oid}.glb")
