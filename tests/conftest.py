@@ -1,8 +1,9 @@
 """Suite-wide checks (every test directory).
 
-The slowest tests are printed at the end of each run with their share of the
-per-test timeout (``[tool.pytest.ini_options] timeout``), and the run fails when
-one took more than :data:`SLOW_FRACTION` of it: a test that close to its limit
+The slowest tests are printed at the end of each run with their share of their
+timeout (``[tool.pytest.ini_options] timeout``, or the test's own
+``@pytest.mark.timeout``), and the run fails when one took more than
+:data:`SLOW_FRACTION` of it: a test that close to its limit
 will time out on a slower CPU (an AVX2-only machine runs bfloat16 ~40x slower,
 a shared host 2x slower), so it must be made smaller before that happens.
 ``VIPOSE_SLOW_FRACTION`` overrides the fraction (e.g. 1.0 to only report).
@@ -20,6 +21,15 @@ SLOW_FRACTION = float(os.environ.get("VIPOSE_SLOW_FRACTION", "0.5"))
 SLOWEST_SHOWN = 15
 
 _durations: dict[str, float] = {}
+_own_timeouts: dict[str, float] = {}  # tests with their own @pytest.mark.timeout
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Note each test's own timeout marker: its share is judged against that."""
+    for item in items:
+        mark = item.get_closest_marker("timeout")
+        if mark is not None and mark.args:
+            _own_timeouts[item.nodeid] = float(mark.args[0])
 
 
 def pytest_runtest_logreport(report: pytest.TestReport) -> None:
@@ -27,11 +37,13 @@ def pytest_runtest_logreport(report: pytest.TestReport) -> None:
     _durations[report.nodeid] = _durations.get(report.nodeid, 0.0) + report.duration
 
 
-def slow_tests(durations: dict[str, float], timeout_s: float, fraction: float
-               ) -> list[tuple[str, float]]:
-    """The (test id, seconds) over ``fraction`` of ``timeout_s``, slowest first."""
-    limit = fraction * timeout_s
-    return sorted(((k, v) for k, v in durations.items() if v > limit), key=lambda kv: -kv[1])
+def slow_tests(durations: dict[str, float], timeout_s: float, fraction: float,
+               own: dict[str, float] | None = None) -> list[tuple[str, float]]:
+    """The (test id, seconds) over ``fraction`` of their timeout (``own[test id]``
+    where a test has its own, else ``timeout_s``), slowest first."""
+    own = own or {}
+    return sorted(((k, v) for k, v in durations.items()
+                   if v > fraction * own.get(k, timeout_s)), key=lambda kv: -kv[1])
 
 
 def _timeout(config: pytest.Config) -> float:
@@ -47,10 +59,12 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
     if not _durations or timeout <= 0:
         return
     tr = terminalreporter
-    tr.section(f"slowest {SLOWEST_SHOWN} tests (share of the {timeout:.0f} s per-test timeout)")
+    tr.section(f"slowest {SLOWEST_SHOWN} tests (share of their timeout, {timeout:.0f} s unless "
+               "marked)")
     for nodeid, s in sorted(_durations.items(), key=lambda kv: -kv[1])[:SLOWEST_SHOWN]:
-        tr.write_line(f"{s:8.1f} s  {100 * s / timeout:5.1f} %  {nodeid}")
-    over = slow_tests(_durations, timeout, SLOW_FRACTION)
+        limit = _own_timeouts.get(nodeid, timeout)
+        tr.write_line(f"{s:8.1f} s  {100 * s / limit:5.1f} % of {limit:.0f} s  {nodeid}")
+    over = slow_tests(_durations, timeout, SLOW_FRACTION, _own_timeouts)
     if over:
         tr.write_line(f"FAILED: {len(over)} test(s) took more than {100 * SLOW_FRACTION:.0f} % "
                       "of the per-test timeout; make them smaller (they would time out on a "
@@ -60,5 +74,6 @@ def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Co
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     """Fail an otherwise green run whose slowest test is too close to the timeout."""
     timeout = _timeout(session.config)
-    if exitstatus == 0 and timeout > 0 and slow_tests(_durations, timeout, SLOW_FRACTION):
+    if exitstatus == 0 and timeout > 0 and slow_tests(_durations, timeout, SLOW_FRACTION,
+                                                      _own_timeouts):
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
