@@ -21,8 +21,9 @@ In (ROS 2 -> vipose), as the ROS 2 bag reader of ``vipose-replay`` does:
   (recognised by their signature; size from the file header).
 - ``sensor_msgs/msg/Imu``: one sample each; :func:`imu_batch_from_ros` makes a
   batch. Orientation: the message's, normalised, as the attitude ``q_wb``;
-  identity when ``orientation_covariance[0] == -1`` (ROS: no estimate) or when
-  it is not a unit quaternion.
+  when ``orientation_covariance[0] == -1`` (ROS: no estimate) a gravity-aligned
+  estimate if the caller keeps a ``GravityAttitude`` (the bag replay and the
+  bridge do), else the identity; identity too when it is not a unit quaternion.
 - ``sensor_msgs/msg/CameraInfo``: k, d, width, height, distortion_model
   (plumb_bob / radtan, rational_polynomial, equidistant / fisheye; coefficients
   padded with zeros to the model's count); k all zero (uncalibrated) raises
@@ -66,7 +67,9 @@ __all__ = [
     "ros_time",
     "serialize",
     "stamp_ns_from_ros",
+    "tf_edges_from_ros",
     "tf_message",
+    "transform_between",
     "typestore",
 ]
 
@@ -287,13 +290,61 @@ def imu_orientation_from_ros(ros: Any) -> tuple[float, float, float, float]:
     return tuple(q / norm)
 
 
-def imu_batch_from_ros(stamps: Sequence[int], samples: Sequence[Any]) -> ImuBatch:
-    """``ImuBatch`` of ``sensor_msgs/msg/Imu`` samples and their stamps (integer ns)."""
-    acc = [(s.linear_acceleration.x, s.linear_acceleration.y, s.linear_acceleration.z)
-           for s in samples]
-    gyro = [(s.angular_velocity.x, s.angular_velocity.y, s.angular_velocity.z) for s in samples]
-    return ImuBatch(frame_id=samples[0].header.frame_id or "imu",
-                    stamp_ns=np.asarray(stamps, dtype=np.int64),
-                    accel=np.asarray(acc, dtype=np.float64), gyro=np.asarray(gyro, np.float64),
-                    orientation=np.asarray([imu_orientation_from_ros(s) for s in samples],
-                                           np.float64))
+def tf_edges_from_ros(tf: Any) -> list[tuple[str, str, np.ndarray]]:
+    """(parent frame, child frame, ``T_parent_child`` 4x4) of each transform of a
+    ``tf2_msgs/msg/TFMessage`` (``x_parent = T x_child``), leading slashes dropped."""
+    from vipose.protocol.poses import matrix_from_pose
+
+    out = []
+    for t in tf.transforms:
+        tr, q = t.transform.translation, t.transform.rotation
+        quat = np.array([q.x, q.y, q.z, q.w], dtype=np.float64)
+        if not np.isfinite(quat).all() or np.linalg.norm(quat) < 1e-9:
+            continue
+        T = matrix_from_pose(np.array([tr.x, tr.y, tr.z], np.float64),
+                             quat / np.linalg.norm(quat))
+        out.append((str(t.header.frame_id).lstrip("/"), str(t.child_frame_id).lstrip("/"), T))
+    return out
+
+
+def transform_between(edges: Sequence[tuple[str, str, np.ndarray]], target: str,
+                      source: str) -> np.ndarray | None:
+    """``T_target_source`` (4x4: ``x_target = T x_source``) composed along the tf tree
+    ``edges`` (:func:`tf_edges_from_ros`); None when the frames are not connected.
+    ``transform_between(edges, camera_frame, imu_frame)`` is ``T_cam_imu``."""
+    target, source = target.lstrip("/"), source.lstrip("/")
+    nbrs: dict[str, list[tuple[str, np.ndarray]]] = {}
+    for parent, child, T in edges:
+        nbrs.setdefault(parent, []).append((child, T))  # T_parent_child
+        nbrs.setdefault(child, []).append((parent, np.linalg.inv(T)))  # T_child_parent
+    known = {target: np.eye(4)}  # frame -> T_target_frame
+    todo = [target]
+    while todo:
+        a = todo.pop()
+        for b, T_ab in nbrs.get(a, []):
+            if b not in known:
+                known[b] = known[a] @ T_ab
+                todo.append(b)
+    return known.get(source)
+
+
+def imu_batch_from_ros(stamps: Sequence[int], samples: Sequence[Any],
+                       attitude: Any = None) -> ImuBatch:
+    """``ImuBatch`` of ``sensor_msgs/msg/Imu`` samples and their stamps (integer ns).
+
+    ``attitude``: a :class:`~vipose.clients.attitude.GravityAttitude` fed with every
+    batch of the stream; samples without an orientation (``orientation_covariance[0]
+    == -1``) take its gravity-aligned estimate instead of the identity.
+    """
+    acc = np.asarray([(s.linear_acceleration.x, s.linear_acceleration.y,
+                       s.linear_acceleration.z) for s in samples], dtype=np.float64)
+    gyro = np.asarray([(s.angular_velocity.x, s.angular_velocity.y, s.angular_velocity.z)
+                       for s in samples], dtype=np.float64)
+    st = np.asarray(stamps, dtype=np.int64)
+    q = np.asarray([imu_orientation_from_ros(s) for s in samples], np.float64)
+    if attitude is not None:
+        est = attitude.update(st, acc, gyro)
+        unknown = np.array([float(s.orientation_covariance[0]) == -1.0 for s in samples])
+        q[unknown] = est[unknown]
+    return ImuBatch(frame_id=samples[0].header.frame_id or "imu", stamp_ns=st, accel=acc,
+                    gyro=gyro, orientation=q)

@@ -35,6 +35,7 @@ from vipose.protocol import ProtocolError, codec
 from vipose.protocol.keys import DEFAULT_PREFIX, KeyKind, wildcard
 from vipose.protocol.messages import CameraInfo, ObjectPose
 
+from .attitude import GravityAttitude
 from .ros2 import (
     POSE_STAMPED,
     TF_MESSAGE,
@@ -163,6 +164,7 @@ class Ros2SensorRelay:
         self.errors: dict[str, int] = {}
         self._lock = threading.Lock()
         self._pending: list[tuple[int, Any]] = []
+        self._attitude = GravityAttitude()  # for Imu messages without an orientation
         self._subs = [
             pub.session.declare_subscriber(bridge_key(topic), self._handler(kind))
             for kind, topic in topics.items()
@@ -208,7 +210,8 @@ class Ros2SensorRelay:
         if not self._pending:
             return
         samples, self._pending = self._pending, []
-        batch = imu_batch_from_ros([s for s, _ in samples], [m for _, m in samples])
+        batch = imu_batch_from_ros([s for s, _ in samples], [m for _, m in samples],
+                                   self._attitude)
         self.pub.publish_imu(batch.stamp_ns, batch.accel, batch.gyro, batch.orientation)
 
     def close(self) -> None:

@@ -15,6 +15,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
+from vipose.clients.camera_info import add_intrinsics_arguments, camera_info_from_args
 from vipose.protocol import ProtocolError
 from vipose.protocol.cli_args import add_json_option, non_negative, positive, write_json
 from vipose.protocol.session_options import add_zenoh_arguments, make_zenoh_config
@@ -51,6 +52,14 @@ examples:
   vipose-replay bag.mcap --rig euroc --topic-map /cam0/image_raw=image \\
       --topic-map /imu0=imu --topic-map /cam0/camera_info=info
 
+  # a bag directory (SQLite .db3 or MCAP storage) with the camera's Kalibr calibration
+  vipose-replay rosbag2_2024_05_01/ --camera-info camchain.yaml --connect tcp/127.0.0.1:7447
+
+ROS 2 bags: an MCAP file, a bag directory or one of its .db3 files. T_cam_imu
+comes from --camera-info (a Kalibr camchain), else from the bag's /tf_static
+(camera info frame <- IMU frame); Imu messages without an orientation
+(orientation_covariance[0] == -1) get a gravity-aligned one.
+
 timing: messages are published at their recorded spacing divided by --speed;
 --loop shifts stamps by the replayed span plus one frame period per pass, so
 they keep increasing. QoS: images CongestionControl.DROP (may drop when the
@@ -83,7 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("file", metavar="FILE.mcap", help="recording to replay")
+    p.add_argument("file", metavar="FILE.mcap", help="recording to replay, or a ROS 2 bag (an "
+                   "MCAP file, a bag directory or one of its .db3 files)")
     g = p.add_argument_group("timing")
     g.add_argument("--speed", type=_speed, default=1.0, metavar="X",
                    help="speed factor (default 1 = real time; 0 or inf = as fast as possible)")
@@ -121,6 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="raw sensor_msgs/Image frames are sent as JPEG (default) or raw")
     g.add_argument("--imu-batch", type=positive(int), default=4, metavar="N",
                    help="IMU samples per ImuBatch (default 4)")
+    add_intrinsics_arguments(p)  # ROS 2 bags: replaces (or supplies) the bag's CameraInfo
     g = p.add_argument_group("output")
     add_json_option(g, "the summary")
     g.add_argument("--quiet", "-q", action="store_true",
@@ -150,7 +161,8 @@ def _report(summary: ReplaySummary, args: argparse.Namespace) -> None:
 def _open(args: argparse.Namespace) -> Any:
     topic_map = parse_assignments(args.topic_map, "--topic-map")
     return open_source(args.file, prefix=args.prefix, rig=args.rig, topic_map=topic_map,
-                       image_encoding=args.ros_images, imu_batch=args.imu_batch)
+                       image_encoding=args.ros_images, imu_batch=args.imu_batch,
+                       camera_info=camera_info_from_args(args, frame_id=f"{args.rig}_camera"))
 
 
 def _replay(args: argparse.Namespace, source: Any) -> int:

@@ -6,7 +6,8 @@ Two kinds of file are replayed:
   published unchanged on its channel's key, so a replay is byte for byte what
   was recorded (unless stamps are shifted by ``loop`` or a rig is renamed, which
   needs a re-encode).
-- ROS 2 MCAP bags (profile ``ros2`` or ``ros2msg`` schemas): sensor_msgs Image,
+- ROS 2 bags, MCAP files (profile ``ros2`` or ``ros2msg`` schemas) or bag
+  directories with SQLite (``.db3``) or MCAP storage: sensor_msgs Image,
   CompressedImage, Imu and CameraInfo topics are converted to vipose messages
   (see :class:`Ros2Source`).
 
@@ -61,13 +62,17 @@ import numpy as np
 import zenoh
 from mcap.reader import make_reader
 
+from vipose.clients.attitude import GravityAttitude
 from vipose.clients.ros2 import (
     camera_info_from_ros,
     image_from_ros,
     imu_batch_from_ros,
     stamp_ns_from_ros,
+    tf_edges_from_ros,
+    transform_between,
 )
 from vipose.protocol import (
+    CameraInfo,
     ErrorReply,
     GroundTruth,
     InitRequest,
@@ -100,9 +105,11 @@ __all__ = [
     "ReplaySummary",
     "Replayer",
     "Ros2Source",
+    "Rosbag2Source",
     "SourceMessage",
     "RecordingSource",
     "is_ros2_file",
+    "is_rosbag2",
     "key_filter",
     "open_source",
     "parse_assignments",
@@ -337,7 +344,13 @@ class Ros2Source:
     stamps from ``header.stamp`` (the MCAP log time if it is 0); what does not
     convert is skipped and counted. ``imu_batch`` consecutive Imu samples make
     one ``ImuBatch``, and pending samples are flushed before each image so that
-    a frame never arrives before the IMU samples that precede it.
+    a frame never arrives before the IMU samples that precede it. Imu messages
+    without an orientation (``orientation_covariance[0] == -1``) get a
+    gravity-aligned one (:class:`~vipose.clients.attitude.GravityAttitude`).
+
+    ``camera_info`` (a calibration file's) replaces the bag's CameraInfo messages,
+    or is sent first for a bag without any; else ``T_cam_imu`` comes from the
+    bag's ``/tf_static`` (the CameraInfo frame <- the Imu frame) when present.
     """
 
     profile = "ros2"
@@ -352,20 +365,12 @@ class Ros2Source:
         image_encoding: str = "jpeg",
         jpeg_quality: int = 90,
         imu_batch: int = 4,
+        camera_info: CameraInfo | None = None,
     ) -> None:
         from mcap_ros2.decoder import DecoderFactory  # only ROS 2 replays need it
 
-        if image_encoding not in ("jpeg", "raw"):
-            raise ValueError(f"image_encoding: expected jpeg or raw, got {image_encoding!r}")
-        if imu_batch < 1:
-            raise ValueError(f"imu_batch: expected >= 1, got {imu_batch}")
-        self.path = Path(path)
-        self.rig = validate_id(rig, "rig")
-        self.prefix = prefix
-        self.image_encoding = image_encoding
-        self.jpeg_quality = int(jpeg_quality)
-        self.imu_batch = int(imu_batch)
-        self.skipped: dict[str, int] = {}
+        self._setup(path, rig=rig, prefix=prefix, image_encoding=image_encoding,
+                    jpeg_quality=jpeg_quality, imu_batch=imu_batch, camera_info=camera_info)
         self._fh = open(self.path, "rb")  # noqa: SIM115 - closed in close()
         try:
             self._reader = make_reader(self._fh, decoder_factories=[DecoderFactory()])
@@ -382,6 +387,25 @@ class Ros2Source:
         except RecordingError:
             self._fh.close()
             raise
+
+    def _setup(self, path: str | Path, *, rig: str = "rig0", prefix: str = DEFAULT_PREFIX,
+               image_encoding: str = "jpeg", jpeg_quality: int = 90, imu_batch: int = 4,
+               camera_info: CameraInfo | None = None) -> None:
+        if image_encoding not in ("jpeg", "raw"):
+            raise ValueError(f"image_encoding: expected jpeg or raw, got {image_encoding!r}")
+        if imu_batch < 1:
+            raise ValueError(f"imu_batch: expected >= 1, got {imu_batch}")
+        self.path = Path(path)
+        self.rig = validate_id(rig, "rig")
+        self.prefix = prefix
+        self.image_encoding = image_encoding
+        self.jpeg_quality = int(jpeg_quality)
+        self.imu_batch = int(imu_batch)
+        self.camera_info = camera_info
+        self.T_cam_imu: np.ndarray | None = None if camera_info is None else \
+            camera_info.T_cam_imu
+        self.skipped: dict[str, int] = {}
+        self._attitude = GravityAttitude()  # for Imu messages without an orientation
         self._keys = {
             "image": (camera_image_key(self.rig, prefix=prefix), KeyKind.CAMERA_IMAGE,
                       "CameraImage"),
@@ -439,7 +463,7 @@ class Ros2Source:
 
     def keys(self) -> dict[str, str]:
         """Key -> vipose type name of the mapped kinds."""
-        kinds = set(self.topic_kinds.values())
+        kinds = set(self.topic_kinds.values()) | ({"info"} if self.camera_info else set())
         return {key: type_name for kind, (key, _k, type_name) in self._keys.items()
                 if kind in kinds}
 
@@ -469,26 +493,68 @@ class Ros2Source:
         topics = [t for t, kind in self.topic_kinds.items() if kind in kinds]
         if not topics:
             return
-        self._fh.seek(0)
+        if self.T_cam_imu is None:
+            self.T_cam_imu = self._tf_static_T_cam_imu()
         pending: list[tuple[int, int, Any]] = []  # (log time, stamp, Imu message)
-        decoded = self._reader.iter_decoded_messages(topics=topics, log_time_order=True)
-        for _schema, channel, mcap_msg, ros in decoded:
-            if start_ns is not None and mcap_msg.log_time < start_ns:
+        # a --camera-info file for a bag without a CameraInfo topic: sent first
+        owed = self.camera_info is not None and "info" not in self.topic_kinds.values() \
+            and "info" in kinds
+        for topic, log_time, ros in self._decoded(topics):
+            if start_ns is not None and log_time < start_ns:
                 continue
-            kind = self.topic_kinds[channel.topic]
+            if owed:
+                assert self.camera_info is not None
+                yield self._make("info", dataclasses.replace(self.camera_info,
+                                                             stamp_ns=int(log_time)), log_time)
+                owed = False
+            kind = self.topic_kinds[topic]
             if kind == "imu":
-                stamp = stamp_ns_from_ros(ros.header, mcap_msg.log_time)
-                pending.append((mcap_msg.log_time, stamp, ros))
+                stamp = stamp_ns_from_ros(ros.header, log_time)
+                pending.append((log_time, stamp, ros))
                 if len(pending) >= self.imu_batch:
                     yield from self._flush_imu(pending)
                 continue
             if kind == "image" and pending:
                 yield from self._flush_imu(pending)
-            out = self._convert(kind, ros, mcap_msg.log_time, channel.topic)
+            out = self._convert(kind, ros, log_time, topic)
             if out is not None:
                 yield out
         if pending:
             yield from self._flush_imu(pending)
+
+    def _decoded(self, topics: Sequence[str]) -> Iterator[tuple[str, int, Any]]:
+        """(topic, log time ns, decoded ROS message) of ``topics`` in log-time order."""
+        self._fh.seek(0)
+        decoded = self._reader.iter_decoded_messages(topics=topics, log_time_order=True)
+        for _schema, channel, mcap_msg, ros in decoded:
+            yield channel.topic, mcap_msg.log_time, ros
+
+    def _tf_static_T_cam_imu(self) -> np.ndarray | None:
+        """``T_cam_imu`` from the bag's ``/tf_static`` (camera info frame <- IMU frame),
+        or None: no such topic, no camera info or IMU topic, frames not connected."""
+        types = self._topic_types()
+        tf_topics = [t for t, ty in types.items() if t.rstrip("/").endswith("tf_static")
+                     and ty == "tf2_msgs/msg/TFMessage"]
+        kinds = {kind: t for t, kind in self.topic_kinds.items()}
+        if not tf_topics or "imu" not in kinds or ("info" not in kinds and "image" not in kinds):
+            return None
+        edges: list = []
+        frames: dict[str, str] = {}
+        want = {kinds["imu"]: "imu", kinds.get("info", kinds.get("image")): "cam"}
+        for topic, _t, ros in self._decoded([*tf_topics, *want]):
+            if topic in tf_topics:
+                edges += tf_edges_from_ros(ros)
+            elif want[topic] not in frames:
+                frames[want[topic]] = str(ros.header.frame_id)
+            if len(frames) == 2 and edges:
+                break
+        if len(frames) < 2 or not edges:
+            return None
+        T = transform_between(edges, frames["cam"], frames["imu"])
+        if T is not None:
+            log.info("%s: T_cam_imu from /tf_static (%s <- %s)", self.path, frames["cam"],
+                     frames["imu"])
+        return T
 
     # -- conversions
 
@@ -499,7 +565,8 @@ class Ros2Source:
     def _convert(self, kind: str, ros: Any, log_time: int, topic: str) -> SourceMessage | None:
         try:
             if kind == "info":
-                msg: Message = camera_info_from_ros(ros, log_time)
+                msg: Message = self.camera_info if self.camera_info is not None else \
+                    camera_info_from_ros(ros, log_time, self.T_cam_imu)
             else:
                 msg = image_from_ros(ros, log_time, encoding=self.image_encoding,
                                      jpeg_quality=self.jpeg_quality)
@@ -512,11 +579,66 @@ class Ros2Source:
         samples = list(pending)
         pending.clear()
         try:
-            batch = imu_batch_from_ros([s[1] for s in samples], [s[2] for s in samples])
+            batch = imu_batch_from_ros([s[1] for s in samples], [s[2] for s in samples],
+                                       self._attitude)
         except (ProtocolError, ValueError) as e:
             _count_skip(self.skipped, f"imu: {e}", "IMU batch")
             return
         yield self._make("imu", batch, samples[-1][0])
+
+
+class Rosbag2Source(Ros2Source):
+    """A ROS 2 bag *directory* (``metadata.yaml`` + ``.db3`` SQLite or ``.mcap``
+    storage), or one ``.db3`` file of such a directory, read with the rosbags
+    library: the same topics, conversions and options as :class:`Ros2Source`."""
+
+    def __init__(self, path: str | Path, *, topic_map: Mapping[str, str] | None = None,
+                 **options: Any) -> None:
+        """``options``: :class:`Ros2Source`'s (rig, prefix, image_encoding,
+        jpeg_quality, imu_batch, camera_info)."""
+        from rosbags.highlevel import AnyReader, AnyReaderError
+
+        self._setup(path, **options)
+        bag = self.path.parent if self.path.is_file() else self.path
+        if not (bag / "metadata.yaml").is_file():
+            raise RecordingError(f"{self.path}: not a ROS 2 bag: no metadata.yaml in {bag} "
+                                 "(give the bag's directory, as `ros2 bag record` wrote it)")
+        try:
+            self._reader = AnyReader([bag])
+            self._reader.open()
+        except (AnyReaderError, OSError, ValueError, KeyError) as e:
+            raise RecordingError(f"{self.path}: not a readable ROS 2 bag ({e})") from e
+        try:
+            self.topic_kinds = self._map_topics(topic_map or {})
+        except RecordingError:
+            self._reader.close()
+            raise
+
+    def _topic_types(self) -> dict[str, str]:
+        return {c.topic: c.msgtype for c in self._reader.connections}
+
+    def _decoded(self, topics: Sequence[str]) -> Iterator[tuple[str, int, Any]]:
+        conns = [c for c in self._reader.connections if c.topic in set(topics)]
+        for conn, log_time, raw in self._reader.messages(connections=conns):
+            yield conn.topic, int(log_time), self._reader.deserialize(raw, conn.msgtype)
+
+    def time_range(self) -> tuple[int, int]:
+        """(first, last) log time of the bag, integer ns."""
+        return int(self._reader.start_time), int(self._reader.end_time)
+
+    def attachments(self) -> dict[str, bytes]:
+        """ROS 2 bags carry none."""
+        return {}
+
+    def close(self) -> None:
+        """Close the bag."""
+        self._reader.close()
+
+
+def is_rosbag2(path: str | Path) -> bool:
+    """True for a ROS 2 bag directory or a ``.db3`` file (read with rosbags)."""
+    path = Path(path)
+    return path.is_dir() or path.suffix == ".db3"
 
 
 def key_filter(text: str, what: str) -> zenoh.KeyExpr:
@@ -536,16 +658,27 @@ def open_source(
     topic_map: Mapping[str, str] | None = None,
     image_encoding: str = "jpeg",
     imu_batch: int = 4,
+    camera_info: CameraInfo | None = None,
 ) -> ReplaySource:
-    """Open ``path`` as a vipose recording or a ROS 2 bag (detected from the file).
+    """Open ``path`` as a vipose recording or a ROS 2 bag (detected from the file):
+    an MCAP bag file, a bag directory or a ``.db3`` of one.
 
-    ``rig``, ``topic_map``, ``image_encoding`` and ``imu_batch`` apply to ROS 2
+    ``rig``, ``topic_map``, ``image_encoding``, ``imu_batch`` and ``camera_info``
+    (replaces the bag's CameraInfo, or gives one to a bag without) apply to ROS 2
     bags only (see :class:`Ros2Source`). Raises :class:`RecordingError` for a
     missing, unreadable or unsuitable file.
     """
+    if is_rosbag2(path):
+        return Rosbag2Source(path, rig=rig, topic_map=topic_map, prefix=prefix,
+                             image_encoding=image_encoding, imu_batch=imu_batch,
+                             camera_info=camera_info)
     if is_ros2_file(path):
         return Ros2Source(path, rig=rig, topic_map=topic_map, prefix=prefix,
-                          image_encoding=image_encoding, imu_batch=imu_batch)
+                          image_encoding=image_encoding, imu_batch=imu_batch,
+                          camera_info=camera_info)
+    if camera_info is not None:
+        raise RecordingError(f"{path}: a vipose recording carries its camera info; "
+                             "--camera-info is for ROS 2 bags")
     return RecordingSource(path, prefix=prefix)
 
 

@@ -12,6 +12,7 @@ from test_replay_fixtures import peers, wait_matching
 
 from vipose.protocol import CameraImage, CameraInfo, ImuBatch, codec
 from vipose.protocol.keys import KeyKind
+from vipose.protocol.poses import quat_to_matrix
 from vipose.replay.recording import RecordingError
 from vipose.replay.replayer import Replayer, Ros2Source, is_ros2_file, open_source
 
@@ -160,8 +161,10 @@ def test_ros2_bag_is_detected_and_converted(tmp_path):
     gyr = np.concatenate([b.gyro for b in imus])
     np.testing.assert_allclose(acc[7], _imu_value(7)[0])
     np.testing.assert_allclose(gyr[33], _imu_value(33)[1])
-    # covariance[0] == -1: orientation unknown -> identity
-    np.testing.assert_array_equal(imus[0].orientation[0], [0, 0, 0, 1])
+    # covariance[0] == -1: orientation unknown -> gravity-aligned (the measured "up"
+    # of the first samples maps to world +z)
+    up = acc[0] / np.linalg.norm(acc[0])
+    assert quat_to_matrix(imus[0].orientation[0])[2] @ up == pytest.approx(1.0, abs=1e-3)
     # IMU samples up to a frame's stamp go out before the frame
     order = [(m.kind, m.decoded()) for m in msgs]
     for i, (kind, msg) in enumerate(order):
