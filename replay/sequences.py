@@ -27,7 +27,8 @@ def load_sequence(path: str | Path, rig: str | None = None, prefix: str = "vipos
 
     Lens distortion in the camera info is kept in ``intr`` (frames are undistorted
     as they are decoded); a recording without IMU has empty IMU arrays.
-    Raises RecordingError for files without frames, camera info or meshes.
+    Raises RecordingError for files without frames, camera info, ground truth or
+    meshes.
     """
     path = Path(path)
     with RecordingReader(path, prefix=prefix) as r:
@@ -67,6 +68,12 @@ def load_sequence(path: str | Path, rig: str | None = None, prefix: str = "vipos
         meta = r.metadata()
     if info is None or not frames:
         raise RecordingError(f"{path}: rig {rig!r} needs camera info and frames")
+    if not gt_raw:
+        raise RecordingError(
+            f"{path}: rig {rig!r} has no ground truth (<prefix>/{rig}/objects/<obj>/gt): "
+            "nothing to score against. A live capture (vipose-record) has none unless the "
+            "replay sent it; build a recording with ground truth from frames and a poses "
+            "file with vipose-import")
     order = np.argsort(np.array(stamps), kind="stable")
     frame_stamps = np.array(stamps, dtype=np.int64)[order]
     frames = [frames[i] for i in order]

@@ -199,3 +199,15 @@ def test_vipose_eval_scores_an_imported_recording_without_imu(tmp_path):
                       "--json", str(res)]) == 0
     pooled = json.loads(res.read_text())["protocols"]["tracking"]["visual"]["pooled"]
     assert pooled["frames"] == 2 and 0 <= pooled["adds_auc"] <= 100
+
+
+def test_a_recording_without_ground_truth_is_refused_naming_vipose_import(tmp_path):
+    from vipose.clients.camera_info import camera_info_from_intrinsics
+    from vipose.replay.recording import RecordingError
+
+    info = camera_info_from_intrinsics((60, 60, 31.5, 23.5), (64, 48))
+    out = tmp_path / "capture.mcap"
+    imp.write_recording(out, [(i * 50_000_000, np.zeros((48, 64, 3), np.uint8))
+                              for i in range(3)], info, [])
+    with pytest.raises(RecordingError, match="no ground truth.*vipose-import"):
+        load_sequence(out)
