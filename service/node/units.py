@@ -25,8 +25,9 @@ def millimetre_hint(extent_m: float, T_co: np.ndarray) -> str | None:
     """Why the pose with a mesh ``extent_m`` across (largest side, metres after
     mesh_scale) looks like a millimetre mistake, and the fix; None when it does not.
 
-    - the mesh is larger than its distance from the camera, or more than 1 m
-      across with its bounding box reaching behind the camera: a mesh in mm;
+    - the mesh is over 1 m across and larger than its distance from the camera
+      (a hand-held object in mm is tens to hundreds of "metres"; a real close-up
+      of a small object, 0.17 m at 0.12 m, is fine): a mesh in mm;
     - the object's depth is over ``MAX_DEPTH_PER_SIZE`` times its size (a few
       pixels in the image): a position in mm.
     """
@@ -36,7 +37,7 @@ def millimetre_hint(extent_m: float, T_co: np.ndarray) -> str | None:
     extent = float(extent_m)
     if not (np.isfinite(depth) and np.isfinite(extent)) or extent <= 0:
         return None
-    if extent > max(dist, 1e-9) or (extent >= 1.0 and depth < extent):
+    if extent > max(dist, 1.0):
         return (f"the mesh is {extent:.4g} m across at {dist:.4g} m from the camera: "
                 + MESH_SCALE_FIX)
     if depth > MAX_DEPTH_PER_SIZE * extent:

@@ -17,7 +17,8 @@ def _T(x: float, y: float, z: float) -> np.ndarray:
 
 
 @pytest.mark.parametrize("extent, pos", [(0.06, (0, 0, 0.5)), (0.2, (0.1, 0, 2.0)),
-                                         (2.0, (0, 0, 5.0)), (0.05, (0, 0, 14.0))])
+                                         (2.0, (0, 0, 5.0)), (0.05, (0, 0, 14.0)),
+                                         (0.175, (0, 0, 0.12))])  # a close-up
 def test_plausible_metres_get_no_hint(extent, pos):
     assert millimetre_hint(extent, _T(*pos)) is None
 
