@@ -206,3 +206,26 @@ def test_publish_cli_images_honours_fps_and_takes_k(linked, tmp_path):
     bad = run_cli("publish_cli", "imgs", "--images", str(folder), "--fps", "5",
                   "--stamps-from-names")
     assert bad.returncode == 2 and "one way" in bad.stderr
+
+
+def test_publish_cli_applies_kalibr_timeshift_to_imu_stamps(linked, tmp_path):
+    folder = _folder(tmp_path, ["a.png", "b.png"])
+    chain = tmp_path / "camchain.yaml"
+    chain.write_text(CAMCHAIN.replace("[752, 480]", "[8, 8]"))
+    imu = tmp_path / "imu.csv"
+    stamps = [1_000_000_000 + i * 5_000_000 for i in range(30)]
+    imu.write_text("".join(f"{t},0,0,0,0,0,9.81\n" for t in stamps))
+    a, _, ep = linked
+    col = Collector()
+    sub = a.declare_subscriber("vipose/ts/imu", col)
+    r = run_cli("publish_cli", "ts", "--images", str(folder), "--fps", "10", "--start-ns",
+                "1000000000", "--imu-csv", str(imu), "--camera-info", str(chain),
+                "--connect", ep, "--speed", "0", "--wait-subscribers", "10", "--info-period",
+                "0", "-q")
+    assert r.returncode == 0, r.stderr
+    wait_for(lambda: sum(len(m) for m, _ in col.of("imu")) >= 10, what="IMU samples")
+    sub.undeclare()
+    got = np.concatenate([m.stamp_ns for m, _ in col.of("imu")])
+    # t_cam = t_imu - 0.0125 s: the file's first sample lands 12.5 ms earlier
+    assert int(got[0]) == stamps[0] - 12_500_000
+    assert set(np.diff(got).tolist()) == {5_000_000}
