@@ -211,3 +211,22 @@ def test_a_recording_without_ground_truth_is_refused_naming_vipose_import(tmp_pa
                               for i in range(3)], info, [])
     with pytest.raises(RecordingError, match="no ground truth.*vipose-import"):
         load_sequence(out)
+
+
+def test_import_a_video_with_its_own_frame_rate(tmp_path):
+    _, mesh, poses = _user_data(tmp_path)
+    clip = tmp_path / "clip.avi"
+    vw = cv2.VideoWriter(str(clip), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48))
+    assert vw.isOpened()
+    for i in range(4):
+        vw.write(np.full((48, 64, 3), 50 * i, np.uint8))
+    vw.release()
+    out = tmp_path / "v.mcap"
+    assert import_main([str(out), "--video", str(clip), "--K", "60", "60", "31.5", "23.5",
+                        "--size", "64", "48", "--object", f"box={mesh}", "--mesh-scale",
+                        "0.001", "--poses", str(poses), "--quiet"]) == 0
+    seq = load_sequence(out)
+    np.testing.assert_array_equal(seq.frame_stamps, [0, 100_000_000, 200_000_000, 300_000_000])
+    assert import_main([str(tmp_path / "x.mcap"), "--video", str(clip), "--stamps-from-names",
+                        "--K", "60", "60", "31.5", "23.5", "--size", "64", "48", "--object",
+                        f"box={mesh}", "--poses", str(poses), "--quiet"]) == 2
