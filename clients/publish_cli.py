@@ -249,6 +249,9 @@ def _run_ros2(args: argparse.Namespace) -> int:
 
     try:
         topics = _ros2_topics(args)
+        if args.K is not None:
+            raise SourceError("--ros2 takes the intrinsics from --info-topic; --K / --size "
+                              "are for file and camera sources (--camera-info gives T_cam_imu)")
         extr = None
         if args.camera_info:
             extr = load_camera_info(args.camera_info, camera=args.camera_name).T_cam_imu

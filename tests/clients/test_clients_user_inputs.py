@@ -229,3 +229,9 @@ def test_publish_cli_applies_kalibr_timeshift_to_imu_stamps(linked, tmp_path):
     # t_cam = t_imu - 0.0125 s: the file's first sample lands 12.5 ms earlier
     assert int(got[0]) == stamps[0] - 12_500_000
     assert set(np.diff(got).tolist()) == {5_000_000}
+
+
+def test_publish_cli_ros2_refuses_k_naming_the_info_topic():
+    bad = run_cli("publish_cli", "r", "--ros2", "--image-topic", "/cam", "--K", "1", "1", "1",
+                  "1", "--size", "4", "4")
+    assert bad.returncode == 2 and "--info-topic" in bad.stderr
