@@ -116,13 +116,20 @@ class LeadGuard:
         # (last stamp, its time, frames in the chain, the chain's first time)
         self._candidate: tuple[int, float, int, float] | None = None
 
-    def check(self, stamp: int, clock_ns: int | None, now: float) -> str:
+    def check(self, stamp: int, clock_ns: int | None, now: float,
+              latest_ns: int | None = None) -> str:
         """``ok`` (on the clock), ``ahead`` / ``behind`` (drop it) or ``jump`` (the
         clock stepped: accept it) for a frame stamped ``stamp`` when the rig's clock
-        reads ``clock_ns`` (None: no reference yet) at monotonic time ``now``, s."""
+        reads ``clock_ns`` (None: no reference yet) at monotonic time ``now``, s.
+
+        ``latest_ns``: the newest stamp actually received, which ``behind`` is
+        measured from (default ``clock_ns``): a source that paused (a replay held
+        up) resumes behind the carried-forward clock but not behind its own data.
+        """
         ahead = clock_ns is not None and stamp - clock_ns > self.lead_ns
-        behind = (clock_ns is not None and self.behind_ns is not None
-                  and clock_ns - stamp > self.behind_ns)
+        back_ref = clock_ns if latest_ns is None else latest_ns
+        behind = (back_ref is not None and self.behind_ns is not None
+                  and back_ref - stamp > self.behind_ns)
         if not (ahead or behind):
             self._candidate = None
             return "ok"

@@ -491,7 +491,9 @@ class Service:
                 state.last_heard = time.monotonic()
                 has_info = state.info is not None
                 clock = state.clock_ns(time.monotonic())
-                verdict = state.lead.check(int(msg.stamp_ns), clock, time.monotonic())
+                latest = state.last_stamp if state.last_stamp is not None \
+                    else state.imu.newest_ns
+                verdict = state.lead.check(int(msg.stamp_ns), clock, time.monotonic(), latest)
             if verdict in ("ahead", "behind"):
                 # Here, not in the worker: a flood of them never pushes the camera's
                 # real frames out of the slot, nor moves the rig's clock.
@@ -581,7 +583,9 @@ class Service:
                 state.last_heard = time.monotonic()
                 now = time.monotonic()
                 clock = state.clock_ns(now)
-                verdict = state.imu_lead.check(int(stamps.max()), clock, now) \
+                latest = state.imu.newest_ns if state.imu.newest_ns is not None \
+                    else state.last_stamp
+                verdict = state.imu_lead.check(int(stamps.max()), clock, now, latest) \
                     if len(stamps) else "ok"
                 if verdict in ("ok", "jump") and len(stamps):
                     state.imu.add(stamps, accel, gyro, quat)

@@ -146,6 +146,15 @@ def test_lead_guard_frames_far_behind_need_the_same_confirmation():
         "behind", "behind", "jump"]
 
 
+def test_lead_guard_behind_is_measured_from_the_newest_data():
+    """A replay held up for 6 s resumes 6 s behind the carried-forward clock, but
+    just after its own newest sample: not a restarted clock."""
+    g = LeadGuard(lead_s=0.5, behind_s=5.0)
+    s = 1_000_000_000
+    assert g.check(100 * s + 5_000_000, 106 * s, now=6.0, latest_ns=100 * s) == "ok"
+    assert g.check(1 * s, 106 * s, now=6.0, latest_ns=100 * s) == "behind"
+
+
 def test_implausible_imu_rows():
     accel = np.array([[0, 0, 9.81], [0, 0, 1e30], [0, 0, 9.81], [np.nan, 0, 0]])
     gyro = np.array([[0.1, 0, 0], [0, 0, 0], [0, -1e6, 0], [0, 0, 0]])

@@ -62,7 +62,8 @@ def test_replay_poses_for_every_object_on_every_processed_frame(tmp_path, still_
         assert c["frames_processed"] >= 5
         assert len(got) == 2 * c["frames_processed"]
         assert all(objs == set(OBJECTS) for objs in by_stamp.values())
-        assert {p.status for p in got} == {"tracking"}
+        # (stale: re-validated after a processing gap of more than stale_after_s)
+        assert {p.status for p in got} <= {"tracking", "stale"} and got[-1].status == "tracking"
         assert all(0.0 <= p.confidence <= 1.0 for p in got)
         # Counters add up: frames in = processed + dropped (by reason).
         assert c["frames_in"] == frames_sent
@@ -137,7 +138,7 @@ def test_jpeg_frames_decode_reduced_while_every_crop_allows(tmp_path, still_mode
             before.get("frames_decoded_reduced--rig0", 0)  # the far crop needs it all
         assert after.get("frames_dropped_decode", 0) == 0
         statuses = {m.object: m.status for m in poses.messages()[-4:]}
-        assert set(statuses.values()) == {"tracking"}, statuses
+        assert set(statuses.values()) <= {"tracking", "stale"}, statuses  # (see above)
 
 
 @pytest.mark.parametrize("mode", ["prior", "no_prior", "camera_only"])

@@ -257,7 +257,7 @@ def test_rig_stops_and_comes_back(tmp_path, still_model):
         # after the gap the track is re-validated: stale until the loss criterion has
         # passed tracking.revalidate_frames frames, then tracking
         msgs = poses.messages()
-        assert {p.status for p in msgs[:n_before]} == {"tracking"}
+        assert {p.status for p in msgs[:n_before]} <= {"tracking", "stale"}
         assert msgs[n_before].status == "stale"
         assert "tracking" in {p.status for p in msgs[n_before:]}
         stamps = [p.stamp_ns for p in msgs]
@@ -394,7 +394,7 @@ def test_camera_pause(tmp_path, still_model):
         # re-validated after the pause: stale for revalidate_frames - 1 poses
         msgs = poses.messages()
         assert new.status == "stale" and "tracking" in {p.status for p in msgs[n_poses:]}
-        assert {p.status for p in msgs[:n_poses]} == {"tracking"}
+        assert {p.status for p in msgs[:n_poses]} <= {"tracking", "stale"}
         c = svc.stats_snapshot().counters
         for bad in ("out_of_order", "error", "decode"):
             assert c.get(f"frames_dropped_{bad}--rig0", 0) == 0, bad

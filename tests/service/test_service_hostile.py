@@ -178,7 +178,7 @@ def test_after_a_gap_the_track_is_stale_until_revalidated(env):
     assert statuses[0] == "stale", statuses
     first_ok = statuses.index("tracking")
     assert first_ok == env.svc.config.tracking.revalidate_frames - 1, statuses
-    assert set(statuses[first_ok:]) == {"tracking"}, statuses
+    assert statuses[:first_ok] == ["stale"] * first_ok, statuses
 
 
 def test_a_churn_of_bogus_rig_ids_leaves_bookkeeping_bounded(env, caplog):

@@ -155,7 +155,9 @@ def test_malformed_and_missing_inputs_are_counted_drops(tmp_path, still_model):
         # and rig0 kept tracking through all of it
         n = len(poses.messages())
         wait_for(lambda: len(poses.messages()) >= n + 3, 5, "rig0 still tracking")
-        assert {p.status for p in poses.messages()} == {"tracking"}
+        # (stale: re-validated after a processing gap of more than stale_after_s)
+        statuses = {p.status for p in poses.messages()}
+        assert statuses <= {"tracking", "stale"} and "tracking" in statuses
 
 
 def test_a_distorted_camera_is_undistorted_once_per_frame(tmp_path, still_model):

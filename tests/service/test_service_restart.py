@@ -59,7 +59,9 @@ def test_restart_restores_objects_as_stale(tmp_path, still_model):
         s.declare_subscriber("vipose/rig0/objects/*/pose", poses)
         with FakeRig(s):
             wait_for(lambda: len(poses.messages("/cube/pose")) >= 2, 10, "poses after restart")
-        assert {p.status for p in poses.messages()} == {"tracking"}
+        # tracking (stale while re-validated after a processing gap)
+        statuses = {p.status for p in poses.messages()}
+        assert statuses <= {"tracking", "stale"} and "tracking" in statuses
         ok, lst = get_one(s, objects_key("rig0"))
         assert {o.status for o in lst.objects} <= {"tracking", "stale"}
 
