@@ -17,11 +17,12 @@ stays near where it was in the image.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import numpy as np
 
-from .geometry import axis_angle_to_matrix, invert, make_pose
+from .geometry import invert, make_pose
 
 __all__ = ["DEFAULT_GYRO_PRIOR", "camera_rotation", "gyro_camera_rotation", "integrate_gyro",
            "propagate_pose", "rotation_prior"]
@@ -50,11 +51,13 @@ def integrate_gyro(stamps_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: i
     knots = np.concatenate([[t0_ns], inner, [t1_ns]]).astype(np.float64)
     ts = st.astype(np.float64)
     g = np.stack([np.interp(knots, ts, np.asarray(gyro)[:, k]) for k in range(3)], axis=1)
-    R = np.eye(3)
-    for i in range(len(knots) - 1):
-        dt = (knots[i + 1] - knots[i]) * 1e-9
-        R = R @ axis_angle_to_matrix(0.5 * (g[i] + g[i + 1]) * dt)
-    return R
+    # every piece's rotation in one call (called per object and frame by the gyro
+    # prior), composed in time order
+    from scipy.spatial.transform import Rotation
+
+    dt = np.diff(knots)[:, None] * 1e-9
+    pieces = Rotation.from_rotvec(0.5 * (g[:-1] + g[1:]) * dt).as_matrix()
+    return functools.reduce(np.matmul, pieces)
 
 
 def propagate_pose(T_co: np.ndarray, T_cam_imu: np.ndarray | None, R_b0b1: np.ndarray
