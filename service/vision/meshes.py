@@ -214,6 +214,10 @@ def _build_model(
     if _has_colour(mesh, image):
         render_mesh = _render_mesh(mesh, image, face_budget, colour_seed)
     else:
+        log.warning("mesh %s has no colour (no texture, vertex or face colours): it is "
+                    "rendered with procedural colours, which a real object's image will not "
+                    "match; give the mesh its texture or vertex colours to track it better",
+                    name)
         mesh, render_mesh = _procedural_meshes(mesh, face_budget, colour_seed)
     lo, hi = mesh.bounds
     corners = np.array(

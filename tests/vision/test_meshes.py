@@ -144,10 +144,16 @@ def test_glb_scene_with_two_parts_is_concatenated() -> None:
     np.testing.assert_allclose(model.extent, [0.12, 0.02, 0.02], atol=1e-6)
 
 
-def test_stl_gets_deterministic_procedural_colours(tmp_path: Path) -> None:
+def test_stl_gets_deterministic_procedural_colours(tmp_path: Path, caplog) -> None:
     data = trimesh.creation.box((0.1, 0.08, 0.05)).export(file_type="stl")
     (tmp_path / "plain.stl").write_bytes(data)
-    one = load_mesh(tmp_path / "plain.stl")
+    with caplog.at_level("WARNING", logger="vipose.service.vision.meshes"):
+        one = load_mesh(tmp_path / "plain.stl")
+    assert "has no colour" in caplog.text  # the user is told, with the fix
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="vipose.service.vision.meshes"):
+        load_mesh(_coloured_sphere(3).export(file_type="ply"), file_type="ply")
+    assert "has no colour" not in caplog.text
     two = load_mesh(data, file_type="stl")
     assert one.content_hash == two.content_hash
     for model in (one, two):
@@ -195,7 +201,7 @@ def test_scale_rescales_and_silences_warning(caplog: pytest.LogCaptureFixture) -
     data = trimesh.creation.box((160.0, 210.0, 70.0)).export(file_type="stl")
     with caplog.at_level(logging.WARNING):
         model = load_mesh(data, file_type="stl", scale=0.001)
-    assert caplog.text == ""
+    assert "millimetres" not in caplog.text  # (the no-colour warning stays: an STL)
     np.testing.assert_allclose(model.extent, [0.16, 0.21, 0.07])
     # Scale changes the render mesh, so it must change the render cache key.
     assert model.render_key != load_mesh(data, file_type="stl").render_key
