@@ -262,7 +262,7 @@ def test_pose_cli_watch_ctrl_c_exits_130(fake_service):
     try:
         assert "watching vipose/drone1/objects/mug/pose" in proc.stderr.readline()
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=45)  # generous: a loaded host is slow to close
+        _, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             proc.kill()

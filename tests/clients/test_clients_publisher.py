@@ -238,7 +238,7 @@ def test_publish_cli_camera_failure_and_ctrl_c(linked, tmp_path):
         assert "vipose/sig/camera/image" in line, line
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=45)
+        out, err = proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             proc.kill()
