@@ -1,6 +1,6 @@
 """Record vipose keys from Zenoh into a vipose MCAP recording (library API).
 
-Threads (FACTS.md: a slow Zenoh callback blocks the network thread):
+Threads (a slow Zenoh callback blocks Zenoh's network thread):
 
 - the Zenoh subscriber callback only copies (key, payload bytes, receive time)
   into a bounded queue (``queue_size``, default 100,000 messages). It never

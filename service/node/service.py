@@ -708,7 +708,7 @@ class Service:
 
     def _request_missing_infos(self) -> None:
         """Ask rigs that send frames without intrinsics for them (camera/info is also a
-        queryable of the rig, DESIGN.md); replies arrive like published infos."""
+        queryable of the rig, docs/design.md); replies arrive like published infos."""
         for state in self.registry.rigs():
             with state.lock:
                 missing = state.info is None and state.heard

@@ -1,6 +1,6 @@
 """SE(3) geometry for tracking, in float64.
 
-Conventions (DESIGN.md):
+Conventions (docs/design.md):
 - A pose is ``T_co`` (object -> camera), a 4x4 homogeneous matrix:
   ``x_cam = R @ x_obj + t``, metres, camera frame = OpenCV optical frame.
 - Quaternions are ``[x, y, z, w]``; their conversions live in

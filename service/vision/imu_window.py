@@ -18,7 +18,7 @@ Frames and channels:
   first, then accel), RoNIN's order, so that RoNIN-initialised weights of the
   1D ResNet see the channels they were trained on. See :data:`CHANNELS`.
 
-Timestamps are integer nanoseconds on the sensor clock (DESIGN.md).
+Timestamps are integer nanoseconds on the sensor clock (docs/design.md).
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ Departures from the paper, each measured or argued:
 
 - ``norm="batch"`` (default): BatchNorm after every visual conv. FlowNetC as
   published (FlowNetC, not FlowNetC-BN) has none; on CPU training budgets the
-  unnormalised net learned nothing (FACTS.md, "Training a lite refiner").
+  unnormalised net learned nothing.
   ``norm="none"`` gives the published form (convs with biases).
 - The heads regress normalised targets (``t / t_scale``, ``w / w_scale``) and
   :func:`pose_loss` weights them in those units (see there for why).
@@ -221,8 +221,8 @@ def paper_config(**overrides: Any) -> NetConfig:
 def lite_config(**overrides: Any) -> NetConfig:
     """Real-time-on-CPU preset, chosen by measurement (``vipose-bench-network``).
 
-    - 120x160 crops (a quarter of the paper's pixels; FACTS.md: the paper-width
-      net is still 22 ms there).
+    - 120x160 crops (a quarter of the paper's pixels; the paper-width
+      net is still about 22 ms there, docs/performance.md).
     - FlowNetC widths / 4: 16, 32, 64 | 81 + 8 -> 64, 128, 128, 128, 128, 256.
       Widths / 2 cost 2.5-3x the visual time (9.6 vs 3.3 ms at batch 1).
     - Correlation scaled to the 15x20 conv3 map: max_disp 4, stride 1 -> 81
@@ -333,7 +333,7 @@ def correlation(f1: Tensor, f2: Tensor, max_disp: int, stride: int) -> Tensor:
     :func:`correlation_reference`. One ``(H*W, C) @ (C, H*W)`` product per batch
     item computes every dot product, and a gather picks each position's window
     (a zero column stands for positions outside the map). On CPU this is
-    ~14x faster than the loop of shifted products (FACTS.md: 4.6 vs 66 ms at
+    ~14x faster than the loop of shifted products (4.6 vs 66 ms measured at
     C=256, 30x40, 441 displacements), because one large GEMM beats 441
     memory-bound multiply-adds even though it computes ~(H*W) / D^2 more
     products than needed. Memory is ``B * (H*W)^2`` values: fine at the conv3

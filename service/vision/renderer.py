@@ -6,7 +6,7 @@ tracker renders straight into a crop window at network resolution by passing
 the crop's intrinsics (every object of a frame in one :meth:`Renderer.render_crops`
 call), the scene synthesizer renders whole frames.
 
-Conventions (the project's, see DESIGN.md):
+Conventions (the project's, docs/design.md):
 
 * Poses are ``T_co`` (object -> OpenCV camera: x right, y down, z forward),
   4x4 float64, metres. pyrender's camera is OpenGL (y up, z backward); the only

@@ -11,7 +11,7 @@
   the branches and 1e-3 -> 1e-4 for the head, cosine-annealed per epoch.
 
 Data is generated on the fly (fresh renders every step) rather than cached:
-FACTS.md measured 50k cached pairs at 120x160 to take 5.7 GB, and diversity is
+50k cached pairs at 120x160 take about 5.7 GB, and diversity is
 what a small model trained for minutes lacks most. Rendering runs in a
 DataLoader worker process, so that it overlaps the optimiser step.
 
@@ -63,7 +63,7 @@ class TrainConfig:
     stages: tuple[StageConfig, ...]
     batch: int = 64
     epoch_samples: int = 8533
-    optimizer: str = "sgd"  # the paper's; "adam" learns faster on CPU budgets (FACTS.md)
+    optimizer: str = "sgd"  # the paper's; "adam" learns faster on CPU budgets
     momentum: float = 0.9
     weight_decay: float = 1e-4
     seed: int = 0

@@ -119,7 +119,7 @@ def test_paper_parameter_counts():
     head_fused = head_visual + 3584 * 256
     assert (counts["head_visual"], counts["head_fused"]) == (head_visual, head_fused)
     assert net.count_parameters(model) == sum(counts.values()) == 30_499_724
-    # FACTS.md's "19.4 M" for paper-size visual + ResNet-18 + head matches the two
+    # The "19.4 M" measured earlier for paper-size visual + ResNet-18 + head matches the two
     # conv trunks (18.96 M) plus a small head on pooled features (its count did
     # not change with input size); the paper's flattened features add 5-6 M per head.
     trunks = counts["visual"] + counts["inertial"]
