@@ -61,7 +61,7 @@ def _model(mesh: trimesh.Trimesh, name: str, seed: int) -> ObjectModel:
     # open surfaces (a floor quad) have no volume: trimesh's mass properties divide by 0
     with np.errstate(invalid="ignore", divide="ignore"):
         return model_from_trimesh(mesh, name=name, content_hash=h, face_budget=100_000,
-                                  n_points=64)
+                                  n_points=64, warn_uncoloured=False)
 
 
 def distractor_box(extent: np.ndarray, rng: np.random.Generator, seed: int, i: int

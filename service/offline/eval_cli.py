@@ -79,6 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recover-s", type=float, default=1.0, metavar="S",
                    help="seconds a lost object is still tracked and may come back, as the "
                    "service's tracking.recover_s (tracking protocol; default 1.0)")
+    p.add_argument("--prior-gain", type=float, nargs=2, default=(1.0, 1.0),
+                   metavar=("ROT", "TRANS"),
+                   help="fractions of the network's rotation and translation residual applied "
+                   "from the gyro prior, as the service's tracking.prior_rotation_gain / "
+                   "prior_translation_gain (default 1 1: the network alone)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     add_json_option(p, "every figure")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
@@ -92,6 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.iterations < 1 or args.recover_s < 0:
         parser.error("--iterations must be at least 1 and --recover-s not negative")
+    if not all(0.0 < g <= 1.0 for g in args.prior_gain):
+        parser.error("--prior-gain values must be in (0, 1]")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     import torch
@@ -157,7 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     results, summaries = {}, {}
     with Renderer() as renderer:
         config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode,
-                               iterations=args.iterations, recover_s=args.recover_s)
+                               iterations=args.iterations, recover_s=args.recover_s,
+                               prior_rotation_gain=args.prior_gain[0],
+                               prior_translation_gain=args.prior_gain[1])
         for protocol in protocols:
             results[protocol] = evaluate(seqs, args.methods, predictors, renderer, config,
                                          progress=bar.update, keep_poses=bool(args.plots),

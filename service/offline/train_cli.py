@@ -50,11 +50,13 @@ class PairStream(IterableDataset):
 
     def __init__(self, objects: list[str], recordings: list[str], out_hw: tuple[int, int],
                  batch: int, synthetic_fraction: float, seed: int, imu_len: int,
-                 sampler_options: dict | None = None) -> None:
+                 sampler_options: dict | None = None,
+                 recorded_options: dict | None = None) -> None:
         self.objects, self.recordings = objects, recordings
         self.out_hw, self.batch = out_hw, batch
         self.synthetic_fraction, self.seed, self.imu_len = synthetic_fraction, seed, imu_len
         self.sampler_options = dict(sampler_options or {})
+        self.recorded_options = dict(recorded_options or {})
 
     def __iter__(self):
         wi = get_worker_info()
@@ -63,7 +65,8 @@ class PairStream(IterableDataset):
         n_rec = self.batch - n_syn
         syn = _pair_sampler(self.objects, self.out_hw, seed, **self.sampler_options) \
             if n_syn else None
-        rec = _recorded_pairs(self.recordings, self.out_hw, self.imu_len, seed) if n_rec else None
+        rec = _recorded_pairs(self.recordings, self.out_hw, self.imu_len, seed,
+                              **self.recorded_options) if n_rec else None
         if rec is None and n_rec:
             raise RuntimeError("recorded pairs requested but no recordings given")
         while True:
@@ -105,22 +108,40 @@ def sampler_options(perturb: str, occluder_prob: float | None) -> dict:
     return out
 
 
-def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int, seed: int):
+def recorded_options(perturb: str, prior: bool, min_visible: float | None) -> dict:
+    """RecordedPairs keyword arguments of ``--recorded-perturb`` (``default``: 2 deg /
+    5 mm half the time; ``tracking``: :data:`~..vision.recorded_pairs.TRACKING_RECORDED_MIX`
+    on 80 % of pairs), ``--prior`` and ``--min-visible`` (None: the default)."""
+    from vipose.service.vision.recorded_pairs import TRACKING_RECORDED_MIX
+
+    out: dict = {"prior": bool(prior)}
+    if perturb == "tracking":
+        out.update(perturb=0.8, perturb_mix=TRACKING_RECORDED_MIX)
+    elif perturb != "default":
+        raise ValueError(f"unknown recorded perturbation {perturb!r}")
+    if min_visible is not None:
+        out["min_visible"] = float(min_visible)
+    return out
+
+
+def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int, seed: int,
+                    **options):
     if not recordings:
         return None
     from vipose.replay.sequences import load_sequences
     from vipose.service.vision.recorded_pairs import RecordedPairs
 
-    return RecordedPairs(load_sequences(recordings), out_hw=out_hw, K=imu_len, seed=seed)
+    return RecordedPairs(load_sequences(recordings), out_hw=out_hw, K=imu_len, seed=seed,
+                         **options)
 
 
 def _validation(objects: list[str], recordings: list[str], out_hw, imu_len: int, seed: int,
-                n: int, device: torch.device):
+                n: int, device: torch.device, rec_options: dict | None = None):
     """Fixed held-out pairs and a function scoring a model on them (median errors)."""
     from vipose.service.vision.training import batch_to_torch
 
     sets: dict[str, dict] = {"synthetic": _pair_sampler(objects, out_hw, seed).sample_batch(n)}
-    rec = _recorded_pairs(recordings, out_hw, imu_len, seed)
+    rec = _recorded_pairs(recordings, out_hw, imu_len, seed, **(rec_options or {}))
     if rec is not None:
         sets["recorded"] = rec.sample_batch(n)
 
@@ -164,6 +185,20 @@ def build_parser() -> argparse.ArgumentParser:
                    "frame, and large ones to recover from")
     p.add_argument("--occluder-prob", type=float, default=None,
                    help="probability of an occluding shape in a synthetic pair (default 0.3)")
+    p.add_argument("--recorded-perturb", choices=("default", "tracking"), default="default",
+                   help="recorded pairs' perturbation of the previous pose: default = 2 deg / "
+                   "5 mm sigmas on half the pairs; tracking = 0.2x, 1x or 3x those on 80 %% "
+                   "(the drift a tracker meets)")
+    p.add_argument("--prior", action="store_true",
+                   help="recorded pairs start at the gyro prior of the previous pose, as the "
+                   "tracker does (tracking.gyro_prior): train the fused head for the residual")
+    p.add_argument("--min-visible", type=float, default=None,
+                   help="recorded pairs need the object this visible in the previous frame "
+                   "(default 0.1; 0 trains through full occlusion)")
+    p.add_argument("--stage2-visual-weight", type=float, default=0.0,
+                   help="stage 2 also trains the visual head on the same pairs with this "
+                   "loss weight, so that the visual head (camera-only frames) is not eroded "
+                   "(default 0: the paper)")
     p.add_argument("--objects", nargs="+", default=None, metavar="NAME_OR_MESH",
                    help="built-in names, procedural objects (procedural:<seed> or a range "
                    "procedural:<a>-<b>) or mesh files (default: the five built-ins = a model "
@@ -268,6 +303,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         s1 = dataclasses.replace(s1, synthetic_fraction=1.0)
     try:
         pair_opts = sampler_options(args.perturb, args.occluder_prob)
+        rec_opts = recorded_options(args.recorded_perturb, args.prior, args.min_visible)
     except ValueError as e:
         print(f"vipose-train: error: {e}", file=sys.stderr)
         return 2
@@ -278,7 +314,9 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             continue
         stages.append(dataclasses.replace(s, epochs=ep, lr=s.lr * scale, lr_end=s.lr_end * scale,
                                           head_lr=s.head_lr * scale,
-                                          head_lr_end=s.head_lr_end * scale))
+                                          head_lr_end=s.head_lr_end * scale,
+                                          visual_weight=(args.stage2_visual_weight
+                                                         if s.name == "joint" else 0.0)))
     if any(s.name == "joint" for s in stages) and not recordings:
         print("vipose-train: error: stage 2 needs recordings with IMU (--recordings or "
               "--synth-recordings N), or pass --stage2-epochs 0", file=sys.stderr)
@@ -299,7 +337,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     t_all = time.monotonic()
     model = None
     validate = _validation(objects, recordings, (net_cfg.in_h, net_cfg.in_w), net_cfg.imu_len,
-                           args.seed + 424242, args.val_pairs, device)
+                           args.seed + 424242, args.val_pairs, device, rec_opts)
     for i, stage in enumerate(stages):
         ck = out.with_suffix(f".stage{i + 1}.pt")
         state = None
@@ -325,7 +363,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
                                                        args.seed, device=device)
         stream = PairStream(objects, recordings, (net_cfg.in_h, net_cfg.in_w), args.batch,
                             stage.synthetic_fraction, args.seed + 17 * (i + 1), net_cfg.imu_len,
-                            pair_opts)
+                            pair_opts, rec_opts)
         loader = DataLoader(stream, batch_size=None, num_workers=args.workers,
                             multiprocessing_context="spawn" if args.workers else None,
                             prefetch_factor=4 if args.workers else None,

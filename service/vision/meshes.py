@@ -168,6 +168,7 @@ def model_from_trimesh(
     n_points: int = 2000,
     seed: int = 0,
     key_extra: str = "",
+    warn_uncoloured: bool = True,
 ) -> ObjectModel:
     """Build an :class:`ObjectModel` from an in-memory mesh (metres, object frame).
 
@@ -175,7 +176,8 @@ def model_from_trimesh(
     quad for a synthetic scene) is allowed, and kept, not copied. The caller
     vouches that ``content_hash`` (any string; a sha256 hex by convention)
     identifies the mesh: renderers cache GPU buffers by it. ``key_extra`` joins
-    the render cache key.
+    the render cache key. ``warn_uncoloured=False`` is for clutter made on
+    purpose without colour (procedural colours are what it wants).
 
     Raises:
         MeshError: as :func:`load_mesh`.
@@ -192,6 +194,7 @@ def model_from_trimesh(
         n_points=n_points,
         seed=seed,
         key_extra=key_extra,
+        warn_uncoloured=warn_uncoloured,
     )
 
 
@@ -205,6 +208,7 @@ def _build_model(
     n_points: int,
     seed: int,
     key_extra: str,
+    warn_uncoloured: bool = True,
 ) -> ObjectModel:
     if face_budget < 4:
         raise MeshError(f"face_budget must be >= 4, got {face_budget}")
@@ -214,10 +218,11 @@ def _build_model(
     if _has_colour(mesh, image):
         render_mesh = _render_mesh(mesh, image, face_budget, colour_seed)
     else:
-        log.warning("mesh %s has no colour (no texture, vertex or face colours): it is "
-                    "rendered with procedural colours, which a real object's image will not "
-                    "match; give the mesh its texture or vertex colours to track it better",
-                    name)
+        if warn_uncoloured:
+            log.warning("mesh %s has no colour (no texture, vertex or face colours): it is "
+                        "rendered with procedural colours, which a real object's image will "
+                        "not match; give the mesh its texture or vertex colours to track it "
+                        "better", name)
         mesh, render_mesh = _procedural_meshes(mesh, face_budget, colour_seed)
     lo, hi = mesh.bounds
     corners = np.array(

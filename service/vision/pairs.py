@@ -232,7 +232,8 @@ def _primitive_distractors(rng: np.random.Generator, n: int) -> list[ObjectModel
         tag = f"pair-distractor|{kind}|{np.round(size, 5).tolist()}|{i}"
         out.append(model_from_trimesh(mesh, name=f"distractor_{kind}_{i}",
                                       content_hash=hashlib.sha256(tag.encode()).hexdigest(),
-                                      face_budget=1200, n_points=16))
+                                      face_budget=1200, n_points=16,
+                                      warn_uncoloured=False))
     return out
 
 
@@ -304,8 +305,6 @@ class PairSampler:
         self.match_resolution = bool(match_resolution)
         self.augment = bool(augment)
         self.rot_sigma, self.trans_sigma = float(rot_sigma), float(trans_sigma)
-        self._own_renderer = renderer is None
-        self.renderer = renderer if renderer is not None else Renderer()
         self._rng = np.random.default_rng(seed)
         # Set-up draws from its own stream, so that changing the pool size does
         # not change the sequence of poses.
@@ -314,6 +313,11 @@ class PairSampler:
                          for _ in range(int(n_textures))]
         extra = list(distractors) if distractors is not None else _primitive_distractors(setup, 6)
         self._clutter = self.models + extra
+        self._own_renderer = renderer is None
+        # Every model and distractor stays uploaded: with hundreds of objects a
+        # smaller mesh cache would upload a mesh for nearly every pair (~10x slower).
+        self.renderer = renderer if renderer is not None else Renderer(
+            mesh_cache_size=max(64, len(self._clutter) + 8))
         self._infos = [_info(m) for m in self.models]
         self._clutter_infos = [_info(m) for m in self._clutter]
         self._clutter_index = {id(m): i for i, m in enumerate(self._clutter)}

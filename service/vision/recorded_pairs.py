@@ -18,9 +18,14 @@ would see if its previous estimate were the ground truth ``xi_{t-1}``:
 * ``I^R_{t-1}``: the mesh rendered at ``xi_{t-1}`` straight into that crop, on
   black, with :data:`~.pairs.REFERENCE_LIGHT` (as the tracker renders it);
 * with probability ``perturb``, ``xi_{t-1}`` is first moved by a small random
-  relative pose (Euler angles ~ N(0, 2 deg^2), translation ~ N(0, (5 mm)^2))
-  to mimic tracking error; the crop box and ``I^R`` follow the perturbed pose;
-* label ``relative_label(xi_{t-1}, xi_t)`` (``[t, w]``, see :mod:`.geometry`);
+  relative pose (Euler angles ~ N(0, 2 deg^2), translation ~ N(0, (5 mm)^2),
+  each pair's sigmas scaled by a draw from ``perturb_mix``) to mimic tracking
+  error; the crop box and ``I^R`` follow the perturbed pose;
+* with ``prior=True`` the step starts where the tracker's gyro prior starts it
+  (:func:`~.imu_propagation.rotation_prior`: that pose's orientation turned by
+  the camera rotation the recorded gyro measured between the two frames, from
+  the samples up to frame t only); crop, render and label follow that start;
+* label ``relative_label(start, xi_t)`` (``[t, w]``, see :mod:`.geometry`);
 * the gravity-aligned IMU window (6, K) ending at frame t's stamp
   (:func:`~.imu_window.imu_window`), from the samples stamped at or before it
   only, as the live service has them (a recording also holds the samples just
@@ -52,13 +57,20 @@ import numpy as np
 
 from .camera import CropBox, Intrinsics, crop_image, crop_intrinsics, enlarged_box
 from .geometry import apply_relative, relative_label, sample_relative
+from .imu_propagation import gyro_camera_rotation, rotation_prior
 from .imu_window import DEFAULT_K, gravity_aligned, imu_window
 from .meshes import ObjectModel
 from .pairs import REFERENCE_LIGHT, Pair, augment, stack_pairs
 from .renderer import Renderer
 from .sequence import Sequence as RecordedSequence
 
-__all__ = ["RecordedPairs"]
+__all__ = ["TRACKING_RECORDED_MIX", "RecordedPairs"]
+
+#: A heavier-tailed perturbation mixture for recorded pairs
+#: (``RecordedPairs(perturb_mix=...)``, ``vipose-train --recorded-perturb
+#: tracking``): 0.2x, 1x and 3x the default 2 deg / 5 mm sigmas, so that stage 2
+#: also sees the centimetre-scale drift a tracker has to pull back from.
+TRACKING_RECORDED_MIX: tuple[tuple[float, float], ...] = ((0.3, 0.2), (0.4, 1.0), (0.3, 3.0))
 
 log = logging.getLogger(__name__)
 
@@ -72,7 +84,8 @@ class _Sequence:
         intr: the rig's camera intrinsics.
         frame_stamps: (F,) int64 ns, increasing.
         frames: per frame (encoding, data, width, height) as recorded.
-        imu_stamps: (N,) int64 ns; imu6: (N, 6) float32 gravity-aligned samples.
+        imu_stamps: (N,) int64 ns; imu6: (N, 6) float32 gravity-aligned samples;
+        gyro: (N, 3) rad/s body-frame rates; T_cam_imu: IMU -> camera, or None.
         objects: object ids; model_index: their indices into RecordedPairs.models.
         T: per object (F, 4, 4) float64 ``T_co`` (NaN where no ground truth).
         vis: per object (F,) float64 visible fraction (0 or NaN where no ground truth).
@@ -84,6 +97,8 @@ class _Sequence:
     frames: list[tuple[str, bytes, int, int]]
     imu_stamps: np.ndarray
     imu6: np.ndarray
+    gyro: np.ndarray
+    T_cam_imu: np.ndarray | None
     objects: list[str]
     model_index: list[int]
     T: list[np.ndarray]
@@ -124,6 +139,10 @@ class RecordedPairs:
             object); default all objects with ground truth and a mesh.
         min_visible: a frame t - 1 qualifies when its visible fraction exceeds this.
         perturb_rot, perturb_trans: perturbation std (rad per Euler angle, m per axis).
+        perturb_mix: ``((probability, scale), ...)``: each perturbed pair's sigmas
+            are scaled by one draw (default: always 1).
+        prior: start each pair at the gyro prior of the (perturbed) previous pose,
+            as the tracker does with ``tracking.gyro_prior``.
         augment: apply :func:`~.pairs.augment` to ``I_t`` in :meth:`sample`.
         imu_rate_hz, max_gap_s: IMU window grid rate and the longest gap
             interpolated (see :func:`~.imu_window.imu_window`).
@@ -147,7 +166,17 @@ class RecordedPairs:
         imu_rate_hz: float = 200.0,
         max_gap_s: float = 0.05,
         frame_cache: int = 16,
+        perturb_mix: Sequence[tuple[float, float]] = ((1.0, 1.0),),
+        prior: bool = False,
     ) -> None:
+        probs = np.array([p for p, _ in perturb_mix], np.float64)
+        if len(probs) == 0 or np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6 or any(
+                sc <= 0 for _, sc in perturb_mix):
+            raise ValueError(f"perturb_mix needs probabilities summing to 1 and positive "
+                             f"scales, got {perturb_mix!r}")
+        self._mix_p = probs / probs.sum()
+        self._mix_scale = np.array([sc for _, sc in perturb_mix], np.float64)
+        self.prior = bool(prior)
         self.out_h, self.out_w = int(out_hw[0]), int(out_hw[1])
         self.K = int(K)
         self.perturb = float(perturb)
@@ -198,6 +227,8 @@ class RecordedPairs:
             log.warning("%s: no IMU samples; windows will be all zeros", seq.name)
         return _Sequence(name=seq.name, intr=intr, frame_stamps=seq.frame_stamps, frames=frames,
                          imu_stamps=np.asarray(seq.imu_stamps, np.int64), imu6=imu6,
+                         gyro=np.asarray(seq.imu_gyro, np.float64).reshape(-1, 3),
+                         T_cam_imu=seq.T_cam_imu,
                          objects=objs, model_index=[self._model(seq.models[o], o) for o in objs],
                          T=[seq.gt[o] for o in objs], vis=[seq.visible[o] for o in objs])
 
@@ -257,24 +288,32 @@ class RecordedPairs:
         T_prev = seq.T[oi][t - 1].copy()
         # Draw both numbers always, so that the stream does not depend on outcomes.
         do_perturb = rng.random() < self.perturb
-        delta = sample_relative(rng, rot_sigma=self.perturb_rot, trans_sigma=self.perturb_trans)
-        box = enlarged_box(seq.intr, T_prev, model.bbox_corners, model.centre)
+        # one component draws nothing: the default stream of pairs is unchanged
+        k = float(self._mix_scale[0] if len(self._mix_p) == 1 else
+                  self._mix_scale[rng.choice(len(self._mix_p), p=self._mix_p)])
+        delta = sample_relative(rng, rot_sigma=k * self.perturb_rot,
+                                trans_sigma=k * self.perturb_trans)
+        stamp = int(seq.frame_stamps[t])
+        # Causal: only samples stamped at or before the frame, as the live service
+        # has them when the frame arrives (the recording also holds the next ones).
+        n = int(np.searchsorted(seq.imu_stamps, stamp, side="right"))
         if do_perturb:
-            T_try = apply_relative(T_prev, delta)
-            try:
-                box = enlarged_box(seq.intr, T_try, model.bbox_corners, model.centre)
-                T_prev = T_try
-            except ValueError:  # pushed behind the camera: keep the ground truth
-                pass
+            T_prev = apply_relative(T_prev, delta)
+        if self.prior:
+            R = gyro_camera_rotation(seq.imu_stamps[:n], seq.gyro[:n], seq.T_cam_imu,
+                                     self.max_gap_s)(int(seq.frame_stamps[t - 1]), stamp)
+            if R is not None:
+                T_prev = rotation_prior(T_prev, R)
+        try:
+            box = enlarged_box(seq.intr, T_prev, model.bbox_corners, model.centre)
+        except ValueError:  # pushed behind the camera: start from the ground truth
+            T_prev = seq.T[oi][t - 1].copy()
+            box = enlarged_box(seq.intr, T_prev, model.bbox_corners, model.centre)
         label = relative_label(T_prev, T_cur).astype(np.float32)
         img_t = crop_image(self._frame(si, t), box, self.out_w, self.out_h)
         if aug:
             img_t = augment(img_t, rng)
         img_r = self._render(model, seq.intr, box, T_prev)
-        stamp = int(seq.frame_stamps[t])
-        # Causal: only samples stamped at or before the frame, as the live service
-        # has them when the frame arrives (the recording also holds the next ones).
-        n = int(np.searchsorted(seq.imu_stamps, stamp, side="right"))
         window, _ = imu_window(seq.imu_stamps[:n], seq.imu6[:n], stamp, self.K,
                                self.imu_rate_hz, self.max_gap_s)
         return Pair(img_t=img_t, img_r=img_r, label=label, T_cur=T_cur, T_prev=T_prev,

@@ -102,6 +102,13 @@ class TrackerConfig:
     # Network passes per frame (beyond the paper): 2+ renders again at the estimate
     # and lets the visual head correct it, at the cost of a render + forward each.
     iterations: int = 1
+    # Fractions of the network's rotation / translation residual applied when the
+    # step starts from the gyro prior (beyond the paper): a complementary filter.
+    # The gyro carries the orientation between frames almost exactly, so a gain
+    # below 1 averages the network's per-frame noise while it still pulls the
+    # drift back (an error shrinks by 1 - gain per frame). 1 = the network alone.
+    prior_rotation_gain: float = 1.0
+    prior_translation_gain: float = 1.0
     light: Light = field(default_factory=Light)
     # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
     # (camera.decode_reduction); beyond the paper, for speed.
@@ -298,6 +305,9 @@ class Tracker:
             deltas = self._refine(image, ok, starts, deltas, image_scale, tm)
         t1 = time.perf_counter()
         for tr, d in zip(ok, deltas, strict=True):
+            if starts[tr.id] is not tr.T_co:  # from the gyro prior
+                d = prior_gain(d, self.config.prior_translation_gain,
+                               self.config.prior_rotation_gain)
             self._update(tr, d, stamp_ns, starts[tr.id])
         tm.update_s = time.perf_counter() - t1
         return tm
@@ -364,6 +374,18 @@ class Tracker:
         tr.lost_at_ns = None if recover_from_ns is None else int(recover_from_ns)
         if recover_from_ns is not None:
             tr.deltas.clear()
+
+
+def prior_gain(delta: np.ndarray, translation_gain: float, rotation_gain: float
+               ) -> np.ndarray:
+    """``delta`` (``[t, w]``, m / rad) with its translation and rotation scaled by
+    the gains (:class:`TrackerConfig` ``prior_*_gain``); unchanged at 1, 1."""
+    if translation_gain == 1.0 and rotation_gain == 1.0:
+        return delta
+    out = np.array(delta, dtype=np.float64)
+    out[:3] *= translation_gain
+    out[3:] *= rotation_gain
+    return out
 
 
 def frame_decode_reduction(intr: Intrinsics,

@@ -53,6 +53,10 @@ class StageConfig:
     head_lr_end: float
     synthetic_fraction: float  # of each batch
     max_minutes: float | None = None  # wall-clock cap for the stage
+    # Joint stage only (beyond the paper): weight of the visual head's loss on the
+    # same pairs, so that training the shared visual branch for the fused head does
+    # not erode the visual head (used for camera-only frames). 0 = the paper.
+    visual_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -126,6 +130,8 @@ def _param_groups(model: VIPoseNet, stage: StageConfig) -> list[dict]:
     else:
         branches = list(model.visual.parameters()) + list(model.inertial.parameters())
         head = list(model.head_fused.parameters())
+        if stage.visual_weight > 0:
+            head += list(model.head_visual.parameters())
     return [{"params": branches, "lr": stage.lr, "role": "branches"},
             {"params": head, "lr": stage.head_lr, "role": "head"}]
 
@@ -180,8 +186,13 @@ def run_stage(
                 g["lr"] = _cosine(stage.head_lr, stage.head_lr_end, ep, stage.epochs)
         batch = next(batches)
         img_t, img_r, imu, label = batch_to_torch(batch, device)
-        pred = model(img_t, img_r, imu if use_imu else None)
+        feat = model.visual(img_t, img_r)
+        pred = model.from_features(feat, imu if use_imu else None)
         loss, parts = pose_loss(pred, label, model.cfg)
+        if use_imu and stage.visual_weight > 0:
+            loss_v, _ = pose_loss(model.from_features(feat, None), label, model.cfg)
+            loss = loss + stage.visual_weight * loss_v
+            parts = {**parts, "visual": loss_v.detach()}
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)

@@ -51,6 +51,27 @@ def test_train_resume_skips_finished_stages(trained, caplog):
     assert "already done" in caplog.text
 
 
+def test_train_stage2_prior_and_visual_weight(rec, tmp_path):
+    """Stage 2 from the gyro prior with the heavier perturbation, and the visual
+    head trained beside the fused one (--stage2-visual-weight)."""
+    import torch
+
+    out = tmp_path / "p.pt"
+    args = ["--out", str(out), "--objects", "sugar_box", "tomato_soup_can", "--recordings",
+            str(rec), "--batch", "4", "--epoch-samples", "8", "--stage1-epochs", "1",
+            "--stage2-epochs", "1", "--imu-pretrain-minutes", "0", "--workers", "0",
+            "--val-pairs", "4", "--val-every", "100", "--optimizer", "adam", "--quiet",
+            "--prior", "--recorded-perturb", "tracking", "--min-visible", "0",
+            "--stage2-visual-weight", "0.5"]
+    assert train_main(args) == 0
+    stage1, _ = load_checkpoint(out.with_suffix(".stage1.pt"))
+    final, meta = load_checkpoint(out)
+    assert "--prior" in meta["training_command"]
+    moved = [not torch.equal(a, b) for a, b in zip(stage1.head_visual.parameters(),
+                                                   final.head_visual.parameters(), strict=True)]
+    assert any(moved)  # the visual head was trained in stage 2 too
+
+
 def test_train_refuses_bad_inputs(tmp_path):
     assert train_main(["--out", str(tmp_path / "x.pt"), "--objects", "no_such_object"]) == 2
     assert train_main(["--out", str(tmp_path / "x.pt"), "--objects", "sugar_box"]) == 2  # no rec

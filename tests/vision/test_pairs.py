@@ -266,3 +266,41 @@ def test_recorded_pairs_from_paths_match_loaded_sequences(tiny_recording, render
         np.testing.assert_array_equal(pa.label, pb.label)
         np.testing.assert_array_equal(pa.imu, pb.imu)
         np.testing.assert_array_equal(pa.img_t, pb.img_t)
+
+
+def test_recorded_pairs_start_at_the_gyro_prior(tiny_recording, renderer):
+    """With ``prior=True`` a pair starts where the tracker's gyro prior does: the
+    previous pose's orientation turned by the recorded camera rotation, its
+    position kept; the label goes from there to the ground truth."""
+    seqs = load_sequences([tiny_recording])
+    plain = list(RecordedPairs(seqs, out_hw=HW, perturb=0.0, renderer=renderer).iter_sequential())
+    prior = list(RecordedPairs(seqs, out_hw=HW, perturb=0.0, renderer=renderer,
+                               prior=True).iter_sequential())
+    assert len(plain) == len(prior) > 0
+    rot_plain, rot_prior = [], []
+    for a, b in zip(plain, prior, strict=True):
+        assert a.stamp_ns == b.stamp_ns and a.model_index == b.model_index
+        np.testing.assert_allclose(b.T_prev[:3, 3], a.T_prev[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(b.label, relative_label(b.T_prev, b.T_cur), atol=1e-6)
+        rot_plain.append(pose_distance(a.T_prev, a.T_cur)[0])
+        rot_prior.append(pose_distance(b.T_prev, b.T_cur)[0])
+    # the objects are static in the world: the gyro explains the orientation change
+    assert np.median(rot_prior) < 0.2 * np.median(rot_plain)
+
+
+def test_recorded_pairs_perturbation_mixture(tiny_recording, renderer):
+    seqs = load_sequences([tiny_recording])
+    with pytest.raises(ValueError, match="perturb_mix"):
+        RecordedPairs(seqs, out_hw=HW, renderer=renderer, perturb_mix=((0.5, 1.0),))
+    truth = {(p.stamp_ns, p.model_index): p.T_prev for p in
+             RecordedPairs(seqs, out_hw=HW, perturb=0.0, renderer=renderer).iter_sequential()}
+
+    def offsets(mix):
+        rp = RecordedPairs(seqs, out_hw=HW, perturb=1.0, seed=4, renderer=renderer,
+                           perturb_mix=mix)
+        return np.array([pose_distance(p.T_prev, truth[(p.stamp_ns, p.model_index)])[1]
+                         for p in rp.iter_sequential()])
+
+    # a mixture scaled 3x moves the previous pose about 3x as far
+    ratio = np.median(offsets(((1.0, 3.0),))) / np.median(offsets(((1.0, 1.0),)))
+    assert 2.0 < ratio < 4.0

@@ -7,9 +7,9 @@ import pytest
 
 from vipose.service.vision.builtin_objects import builtin_model
 from vipose.service.vision.camera import Intrinsics
-from vipose.service.vision.geometry import axis_angle_to_matrix, make_pose
+from vipose.service.vision.geometry import apply_relative, axis_angle_to_matrix, make_pose
 from vipose.service.vision.imu_propagation import rotation_prior
-from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus
+from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus, prior_gain
 
 pytestmark = pytest.mark.render
 
@@ -111,3 +111,33 @@ def test_iterations_render_again_at_the_estimate_and_compose(renderer):
     np.testing.assert_allclose(tracker.tracks["box"].T_co[:3, 3], [0.004, 0.0, 0.6], atol=1e-12)
     np.testing.assert_allclose(tracker.tracks["box"].last_delta[:3], [0.004, 0, 0], atol=1e-12)
     assert calls[0] is not None and calls[1] is None  # the IMU only in the first pass
+
+
+def test_prior_gain_scales_the_residual_by_hand():
+    d = np.array([0.01, -0.02, 0.03, 0.1, 0.2, -0.3])
+    assert prior_gain(d, 1.0, 1.0) is d
+    np.testing.assert_allclose(prior_gain(d, 0.5, 0.25),
+                               [0.005, -0.01, 0.015, 0.025, 0.05, -0.075])
+
+
+def test_prior_gains_apply_from_the_prior_only(renderer):
+    """The gains scale the network's residual when the step starts from the gyro
+    prior; without a prior the network's whole prediction is applied."""
+    d = np.array([0.004, 0.0, 0.0, 0.0, 0.02, 0.0])
+
+    def predict(img_t, img_r, imu):
+        return np.tile(d, (len(img_t), 1))
+
+    R = axis_angle_to_matrix([0.0, 0.1, 0.0])
+    T = make_pose(np.eye(3), [0.0, 0.0, 0.6])
+    img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    cfg = TrackerConfig(prior_rotation_gain=0.5, prior_translation_gain=0.25)
+    gained = Tracker(predict, renderer, INTR, cfg)
+    gained.init("box", builtin_model("sugar_box"), T, 0)
+    gained.step(img, PERIOD, camera_rotation=lambda t0, t1: R)
+    want = apply_relative(rotation_prior(T, R), [0.001, 0, 0, 0, 0.01, 0])
+    np.testing.assert_allclose(gained.tracks["box"].T_co, want, atol=1e-12)
+    plain = Tracker(predict, renderer, INTR, cfg)
+    plain.init("box", builtin_model("sugar_box"), T, 0)
+    plain.step(img, PERIOD)  # no gyro: the whole prediction
+    np.testing.assert_allclose(plain.tracks["box"].T_co, apply_relative(T, d), atol=1e-12)
