@@ -7,8 +7,9 @@ name or bytes, LRU by content hash), :mod:`.model_cache` (networks by path),
 IMU, objects), :mod:`.registry` (the rigs; restore / persist), :mod:`.rig_worker`
 (the per-rig tracking thread), :mod:`.queries` (init / reset / pose / objects /
 stats answers), :mod:`.stats`, :mod:`.logs`, :mod:`.replies`, :mod:`.service`
-(session, subscriptions, queryables, lifecycle), :mod:`.cli` and :mod:`.bench`.
+(session, subscriptions, queryables, lifecycle) and :mod:`.cli`.
 
-Nothing imports this package except its command-line entry points and the tests;
-the vision core never does. See docs/service.md.
+Nothing imports this package except its command-line entry points, the
+benchmarks (:mod:`vipose.bench`) and the tests; the vision core never does.
+See docs/service.md.
 """

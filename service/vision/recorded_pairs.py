@@ -1,11 +1,10 @@
 """Training pairs from recordings: stage 1's recorded 1/8 and all of stage 2.
 
-Works on in-memory :class:`~.sequence.Sequence` objects (load them from MCAP
-recordings with :func:`vipose.replay.sequences.load_sequences`), so the vision
-core reads no files and does not depend on the recordings package at import
-time. As a training-side convenience, recording paths are accepted too: they are
-loaded with :func:`vipose.replay.sequences.load_sequences`, imported only then
-(needs the ``replay`` extra, mcap).
+Works on in-memory :class:`~.sequence.Sequence` objects only: load them from
+MCAP recordings with :func:`vipose.replay.sequences.load_sequences` first (as
+``vipose-train`` does). The vision core reads no files and never imports the
+recordings package (replay depends on the vision core, not the other way);
+a recording path is refused with a :class:`TypeError` that says so.
 
 For each object and each frame ``t > 0`` of a recording where the ground truth
 says the object was visible at ``t - 1`` (visible fraction > ``min_visible``)
@@ -105,30 +104,26 @@ class _Sequence:
     vis: list[np.ndarray]
 
 
-def _as_sequences(sources: Sequence[str | Path | RecordedSequence]) -> list[RecordedSequence]:
-    """In-memory sequences as given; recording paths loaded (every rig of each)."""
-    paths = [p for p in sources if not isinstance(p, RecordedSequence)]
-    loaded: dict[int, list[RecordedSequence]] = {}
-    if paths:
-        # Training side only: the service's vision core must not need the recordings
-        # package, so it is imported here, when a path is actually given.
-        from vipose.replay.sequences import load_sequences
-
-        loaded = {id(p): load_sequences([p]) for p in paths}
-    out: list[RecordedSequence] = []
-    for p in sources:
-        out.extend([p] if isinstance(p, RecordedSequence) else loaded[id(p)])
-    return out
+def _as_sequences(sources: Sequence[RecordedSequence]) -> list[RecordedSequence]:
+    """The sequences as given; anything else (a recording path) refused."""
+    if isinstance(sources, (str, Path)):
+        sources = [sources]
+    bad = [s for s in sources if not isinstance(s, RecordedSequence)]
+    if bad:
+        raise TypeError(
+            f"RecordedPairs takes in-memory sequences, not {bad[0]!r}: load recordings "
+            f"with vipose.replay.sequences.load_sequences(paths) first")
+    return list(sources)
 
 
 class RecordedPairs:
     """Pairs (with IMU windows) from vipose MCAP recordings (module docstring).
 
     Args:
-        paths: recordings made by ``vipose-synth`` or ``vipose-record`` (every
-            rig of each is used), or sequences already in memory
-            (:class:`~.sequence.Sequence`, from
-            :func:`vipose.replay.sequences.load_sequences`), or a mix.
+        paths: sequences in memory (:class:`~.sequence.Sequence`, one per rig of
+            a recording), from :func:`vipose.replay.sequences.load_sequences`
+            of recordings made by ``vipose-synth`` or ``vipose-record``; a path
+            is refused (:class:`TypeError`).
         out_hw: network input (height, width), pixels.
         K: IMU window length (samples at ``imu_rate_hz``).
         perturb: probability of perturbing ``xi_{t-1}`` (0: labels are the
@@ -151,7 +146,7 @@ class RecordedPairs:
 
     def __init__(
         self,
-        paths: Sequence[str | Path | RecordedSequence],
+        paths: Sequence[RecordedSequence],
         out_hw: tuple[int, int] = (120, 160),
         K: int = DEFAULT_K,
         perturb: float = 0.5,
@@ -169,6 +164,7 @@ class RecordedPairs:
         perturb_mix: Sequence[tuple[float, float]] = ((1.0, 1.0),),
         prior: bool = False,
     ) -> None:
+        given = _as_sequences(paths)  # before a renderer is made: a path is refused
         probs = np.array([p for p, _ in perturb_mix], np.float64)
         if len(probs) == 0 or np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6 or any(
                 sc <= 0 for _, sc in perturb_mix):
@@ -192,7 +188,7 @@ class RecordedPairs:
         self.object_names: list[str] = []  # per model: the object id it was first seen as
         self._by_hash: dict[str, int] = {}
         self.sequences: list[_Sequence] = []
-        for loaded in _as_sequences(paths):
+        for loaded in given:
             seq = self._from_sequence(loaded)
             if seq is not None:
                 self.sequences.append(seq)

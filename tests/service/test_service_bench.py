@@ -8,7 +8,7 @@ import math
 
 import pytest
 
-from vipose.service.node import bench_all
+from vipose.bench import step as bench_all
 
 pytestmark = [pytest.mark.render, pytest.mark.timeout(240)]
 

@@ -30,6 +30,7 @@ from service_testlib import (
     wait_for,
 )
 
+from vipose.bench.hostile import PHASES, run_hostile
 from vipose.clients.pose_client import PoseClient
 from vipose.protocol import codec
 from vipose.protocol.keys import (
@@ -52,7 +53,6 @@ from vipose.protocol.messages import (
     ServiceStats,
 )
 from vipose.service.node.config import LimitsConfig
-from vipose.service.node.hostile import PHASES, run_hostile
 from vipose.service.node.service import Service
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(120)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 
-from vipose.service.node import soak
+from vipose.bench import soak
 
 
 def test_soak_short_run_accounts_for_every_frame_and_imu_sample(tmp_path):

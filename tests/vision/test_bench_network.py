@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from vipose.service.vision import bench_network
+from vipose.bench import network as bench_network
 
 
 def test_network_bench_with_predictor_and_profile(tmp_path, capsys):

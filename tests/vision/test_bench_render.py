@@ -7,7 +7,7 @@ import json
 
 import pytest
 
-from vipose.service.vision import bench_render
+from vipose.bench import render as bench_render
 
 pytestmark = pytest.mark.render
 

@@ -255,17 +255,14 @@ def test_recorded_pairs_perturbed_and_sampled(tiny_recording, renderer):
     assert np.deg2rad(0.5) < np.median(rot) < np.deg2rad(8)
 
 
-def test_recorded_pairs_from_paths_match_loaded_sequences(tiny_recording, renderer):
-    a = RecordedPairs([tiny_recording], out_hw=HW, perturb=0.5, seed=2, renderer=renderer)
-    b = RecordedPairs(load_sequences([tiny_recording]), out_hw=HW, perturb=0.5, seed=2,
-                      renderer=renderer)
-    assert len(a) == len(b) > 0
-    assert [m.content_hash for m in a.models] == [m.content_hash for m in b.models]
-    for pa, pb in zip(a.iter_sequential(), b.iter_sequential(), strict=True):
-        assert pa.stamp_ns == pb.stamp_ns and pa.model_index == pb.model_index
-        np.testing.assert_array_equal(pa.label, pb.label)
-        np.testing.assert_array_equal(pa.imu, pb.imu)
-        np.testing.assert_array_equal(pa.img_t, pb.img_t)
+def test_recorded_pairs_refuse_recording_paths(tiny_recording, renderer):
+    """The vision core never imports the recordings package: a path (alone, in a
+    list, or mixed with loaded sequences) is refused, naming load_sequences."""
+    seqs = load_sequences([tiny_recording])
+    for given in ([tiny_recording], [str(tiny_recording)], tiny_recording,
+                  [*seqs, tiny_recording]):
+        with pytest.raises(TypeError, match="load_sequences"):
+            RecordedPairs(given, out_hw=HW, renderer=renderer)
 
 
 def test_recorded_pairs_start_at_the_gyro_prior(tiny_recording, renderer):

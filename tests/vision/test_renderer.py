@@ -292,7 +292,7 @@ def test_closing_one_renderer_keeps_others_working(renderer: Renderer, box: Obje
 
 def _crop_views(n: int) -> list[tuple[ObjectModel, np.ndarray, np.ndarray]]:
     """Built-in (textured) objects, each with the intrinsics of its own crop window."""
-    from vipose.service.vision.bench_render import crop_views
+    from vipose.bench.render import crop_views
 
     return crop_views(n, 160, 120)
 

@@ -19,10 +19,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from vipose.protocol.cli_args import add_json_option, write_json
-
-from .builtin_objects import BUILTIN_OBJECTS, builtin_model
-from .camera import Intrinsics, crop_intrinsics, enlarged_box
-from .renderer import Renderer
+from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_model
+from vipose.service.vision.camera import Intrinsics, crop_intrinsics, enlarged_box
+from vipose.service.vision.renderer import Renderer
 
 # VIPose's camera: 640x480; fx = fy = 600 is close to the YCB-Video cameras.
 FRAME_K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])

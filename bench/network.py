@@ -27,7 +27,7 @@ machine's roofline.
 
 Usage: ``vipose-bench-network [--json OUT] [--threads 2] [--batch 1 5] [--profile]
 [--predictor]``
-(or ``python -m vipose.service.vision.bench_network``).
+(or ``python -m vipose.bench.network``).
 """
 
 from __future__ import annotations

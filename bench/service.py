@@ -153,8 +153,13 @@ def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads:
     """
     import subprocess
 
-    from .config import ModelsConfig, ServiceConfig, ThreadsConfig, TrackingConfig
-    from .service import Service
+    from vipose.service.node.config import (
+        ModelsConfig,
+        ServiceConfig,
+        ThreadsConfig,
+        TrackingConfig,
+    )
+    from vipose.service.node.service import Service
 
     tracking = TrackingConfig() if frame_queue is None else TrackingConfig(frame_queue=frame_queue)
     ep = f"tcp/127.0.0.1:{_free_port()}"
@@ -171,7 +176,7 @@ def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads:
             ru0, w0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
             # a fresh interpreter (not multiprocessing: its spawn re-runs the caller's
             # __main__), bounded in time like every load this bench makes
-            code = ("import sys; from vipose.service.node.bench import _drive; "
+            code = ("import sys; from vipose.bench.service import _drive; "
                     "_drive(sys.argv[1], sys.argv[2], float(sys.argv[3]), sys.argv[4])")
             child = subprocess.run([sys.executable, "-c", code, str(recording), ep, str(speed),
                                     str(out)], timeout=600, check=False)
@@ -283,7 +288,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.untrained:
         model = _untrained_model(cache / "untrained-lite.pt")
     else:
-        from .config import ModelsConfig
+        from vipose.service.node.config import ModelsConfig
 
         model = Path(args.model or ModelsConfig().default_path)
         if not model.is_file():

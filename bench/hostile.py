@@ -401,9 +401,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.cases_per_phase < 1 or not set(phases) <= set(PHASES):
         p.error(f"--cases-per-phase >= 1; --phases from {','.join(PHASES)}")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from .bench import _free_port
-    from .config import LimitsConfig, ModelsConfig, ServiceConfig
-    from .service import Service
+    from vipose.service.node.config import LimitsConfig, ModelsConfig, ServiceConfig
+    from vipose.service.node.service import Service
+
+    from .service import _free_port
 
     with tempfile.TemporaryDirectory(prefix="vipose-hostile-") as tmp:
         cfg = ServiceConfig(instance="hostile", state_dir=str(Path(tmp) / "state"),

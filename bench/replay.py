@@ -36,10 +36,9 @@ import numpy as np
 from vipose.protocol import CameraImage, CameraInfo, GroundTruth, ImuBatch, codec
 from vipose.protocol.cli_args import JSON_STDOUT, add_json_option, write_json
 from vipose.protocol.keys import camera_image_key, camera_info_key, gt_key, imu_key
-
-from .recorder import message_stamp_ns
-from .recording import RecordingWriter
-from .replayer import PublishRecord, Replayer
+from vipose.replay.recorder import message_stamp_ns
+from vipose.replay.recording import RecordingWriter
+from vipose.replay.replayer import PublishRecord, Replayer
 
 __all__ = ["build_recording", "format_report", "main", "run_bench"]
 

@@ -45,7 +45,7 @@ Exit code 0: every target passed; 1: one failed; 2: bad arguments. Not a test:
 the figures depend on the machine and its load.
 
 ``vipose-soak --hostile [--cases-per-phase N ...]``: hostile peers instead
-(:mod:`vipose.service.node.hostile`).
+(:mod:`vipose.bench.hostile`).
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ import numpy as np
 
 from vipose.protocol.cli_args import add_json_option, write_json
 
-from .bench import _free_port, _ms, _recording, _untrained_model
+from .service import _free_port, _ms, _recording, _untrained_model
 
 __all__ = ["main", "run_scenario"]
 
@@ -394,10 +394,9 @@ def run_scenario(name: str, recording: Path, model: Path, *, minutes: float, war
     """Run scenario ``name`` (``a`` or ``b``) against a fresh in-process service."""
     import subprocess
 
+    from vipose.service.node.config import ModelsConfig, ServiceConfig
+    from vipose.service.node.service import Service
     from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
-
-    from .config import ModelsConfig, ServiceConfig
-    from .service import Service
 
     objs = list(objects or BUILTIN_OBJECTS[:_RECORDED_OBJECTS])
     rigs = _layout(name, objs)
@@ -422,7 +421,7 @@ def run_scenario(name: str, recording: Path, model: Path, *, minutes: float, war
               + f"; {warmup_s:g} s warm-up + {minutes:g} min", file=sys.stderr, flush=True)
         t0 = time.monotonic()
         # fresh interpreters (not multiprocessing: its spawn re-runs the caller's __main__)
-        code = ("import sys; from vipose.service.node import soak; "
+        code = ("import sys; from vipose.bench import soak; "
                 "getattr(soak, sys.argv[1])(sys.argv[2])")
         child = subprocess.Popen([sys.executable, "-c", code, "_load", str(spec)])
         client = subprocess.Popen([sys.executable, "-c", code, "_client", str(cspec)])
@@ -733,7 +732,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.untrained:
         model = _untrained_model(cache / "untrained-lite.pt")
     else:
-        from .config import ModelsConfig
+        from vipose.service.node.config import ModelsConfig
 
         model = Path(args.model or ModelsConfig().default_path)
         if not model.is_file():

@@ -67,11 +67,10 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
     (``iterations`` network passes per frame: the tracker's test-time refinement)."""
     from vipose.protocol import codec
     from vipose.protocol.keys import pose_key
+    from vipose.service.node.replies import pose_message
     from vipose.service.vision.imu_window import ImuBuffer
     from vipose.service.vision.renderer import Renderer
     from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus
-
-    from .replies import pose_message
 
     objs = _models(seq, n_objects)
     times: dict[str, list[float]] = {k: [] for k in _STAGES}
@@ -145,10 +144,9 @@ def _predictor(preset: str, device: str, precision: str):
     """(NetworkPredictor, model description) for a preset."""
     import torch
 
+    from vipose.service.node.config import ModelsConfig
     from vipose.service.vision import network
     from vipose.service.vision.refiner import NetworkPredictor
-
-    from .config import ModelsConfig
 
     shipped = Path(ModelsConfig().default_path)
     if preset == "lite" and shipped.is_file():
@@ -168,10 +166,10 @@ def _e2e(preset: str, cache: Path, seconds: float, threads: int, precision: str
          ) -> dict[str, Any]:
     import torch
 
+    from vipose.service.node.config import ModelsConfig
     from vipose.service.vision import network
 
-    from . import bench
-    from .config import ModelsConfig
+    from . import service as bench
 
     if preset == "lite" and Path(ModelsConfig().default_path).is_file():
         model = Path(ModelsConfig().default_path)
@@ -353,9 +351,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from vipose.protocol.session_options import make_zenoh_config
     from vipose.replay.sequences import load_sequence
+    from vipose.service.node.heap import settle
 
-    from . import bench
-    from .heap import settle
+    from . import service as bench
 
     device = ("cuda" if torch.cuda.is_available() else "cpu") if args.device == "auto" \
         else args.device
@@ -378,7 +376,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "machine": platform.machine(), "python": platform.python_version()},
         "presets": {},
     }
-    from .config import ModelsConfig
+    from vipose.service.node.config import ModelsConfig
 
     presets = ("lite", "paper") if args.preset == "both" else (args.preset,)
     precisions = ("float32", "bfloat16") if args.precision == "both" else (
