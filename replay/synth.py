@@ -13,6 +13,16 @@ bends the frames (plumb_bob): each is rendered pinhole on a canvas large enough
 for the distorted view and remapped into it (the camera info says so, unless
 ``distortion_in_info`` is False); ground truth stays in the optical frame.
 
+With ``moving`` = N the first N tracked objects are held: each follows its own
+smooth seeded world trajectory (:func:`.trajectory.random_object_trajectory`:
+lifted off its resting pose, wandering ~10-15 cm and turning by ~20-45 degrees
+over 10 s at a hand's pace for the motion profile), and the rig looks a little
+higher and from a little further to keep it in view. Frames, ground truth and
+visible fractions use its pose at each frame's time; the IMU stays the rig's,
+so the gyro does not see that motion. The recording's ``vipose``
+metadata lists them under ``moving``. ``moving`` = 0 writes exactly what it
+did before the option existed.
+
 Timing: the IMU starts ``imu_lead_s`` (1 s) before the first frame, so the
 first frame already has a full K = 200 window. Frames are exposed 1 ms after an
 IMU sample (a free-running camera) and IMU batches end on the sample just before
@@ -39,7 +49,12 @@ from vipose.replay.imu_synth import EUROC_ADIS16448, ImuNoise, synthesize_imu
 from vipose.replay.layout import layout_objects
 from vipose.replay.recording import RecordingWriter
 from vipose.replay.scene import build_environment, distractor_box
-from vipose.replay.trajectory import MOTION_PROFILES, random_trajectory
+from vipose.replay.trajectory import (
+    MOTION_PROFILES,
+    ObjectTrajectory,
+    random_object_trajectory,
+    random_trajectory,
+)
 from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.geometry import invert
@@ -89,6 +104,8 @@ class SynthConfig:
     # distortion_in_info False the camera info claims none (an uncalibrated lens).
     distortion: tuple[float, ...] = ()
     distortion_in_info: bool = True
+    # The first `moving` objects are held and move in the world (0: all static).
+    moving: int = 0
 
     def intrinsics(self) -> Intrinsics:
         """The rig camera: principal point at the image centre, ``distortion``."""
@@ -118,6 +135,7 @@ class SynthSummary:
     mean_visible_fraction: dict[str, float]
     min_visible_fraction: dict[str, float]
     seconds: float
+    moving: list[str] = field(default_factory=list)  # the held objects' ids
 
 
 def resolve_objects(names: Sequence[str]) -> list[SceneObject]:
@@ -199,6 +217,9 @@ def synthesize(
     if config.seconds <= 0:
         raise ValueError("seconds must be positive")
     objects = resolve_objects(config.objects)
+    if not 0 <= config.moving <= len(objects):
+        raise ValueError(f"moving must be in [0, {len(objects)}] (the number of objects), "
+                         f"got {config.moving}")
     placement = layout_objects(np.random.default_rng([config.seed, 1]),
                                [o.model.extent for o in objects], config.occlusion)
     env = build_environment(np.random.default_rng([config.seed, 2]), config.seed)
@@ -206,13 +227,33 @@ def synthesize(
     distractors = [(distractor_box(e, drng, config.seed, i), T)
                    for i, (e, T) in enumerate(zip(placement.distractor_extents,
                                                   placement.distractor_T_wo, strict=True))]
+    total_s = config.imu_lead_s + config.seconds
+    # held objects: their own streams, so that the rest of the scene stays as it was
+    extents = [np.asarray(o.model.extent, dtype=np.float64) for o in objects]
+    static = [(placement.T_wo[j], extents[j]) for j in range(config.moving, len(objects))]
+    static += [(T, np.asarray(e, dtype=np.float64)) for e, T in
+               zip(placement.distractor_extents, placement.distractor_T_wo, strict=True)]
+    held: dict[int, ObjectTrajectory] = {
+        i: random_object_trajectory(np.random.default_rng([config.seed, 8, i]),
+                                    placement.T_wo[i], extents[i], config.motion,
+                                    total_s, obstacles=static, max_shift=0.1)
+        for i in range(config.moving)}
     centre = np.mean([T[:3, 3] for T in placement.T_wo], axis=0)
+    target_z, distance = 0.05, (0.4, 1.2)
+    if held:
+        # the rig looks between the objects on the table and the held ones (lifted
+        # over the others, up to ~0.3 m), from a little further, to keep both in view
+        t_all = np.linspace(0.0, total_s, 101)
+        up = np.mean([h.poses(t_all)[:, :3, 3].mean(0) for h in held.values()], axis=0)
+        rest = placement.T_wo[config.moving:]
+        down = np.mean([T[:3, 3] for T in rest], axis=0) if rest else up
+        centre = (up + down) / 2
+        target_z, distance = 0.05 + centre[2] - down[2], (0.6, 1.2)
     traj = random_trajectory(np.random.default_rng([config.seed, 4]), config.motion,
-                             target_centre=(centre[0], centre[1], 0.05))
+                             distance=distance, target_centre=(centre[0], centre[1], target_z))
     intr = config.intrinsics()
     K = intr.K
     lens = _lens(intr)
-    total_s = config.imu_lead_s + config.seconds
     imu = synthesize_imu(traj, 0.0, total_s, config.imu_rate, config.imu_noise,
                          np.random.default_rng([config.seed, 5]), config.stamp0_ns)
     n_frames = int(np.floor(config.seconds * config.fps + 1e-9))
@@ -230,9 +271,14 @@ def synthesize(
                       width=intr.width, height=intr.height, K=K,
                       distortion_model=intr.distortion_model if told else "none",
                       D=np.array(intr.D if told else (), dtype=np.float64), T_cam_imu=T_cb)
+    moving = [o.id for o in objects[:config.moving]]
+    # (without held objects, the metadata is what it was before `moving` existed)
     meta = {"generator": GENERATOR, "generator_version": GENERATOR_VERSION,
-            "config": {k: v for k, v in asdict(config).items() if k != "imu_noise"},
+            "config": {k: v for k, v in asdict(config).items()
+                       if k != "imu_noise" and (k != "moving" or moving)},
             "objects": [o.id for o in objects], "rigs": [rig]}
+    if moving:
+        meta["moving"] = moving
     rig_meta = {"K": K.tolist(), "width": intr.width, "height": intr.height,
                 "T_cam_imu": T_cb.tolist(), "imu_rate_hz": config.imu_rate,
                 "camera_rate_hz": config.fps, "imu_noise": config.imu_noise.as_dict(),
@@ -257,7 +303,7 @@ def synthesize(
             while fi < n_frames and frame_stamps[fi] <= imu.stamp_ns[end]:
                 _write_frame(w, renderer, config, objects, placement.T_wo, distractors, env,
                              traj, frame_t[fi], int(frame_stamps[fi]), K, intr, lamp,
-                             light_base, light_phase, srng, vis_sum, vis_min, lens)
+                             light_base, light_phase, srng, vis_sum, vis_min, lens, held)
                 fi += 1
                 if progress:
                     progress(fi, n_frames)
@@ -269,11 +315,11 @@ def synthesize(
         while fi < n_frames:  # (only if the IMU ended before the last frame)
             _write_frame(w, renderer, config, objects, placement.T_wo, distractors, env, traj,
                          frame_t[fi], int(frame_stamps[fi]), K, intr, lamp, light_base,
-                         light_phase, srng, vis_sum, vis_min, lens)
+                         light_phase, srng, vis_sum, vis_min, lens, held)
             fi += 1
     return SynthSummary(str(out), n_frames, n_imu, [o.id for o in objects],
                         {k: v / max(n_frames, 1) for k, v in vis_sum.items()}, vis_min,
-                        config.seconds)
+                        config.seconds, moving)
 
 
 def _lens(intr: Intrinsics) -> tuple[np.ndarray, int, int, tuple[np.ndarray, np.ndarray]] | None:
@@ -297,7 +343,10 @@ def _lens(intr: Intrinsics) -> tuple[np.ndarray, int, int, tuple[np.ndarray, np.
 
 
 def _write_frame(w, renderer, config, objects, T_wo, distractors, env, traj, t, stamp, K, intr,
-                 lamp, light_base, light_phase, srng, vis_sum, vis_min, lens=None) -> None:
+                 lamp, light_base, light_phase, srng, vis_sum, vis_min, lens=None,
+                 held=None) -> None:
+    if held:  # the held objects where they are at this frame's time
+        T_wo = [held[i].T_wo(t) if i in held else T for i, T in enumerate(T_wo)]
     T_wc = traj.T_wc(t)
     T_cw = invert(T_wc)
     scene = [(o.model, T_cw @ T) for o, T in zip(objects, T_wo, strict=True)]

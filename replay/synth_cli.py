@@ -23,6 +23,7 @@ examples:
   vipose-synth --out hard.mcap --occlusion heavy --motion aggressive --seconds 30 --seed 7
   vipose-synth --out mine.mcap --objects cracker_box ./my_part.ply --seconds 5
   vipose-synth --out lens.mcap --seed 1 --distortion -0.28 0.074 0.0002 0.00002 0
+  vipose-synth --out held.mcap --moving 1 --motion aggressive   # cracker_box held and moved
 """
 
 
@@ -51,6 +52,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how close the objects stand; heavy adds tall distractors (default medium)")
     p.add_argument("--motion", choices=tuple(MOTION_PROFILES), default="calm",
                    help="hand-held motion profile (default calm)")
+    p.add_argument("--moving", type=int, default=0, metavar="N",
+                   help="the first N of --objects are held: each is lifted off the table and "
+                   "moved along its own smooth random path (~10-15 cm, turning by ~20-45 deg "
+                   "over 10 s, at a hand's pace for --motion); the IMU stays the rig's, so the "
+                   "gyro does not see that motion. The metadata lists them (default 0: every "
+                   "object static)")
     p.add_argument("--distortion", nargs=5, type=float, default=None,
                    metavar=("K1", "K2", "P1", "P2", "K3"),
                    help="lens distortion of the frames (plumb_bob, OpenCV order; EuRoC's "
@@ -84,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
         validate_prefix(args.prefix)
         if args.seconds <= 0 or args.seconds > 3600:
             raise ValueError("--seconds must be in (0, 3600]")
-        resolve_objects(args.objects)  # fail early, before any rendering
+        n_objects = len(resolve_objects(args.objects))  # fail early, before any rendering
+        if not 0 <= args.moving <= n_objects:
+            raise ValueError(f"--moving must be in [0, {n_objects}] (the number of objects)")
         if args.distortion_not_in_info and not args.distortion:
             raise ValueError("--distortion-not-in-info goes with --distortion K1 K2 P1 P2 K3")
     except (ValueError, MeshError) as e:
@@ -93,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = SynthConfig(objects=tuple(args.objects), seconds=args.seconds, seed=args.seed,
                       occlusion=args.occlusion, motion=args.motion, rig=args.rig,
                       prefix=args.prefix, distortion=tuple(args.distortion or ()),
-                      distortion_in_info=not args.distortion_not_in_info)
+                      distortion_in_info=not args.distortion_not_in_info, moving=args.moving)
     t0 = time.perf_counter()
     bar = tqdm(total=int(cfg.seconds * cfg.fps), unit="frame", desc="synthesizing",
                disable=args.quiet, file=sys.stderr)
@@ -115,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
              summary.frames, summary.imu_samples, ", ".join(summary.objects), wall,
              out["frames_per_s"])
     for k, v in summary.mean_visible_fraction.items():
-        log.info("  %-18s mean visible %.2f, min %.2f", k, v, summary.min_visible_fraction[k])
+        log.info("  %-18s mean visible %.2f, min %.2f%s", k, v, summary.min_visible_fraction[k],
+                 ", held (moving)" if k in summary.moving else "")
     write_json(out, args.json)
     return 0
 

@@ -11,22 +11,33 @@ The body position is an orbit around a wandering look-at target,
 acceleration are exact closed forms. The camera looks at the target (with a
 roll wobble); its angular velocity is the closed-form derivative of that
 look-at rotation. The IMU samples are therefore exact, not finite differences.
+
+A held object (:class:`ObjectTrajectory`, :func:`random_object_trajectory`) moves
+in the world with the same sums of sinusoids: lifted off its resting pose, its
+position wanders ~10-15 cm and it turns by a rotation vector (world frame,
+about the object's origin) of up to ~20-45 degrees over 10 s, never below the
+table top nor into the objects it is lifted over. The rig's IMU does not see it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 __all__ = [
     "GRAVITY",
+    "HELD_PROFILES",
     "MOTION_PROFILES",
+    "HeldProfile",
     "MotionProfile",
+    "ObjectTrajectory",
     "RigState",
     "Sinusoids",
     "Trajectory",
     "default_extrinsic",
+    "random_object_trajectory",
     "random_trajectory",
 ]
 
@@ -81,6 +92,38 @@ MOTION_PROFILES: dict[str, MotionProfile] = {
     "aggressive": MotionProfile(
         "aggressive", 0.3, 0.35, 0.12, 0.08, 0.04, 0.1, 0.1, 0.5, 0.002, 3.0
     ),
+}
+
+
+@dataclass(frozen=True)
+class HeldProfile:
+    """How a hand moves a held object; amplitudes in metres / radians, rates in Hz.
+
+    ``trans_amp`` bounds each horizontal axis's wander, ``lift_amp`` the vertical
+    bob, ``rot_amp`` each rotation-vector component; ``lift`` is the range of the
+    height above its resting pose it is held at (more where it must clear the
+    objects under it).
+    """
+
+    name: str
+    trans_amp: float  # m
+    lift_amp: float  # m
+    rot_amp: float  # rad
+    freq_lo: float  # Hz
+    freq_hi: float  # Hz
+    lift: tuple[float, float]  # m
+    shake_amp: float  # m
+    shake_freq: float  # Hz
+
+
+HELD_PROFILES: dict[str, HeldProfile] = {
+    # Turning an object over slowly to look at it: peaks ~0.03-0.05 m/s and
+    # ~0.2-0.4 rad/s, 8-12 cm of travel, turned by up to 17-35 deg (10 s).
+    "calm": HeldProfile("calm", 0.06, 0.02, 0.4, 0.05, 0.15, (0.03, 0.06), 0.0005, 2.0),
+    # Waving it around: peaks ~0.08-0.15 m/s and ~0.5-1.1 rad/s, 12-16 cm of
+    # travel, turned by up to 36-47 deg (10 s).
+    "aggressive": HeldProfile("aggressive", 0.08, 0.03, 0.55, 0.1, 0.3, (0.04, 0.08),
+                              0.001, 3.0),
 }
 
 
@@ -248,3 +291,120 @@ def random_trajectory(
         roll=_sines(rng, 0.0, prof.roll_amp, prof.freq_lo, prof.freq_hi),
         T_bc=default_extrinsic() if T_bc is None else np.asarray(T_bc, dtype=np.float64),
     )
+
+
+
+def _rotvec_matrix(r: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotation vectors (N,3) -> rotation matrices (N,3,3)."""
+    th = np.linalg.norm(r, axis=-1)
+    k = r / np.maximum(th, 1e-12)[:, None]
+    K = np.zeros((len(r), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - K.transpose(0, 2, 1)
+    s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
+    return np.eye(3) + s * K + c * (K @ K)
+
+
+@dataclass(frozen=True)
+class ObjectTrajectory:
+    """A held object's world pose over time: ``T_wo(t)`` (object -> world).
+
+    ``R_wo(t) = exp([rotvec(t)]x) R_wo0`` and ``p_wo(t) = p_wo0 + offset(t)``,
+    each component a :class:`Sinusoids` (``offset`` includes the lift).
+    """
+
+    T_wo0: np.ndarray
+    offset: tuple[Sinusoids, Sinusoids, Sinusoids]
+    rotvec: tuple[Sinusoids, Sinusoids, Sinusoids]
+
+    def poses(self, t: np.ndarray) -> np.ndarray:
+        """(N,4,4) object -> world poses at times ``t`` (seconds)."""
+        t = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        r = np.stack([s.eval(t)[0] for s in self.rotvec], -1)
+        off = np.stack([s.eval(t)[0] for s in self.offset], -1)
+        T = np.tile(np.eye(4), (len(t), 1, 1))
+        T[:, :3, :3] = _rotvec_matrix(r) @ self.T_wo0[:3, :3]
+        T[:, :3, 3] = self.T_wo0[:3, 3] + off
+        return T
+
+    def T_wo(self, t: float) -> np.ndarray:
+        """4x4 object -> world pose at time ``t``."""
+        return self.poses(np.array([t]))[0]
+
+
+def _bottom(T: np.ndarray, extent: np.ndarray) -> np.ndarray:
+    """Lowest world z of the bounding boxes of ``extent`` at poses ``T`` (N,4,4)."""
+    return T[:, 2, 3] - (np.abs(T[:, 2, :3]) * extent).sum(-1) / 2
+
+
+def random_object_trajectory(
+    rng: np.random.Generator,
+    T_wo0: np.ndarray,
+    extent: np.ndarray,
+    profile: HeldProfile | str = "calm",
+    duration: float = 10.0,
+    obstacles: Sequence[tuple[np.ndarray, np.ndarray]] = (),
+    clearance: float = 0.01,
+    max_shift: float = 0.0,
+) -> ObjectTrajectory:
+    """A held object's random trajectory from its resting pose ``T_wo0`` (bounding
+    box ``extent``, m) over ``[0, duration]`` s.
+
+    It is lifted (``profile.lift`` plus whatever it takes) so that its bounding box
+    stays ``clearance`` above the table top (z = 0) and above the boxes of the
+    ``obstacles`` ((T_wo, extent) pairs: the other objects) it passes over. Where
+    that takes more than the profile's lift, its path moves up to ``max_shift`` m
+    aside (away from the obstacles' centre) if that keeps it lower: a camera that
+    looks at the table loses an object held high. Deterministic for ``rng``.
+    """
+    prof = HELD_PROFILES[profile] if isinstance(profile, str) else profile
+    extent = np.asarray(extent, dtype=np.float64)
+
+    def axis(amp: float, shake: float) -> Sinusoids:
+        a = _sines(rng, 0.0, amp, prof.freq_lo, prof.freq_hi)
+        b = _sines(rng, 0.0, shake, prof.shake_freq * 0.7, prof.shake_freq)
+        return Sinusoids(0.0, 0.0, np.concatenate([a.amp, b.amp]),
+                         np.concatenate([a.freq, b.freq]), np.concatenate([a.phase, b.phase]))
+
+    ox, oy, oz = (axis(prof.trans_amp, prof.shake_amp), axis(prof.trans_amp, prof.shake_amp),
+                  axis(prof.lift_amp, prof.shake_amp))
+    rot = tuple(_sines(rng, 0.0, prof.rot_amp, prof.freq_lo, prof.freq_hi) for _ in range(3))
+    lift = rng.uniform(*prof.lift)
+    away = rng.uniform(0, 2 * np.pi)  # which way to move aside, when nothing tells
+    T_wo0 = np.asarray(T_wo0, dtype=np.float64)
+    t = np.linspace(0.0, duration, max(int(duration * 100), 2) + 1)
+    reach = np.linalg.norm(extent) / 2  # horizontal radius, however it is turned
+    boxes = []  # (xy, footprint radius, top z) of the obstacles
+    for T_j, e_j in obstacles:
+        e_j = np.asarray(e_j, dtype=np.float64)
+        boxes.append((T_j[:2, 3], np.linalg.norm(e_j * (1 - np.abs(T_j[2, :3]))) / 2,
+                      T_j[2, 3] + (np.abs(T_j[2, :3]) * e_j).sum() / 2))
+    if boxes:  # aside = away from the obstacles' centre
+        d = T_wo0[:2, 3] - np.mean([b[0] for b in boxes], axis=0)
+        if np.linalg.norm(d) > 1e-3:
+            away = float(np.arctan2(d[1], d[0]))
+    aside = np.array([np.cos(away), np.sin(away)])
+
+    def needed_lift(shift: float) -> float:
+        """The least lift that keeps it clear when held ``shift`` m aside,
+        checked densely over the whole recording."""
+        probe = ObjectTrajectory(T_wo0, (ox, oy, oz), rot)  # type: ignore[arg-type]
+        T = probe.poses(t)
+        xy = T[:, :2, 3] + shift * aside
+        need = np.full(len(t), clearance)  # the lowest its bottom may go, z
+        for q, r_j, top in boxes:
+            over = np.linalg.norm(xy - q, axis=-1) < reach + r_j + clearance
+            need = np.where(over, np.maximum(need, top + clearance), need)
+        return float((need - _bottom(T, extent)).max())
+
+    # The least horizontal shift aside (up to max_shift, in 1 cm steps) that needs
+    # no more than the profile's lift, else the shift that needs the least lift.
+    shifts = np.arange(0.0, max_shift + 1e-9, 0.01)
+    lifts = [needed_lift(x) for x in shifts]
+    ok = [i for i, x in enumerate(lifts) if x <= prof.lift[1]]
+    shift = float(shifts[ok[0] if ok else int(np.argmin(lifts))])
+    lift = max(lift, needed_lift(shift))
+    ox = Sinusoids(shift * aside[0], 0.0, ox.amp, ox.freq, ox.phase)
+    oy = Sinusoids(shift * aside[1], 0.0, oy.amp, oy.freq, oy.phase)
+    oz = Sinusoids(lift, 0.0, oz.amp, oz.freq, oz.phase)
+    return ObjectTrajectory(T_wo0, (ox, oy, oz), rot)  # type: ignore[arg-type]
