@@ -15,6 +15,8 @@ from vipose.protocol.keys import validate_id
 from vipose.protocol.poses import quat_to_matrix
 from vipose.protocol.session_options import add_zenoh_arguments
 
+from .tokens import CONTROL_TOKEN_ENV, add_token_argument, token_from_args
+
 __all__ = ["EXIT_CODES", "build_parser", "main", "pose_dict", "pose_line", "rpy_degrees",
            "stats_dict", "stats_text"]
 
@@ -181,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     pose_arg(r)
     rm = command("remove", "stop tracking an object; the service forgets it")
     rm.add_argument("--reason", default="", help="why (in the service log and the event)")
+    for sp in (i, r, rm):
+        add_token_argument(sp, "control token (a service with security.control_tokens "
+                           "answers forbidden without it)", CONTROL_TOKEN_ENV)
     st = sub.add_parser("stats", help=STATS_HELP, description=STATS_HELP, epilog=EPILOG,
                         formatter_class=argparse.RawDescriptionHelpFormatter)
     st.add_argument("instance", metavar="INSTANCE", type=_id("instance"), nargs="?",
@@ -250,8 +255,10 @@ def _run(args: argparse.Namespace) -> int:
     from .pose_client import NoServiceError, PoseClient, ServiceError
 
     try:
+        token = token_from_args(args.token_file, CONTROL_TOKEN_ENV) \
+            if args.command in ("init", "reset", "remove") else None
         client = PoseClient(args, timeout=args.timeout or 2.0,
-                            init_timeout=args.timeout or 10.0)
+                            init_timeout=args.timeout or 10.0, control_token=token)
     except ProtocolError as exc:
         return _fail(args, EXIT_USAGE, "usage", str(exc))
     except zenoh.ZError as exc:

@@ -67,6 +67,7 @@ from vipose.protocol.keys import (
     pose_selector,
     remove_key,
     reset_key,
+    token_attachment,
     validate_id,
     wildcard,
 )
@@ -123,9 +124,9 @@ class ServiceError(PoseClientError):
 
     Attributes:
         code: the ErrorReply code (bad_request, not_found, conflict, unavailable,
-            internal), ``"refused"`` for Reply(ok=False), ``"bad_reply"`` for an
-            undecodable answer, ``"error"`` for an error reply that is not an
-            ErrorReply (its text is the message).
+            internal, forbidden: no or a wrong control token), ``"refused"`` for
+            Reply(ok=False), ``"bad_reply"`` for an undecodable answer, ``"error"``
+            for an error reply that is not an ErrorReply (its text is the message).
         message: the service's message.
         key: the key expression that was queried.
         reply: the Reply for ``"refused"``, else None.
@@ -342,6 +343,7 @@ class PoseClient:
         timeout: float = DEFAULT_TIMEOUT,
         *,
         init_timeout: float = DEFAULT_INIT_TIMEOUT,
+        control_token: str | None = None,
     ) -> None:
         """
         Args:
@@ -352,6 +354,10 @@ class PoseClient:
             prefix: key prefix; None: the options' ``--prefix``, else ``vipose``.
             timeout: seconds list / get / reset wait for the service.
             init_timeout: seconds init waits (mesh loading takes a while).
+            control_token: sent in the Zenoh attachment of init / reset / remove (a
+                service with ``security.control_tokens`` answers ``forbidden``
+                without one of them; docs/security.md). Read it from a file
+                (:func:`vipose.clients.tokens.read_token_file`), not from code.
 
         Raises:
             ProtocolError: bad options or prefix. zenoh.ZError: no session.
@@ -360,6 +366,8 @@ class PoseClient:
             raise ValueError("timeouts must be > 0")
         self.timeout = float(timeout)
         self.init_timeout = float(init_timeout)
+        self._control_attachment = token_attachment(control_token) \
+            if control_token is not None else None
         self.session, self._owned, self.prefix = open_session(session_or_options, prefix)
         self._watches: list[PoseWatch] = []
         self._closed = False
@@ -373,13 +381,17 @@ class PoseClient:
         expected: type[Message],
         payload: bytes | None,
         timeout: float | None,
+        control: bool = False,
     ) -> Message:
-        """Send one query once a queryable matches; decode the first answer."""
+        """Send one query once a queryable matches; decode the first answer.
+        ``control``: an init / reset / remove (carries the control token)."""
         timeout = self.timeout if timeout is None else float(timeout)
         remaining = self._wait_for_queryable(key, timeout)
         kwargs: dict[str, Any] = {"timeout": remaining}
         if payload is not None:
             kwargs["payload"] = payload
+        if control and self._control_attachment is not None:
+            kwargs["attachment"] = self._control_attachment
         for reply in self.session.get(selector, **kwargs):
             return _decode_reply(reply, key, expected)
         raise NoServiceError(key, timeout)
@@ -492,7 +504,7 @@ class PoseClient:
         )
         key = init_key(rig, obj, prefix=self.prefix)
         out = self._query(key, key, Reply, codec.encode(req),
-                          self.init_timeout if timeout is None else timeout)
+                          self.init_timeout if timeout is None else timeout, control=True)
         assert isinstance(out, Reply)
         return out
 
@@ -517,7 +529,7 @@ class PoseClient:
                            stamp_ns=0 if stamp_ns is None else stamp_ns,
                            position=p, orientation=q)
         key = reset_key(rig, obj, prefix=self.prefix)
-        out = self._query(key, key, Reply, codec.encode(req), timeout)
+        out = self._query(key, key, Reply, codec.encode(req), timeout, control=True)
         assert isinstance(out, Reply)
         return out
 
@@ -530,7 +542,7 @@ class PoseClient:
         """
         req = RemoveRequest(object=validate_id(obj, "object"), reason=reason)
         key = remove_key(rig, obj, prefix=self.prefix)
-        out = self._query(key, key, Reply, codec.encode(req), timeout)
+        out = self._query(key, key, Reply, codec.encode(req), timeout, control=True)
         assert isinstance(out, Reply)
         return out
 

@@ -41,6 +41,7 @@ from .sources import (
     read_imu_csv,
     read_stamps_file,
 )
+from .tokens import RIG_TOKEN_ENV, add_token_argument, token_from_args
 
 __all__ = ["build_parser", "main"]
 
@@ -159,6 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait-subscribers", metavar="S", type=non_negative(float), default=0.0,
                    help="wait up to S seconds for an image subscriber before starting")
     add_json_option(p, "a summary")
+    add_token_argument(p, "rig token (a service with security.pin_rigs drops the rig's "
+                       "samples without it)", RIG_TOKEN_ENV)
     p.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
     add_zenoh_arguments(p)
     return p
@@ -232,8 +235,9 @@ def _open_publisher(args: argparse.Namespace) -> Any:
     from .sensor_publisher import SensorPublisher
 
     try:
+        token = token_from_args(args.token_file, RIG_TOKEN_ENV)
         return SensorPublisher(args, args.rig, jpeg_quality=args.jpeg_quality,
-                               info_period=args.info_period)
+                               info_period=args.info_period, token=token)
     except ProtocolError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

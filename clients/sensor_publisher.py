@@ -51,6 +51,7 @@ from vipose.protocol.keys import (
     camera_image_key,
     camera_info_key,
     imu_key,
+    token_attachment,
     validate_id,
 )
 from vipose.protocol.limits import DEFAULT_LIMITS
@@ -115,6 +116,7 @@ class SensorPublisher:
         camera_frame_id: str | None = None,
         imu_frame_id: str | None = None,
         info_period: float | None = 1.0,
+        token: str | None = None,
     ) -> None:
         """
         Args:
@@ -130,12 +132,17 @@ class SensorPublisher:
             imu_frame_id: frame_id of IMU batches (default ``<rig>_imu``).
             info_period: seconds between re-publications of the latest
                 CameraInfo; None or 0 turns the background thread off.
+            token: the rig's token (a service with ``security.pin_rigs`` drops the
+                rig's samples without it): sent in the Zenoh attachment of every
+                frame, IMU batch and CameraInfo (docs/security.md). Read it from a
+                file (:func:`vipose.clients.tokens.read_token_file`), not from code.
 
         Raises:
             ProtocolError: bad rig id, prefix or options. zenoh.ZError: the
             session could not be opened.
         """
         self.rig = validate_id(rig, "rig")
+        self._attachment = token_attachment(token) if token is not None else None
         if not 1 <= int(jpeg_quality) <= 100:
             raise ValueError(f"jpeg_quality must be in 1..100, got {jpeg_quality}")
         self.jpeg_quality = int(jpeg_quality)
@@ -220,7 +227,7 @@ class SensorPublisher:
         """Publish a CameraImage (from :meth:`encode_frame`, or built by the caller)."""
         self._check_open()
         payload = codec.encode(msg)
-        self._image_pub.put(payload)
+        self._image_pub.put(payload, attachment=self._attachment)
         self.stats.frames += 1
         self.stats.frame_bytes += len(payload)
         return msg
@@ -280,7 +287,7 @@ class SensorPublisher:
             sl = slice(i, i + step)
             msg = ImuBatch(frame_id=self.imu_frame_id, stamp_ns=st[sl], accel=acc[sl],
                            gyro=gyr[sl], orientation=ori[sl])
-            self._imu_pub.put(codec.encode(msg))
+            self._imu_pub.put(codec.encode(msg), attachment=self._attachment)
             self.stats.imu_batches += 1
             self.stats.imu_samples += len(msg)
             sent += 1
@@ -345,7 +352,7 @@ class SensorPublisher:
         return self._info
 
     def _put_info(self, payload: bytes) -> None:
-        self._info_pub.put(payload)
+        self._info_pub.put(payload, attachment=self._attachment)
         self.stats.info_published += 1
 
     def _info_loop(self) -> None:
@@ -370,7 +377,7 @@ class SensorPublisher:
                 # No calibration yet: stay silent, so a service querying several
                 # rigs is not handed an error for this one (it times out instead).
                 return
-            query.reply(self.info_key, payload)
+            query.reply(self.info_key, payload, attachment=self._attachment)
             self.stats.info_queries += 1
 
     # ---------------------------------------------------------------- lifecycle

@@ -74,6 +74,9 @@ __all__ = [
     "reset_key",
     "service_attachment",
     "attachment_instance",
+    "attachment_token",
+    "token_attachment",
+    "validate_token",
     "service_token_key",
     "stats_key",
     "validate_id",
@@ -343,6 +346,40 @@ def attachment_instance(attachment: bytes | None) -> str | None:
         return validate_id(attachment[len(SERVICE_ATTACHMENT):].decode("ascii"), "instance")
     except (UnicodeDecodeError, ProtocolError):
         return None
+
+
+TOKEN_ATTACHMENT = b"vipose-token="
+"""Start of the Zenoh attachment that carries a rig token or a control token."""
+
+TOKEN_MAX_LEN = 256
+"""Longest token, characters (printable ASCII, no whitespace)."""
+
+_TOKEN_RE = re.compile(rf"[!-~]{{1,{TOKEN_MAX_LEN}}}")
+
+
+def validate_token(value: object, what: str = "token") -> str:
+    """Return ``value`` if it is a usable token (1..256 printable ASCII characters,
+    no whitespace), else raise :class:`ProtocolError` (the message never shows it)."""
+    if not isinstance(value, str) or _TOKEN_RE.fullmatch(value) is None:
+        raise ProtocolError(f"expected 1..{TOKEN_MAX_LEN} printable ASCII characters without "
+                            "whitespace", what)
+    return value
+
+
+def token_attachment(token: str) -> bytes:
+    """The attachment of a sample (rig token) or a query (control token) that carries
+    ``token`` (docs/security.md, "Rig and control tokens")."""
+    return TOKEN_ATTACHMENT + validate_token(token).encode("ascii")
+
+
+def attachment_token(attachment: bytes | None) -> bytes | None:
+    """The token an attachment carries (bytes, to compare with
+    ``hmac.compare_digest``), or None (no attachment, or not a token's). Zenoh does
+    not protect it: anyone who receives the sample can read it (docs/security.md)."""
+    if not attachment or not attachment.startswith(TOKEN_ATTACHMENT):
+        return None
+    token = attachment[len(TOKEN_ATTACHMENT):]
+    return token if 0 < len(token) <= TOKEN_MAX_LEN else None
 
 
 def pose_selector(

@@ -68,7 +68,8 @@ PoseStatus = Literal["tracking", "lost", "uninitialised", "stale"]
 EventKind = Literal["initialised", "reset", "lost", "removed"]
 MeshFormat = Literal["obj", "ply", "glb", "gltf", "stl"]
 DistortionModel = Literal["none", "plumb_bob", "rational_polynomial", "equidistant"]
-ErrorCode = Literal["bad_request", "not_found", "conflict", "unavailable", "internal"]
+ErrorCode = Literal["bad_request", "not_found", "conflict", "unavailable", "internal",
+                    "forbidden"]
 
 IMAGE_ENCODINGS: tuple[str, ...] = get_args(ImageEncoding)
 POSE_STATUSES: tuple[str, ...] = get_args(PoseStatus)
@@ -460,7 +461,8 @@ class ErrorReply(Message):
     Attributes:
         code: bad_request (undecodable or invalid payload or key), not_found
             (unknown rig or object), conflict (e.g. init of a tracked object),
-            unavailable (service not ready), internal (a bug; see the logs).
+            unavailable (service not ready), internal (a bug; see the logs),
+            forbidden (an init / reset / remove without the service's control token).
         message: what went wrong, for humans (a ProtocolError's text).
     """
 

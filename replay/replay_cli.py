@@ -16,6 +16,12 @@ from collections.abc import Sequence
 from typing import Any
 
 from vipose.clients.camera_info import add_intrinsics_arguments, camera_info_from_args
+from vipose.clients.tokens import (
+    CONTROL_TOKEN_ENV,
+    RIG_TOKEN_ENV,
+    add_token_argument,
+    token_from_args,
+)
 from vipose.protocol import ProtocolError
 from vipose.protocol.cli_args import add_json_option, non_negative, positive, write_json
 from vipose.protocol.session_options import add_zenoh_arguments, make_zenoh_config
@@ -121,6 +127,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "its ground-truth pose and mesh (needs a running vipose-service)")
     g.add_argument("--init-timeout", type=positive(float), default=5.0, metavar="S",
                    help="seconds to wait for each init reply (default 5)")
+    g = p.add_argument_group("tokens (docs/security.md; never on the command line)")
+    add_token_argument(g, "rig token, sent with every frame, IMU batch and camera info "
+                       "(a service with security.pin_rigs drops them without it)",
+                       RIG_TOKEN_ENV)
+    add_token_argument(g, "control token, sent with --init-from-gt's init queries",
+                       CONTROL_TOKEN_ENV, flag="--control-token-file")
     g = p.add_argument_group("ROS 2 bags")
     g.add_argument("--topic-map", action="append", default=[], metavar="TOPIC=KIND",
                    help=f"map a topic to a kind ({', '.join(ROS2_KINDS)}); kinds left out "
@@ -181,7 +193,8 @@ def _replay(args: argparse.Namespace, source: Any) -> int:
             duration=args.duration, max_messages=args.max_messages, keys=args.keys,
             rig_map=args.rig_map_dict, prefix=args.prefix,
             init_from_gt=args.init_from_gt, init_timeout=args.init_timeout,
-            wait_subscribers=args.wait_subscribers, on_publish=lambda _k, _n: bar.update(1))
+            wait_subscribers=args.wait_subscribers, on_publish=lambda _k, _n: bar.update(1),
+            token=args.token, control_token=args.control_token)
         previous = {sig: signal.signal(sig, lambda *_: replayer.stop())
                     for sig in (signal.SIGINT, signal.SIGTERM)}
         try:
@@ -208,6 +221,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         for k in args.keys or ():
             key_filter(k, "--keys")
         args.rig_map_dict = parse_assignments(args.rig_map, "--rig-map")
+        args.token = token_from_args(args.token_file, RIG_TOKEN_ENV)
+        args.control_token = token_from_args(args.control_token_file, CONTROL_TOKEN_ENV)
         source = _open(args)
     except (RecordingError, ValueError, OSError) as e:
         print(f"vipose-replay: error: {e}", file=sys.stderr)

@@ -90,6 +90,7 @@ from vipose.protocol.keys import (
     imu_key,
     init_key,
     parse_key,
+    token_attachment,
     validate_id,
 )
 
@@ -854,6 +855,10 @@ def _shift_ns(count: int, times: array.array, first: int, last: int) -> int:
     return (last - first) + period
 
 
+_SENSOR_KINDS = (KeyKind.CAMERA_IMAGE, KeyKind.CAMERA_INFO, KeyKind.IMU)
+"""Keys whose samples carry the rig token (``Replayer(token=...)``)."""
+
+
 class Replayer:
     """Publish a :class:`ReplaySource` into Zenoh with its recorded timing.
 
@@ -878,6 +883,10 @@ class Replayer:
             first messages may go nowhere); 0 or None: do not wait.
         keep_trace: keep a :class:`PublishRecord` per message in ``trace``.
         on_publish: called after each put with (kind, payload bytes); for progress.
+        token: a rig token, sent in the Zenoh attachment of every frame, IMU batch and
+            camera info (a service with ``security.pin_rigs`` drops them without it).
+        control_token: a control token, sent with the init queries of ``init_from_gt``
+            (a service with ``security.control_tokens`` refuses them without it).
     """
 
     def __init__(
@@ -898,6 +907,8 @@ class Replayer:
         wait_subscribers: float | None = None,
         keep_trace: bool = False,
         on_publish: Callable[[str, int], None] | None = None,
+        token: str | None = None,
+        control_token: str | None = None,
     ) -> None:
         if speed < 0 or math.isnan(speed):
             raise ValueError(f"speed: expected >= 0 (0 or inf: as fast as possible), got {speed}")
@@ -927,6 +938,10 @@ class Replayer:
         self.wait_subscribers = wait_subscribers
         self.keep_trace = keep_trace
         self.on_publish = on_publish
+        self._rig_attachment = token_attachment(token) if token is not None else None
+        self._control_attachment = token_attachment(control_token) \
+            if control_token is not None else None
+        self._attach: dict[str, bytes | None] = {}
         self.trace: list[PublishRecord] = []
         self._stop = threading.Event()
         self._hinted = False  # the "start a service" hint is logged once
@@ -1006,6 +1021,7 @@ class Replayer:
             kind = parse_key(key, prefix=self.prefix).kind
             qos = QOS.get(kind, _DEFAULT_QOS)
             self._pubs[out] = self.session.declare_publisher(out, **qos.publisher_kwargs())
+            self._attach[out] = self._rig_attachment if kind in _SENSOR_KINDS else None
 
     def _wait_for_subscribers(self, timeout: float) -> bool:
         """Wait until some publisher has a matching subscriber (True) or ``timeout``."""
@@ -1162,7 +1178,7 @@ class Replayer:
         if target is not None:
             self._wait_until(target)
         before = time.perf_counter()
-        self._pubs[out_key].put(data)
+        self._pubs[out_key].put(data, attachment=self._attach.get(out_key))
         after = time.perf_counter()
         if target is not None:
             self._errors.append(before - target)
@@ -1206,7 +1222,8 @@ class Replayer:
     def _query_init(self, rig: str, obj: str, key: str, req: InitRequest) -> InitResult:
         t = time.perf_counter()
         replies = list(self.session.get(key, payload=codec.encode(req),
-                                        timeout=self.init_timeout))
+                                        timeout=self.init_timeout,
+                                        attachment=self._control_attachment))
         ms = (time.perf_counter() - t) * 1e3
         if not replies:
             if self._hinted:

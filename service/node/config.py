@@ -28,7 +28,7 @@ except ModuleNotFoundError:  # Python 3.10: the same parser as a package
     import tomli as tomllib  # type: ignore[no-redef]
 
 from vipose.protocol.errors import ProtocolError
-from vipose.protocol.keys import DEFAULT_PREFIX, is_valid_id, validate_prefix
+from vipose.protocol.keys import DEFAULT_PREFIX, is_valid_id, validate_prefix, validate_token
 from vipose.protocol.session_options import MODES
 from vipose.service.vision.imu_propagation import DEFAULT_GYRO_PRIOR
 from vipose.service.vision.precision import PRECISIONS
@@ -40,6 +40,7 @@ __all__ = [
     "ModelsConfig",
     "ServiceConfig",
     "Ros2Config",
+    "SecurityConfig",
     "ThreadsConfig",
     "TrackingConfig",
     "ZenohConfig",
@@ -295,6 +296,111 @@ class Ros2Config:
     tf: bool = True
 
 
+PIN_MODES = ("off", "token", "first")
+"""``security.pin_rigs``: off, token (the configured token), first (trust on first use)."""
+
+
+@dataclass(frozen=True, repr=False)
+class SecurityConfig:
+    """Rig and control tokens (docs/security.md, "Rig and control tokens"): shared
+    secrets carried in the Zenoh attachment of a rig's samples and of control queries.
+    They stop peers that do not know them; Zenoh does not encrypt or authenticate them,
+    so on an untrusted network they must travel under TLS (docs/security.md).
+
+    Attributes:
+        pin_rigs: ``off`` (default: any peer may feed any rig); ``token``: frames, IMU
+            and CameraInfo of a rig must carry its token from ``rig_tokens`` (``"*"``:
+            the token of every rig not listed; a rig with neither is refused);
+            ``first``: a rig listed in ``rig_tokens`` as with ``token``, any other rig is
+            pinned to the token its first sample carries, until no sample with that
+            token came for ``tracking.rig_idle_s``. Samples without or with another
+            token are dropped and counted (``*_dropped_unauthenticated``).
+        rig_tokens: rig id (or ``"*"``) -> token.
+        rig_tokens_file: a TOML or JSON file (``.json``) of the same mapping (merged
+            over ``rig_tokens``), so that the secrets stay out of this file; relative
+            to the config file.
+        control_tokens: when any is set (here or in ``control_tokens_file``), init,
+            reset and remove queries must carry one of them, else ``forbidden``.
+        control_tokens_file: a file of control tokens, one per line (``#`` comments).
+    """
+
+    pin_rigs: str = "off"
+    rig_tokens: dict[str, str] = field(default_factory=dict)
+    rig_tokens_file: str | None = None
+    control_tokens: tuple[str, ...] = ()
+    control_tokens_file: str | None = None
+
+    def __repr__(self) -> str:  # never the secrets (``vipose-service config --check``)
+        return (f"SecurityConfig(pin_rigs={self.pin_rigs!r}, rig_tokens=<{len(self.rig_tokens)} "
+                f"hidden>, rig_tokens_file={self.rig_tokens_file!r}, control_tokens="
+                f"<{len(self.control_tokens)} hidden>, control_tokens_file="
+                f"{self.control_tokens_file!r})")
+
+    def load_rig_tokens(self) -> dict[str, str]:
+        """``rig_tokens`` with ``rig_tokens_file`` merged over it (read now).
+        Raises :class:`ConfigError`."""
+        tokens = dict(self.rig_tokens)
+        if self.rig_tokens_file:
+            path = Path(self.rig_tokens_file)
+            try:
+                text = path.read_text(encoding="utf-8")
+            except OSError as e:
+                raise ConfigError(f"security.rig_tokens_file: cannot read {path}: "
+                                  f"{e.strerror or e}") from None
+            try:
+                if path.suffix.lower() == ".json":
+                    import json
+
+                    data = json.loads(text)
+                else:
+                    data = tomllib.loads(text)
+            except ValueError as e:  # JSONDecodeError and TOMLDecodeError are ValueErrors
+                raise ConfigError(f"security.rig_tokens_file: {path} is not valid "
+                                  f"{'JSON' if path.suffix.lower() == '.json' else 'TOML'}: "
+                                  f"{e}") from None
+            if not isinstance(data, dict) or not all(isinstance(v, str) for v in data.values()):
+                raise ConfigError(f"security.rig_tokens_file: {path}: expected a table of "
+                                  'rig id -> token strings, e.g. drone1 = "..."')
+            tokens.update(data)
+        for rig, token in tokens.items():
+            if rig != ALL and not is_valid_id(rig):
+                raise ConfigError(f"security.rig_tokens: {rig!r} is not a rig id "
+                                  "([A-Za-z0-9_-]{1,64}) or '*'")
+            _check_token(f"security.rig_tokens[{rig}]", token)
+        return tokens
+
+    def load_control_tokens(self) -> tuple[str, ...]:
+        """``control_tokens`` and the lines of ``control_tokens_file`` (read now).
+        Raises :class:`ConfigError`."""
+        tokens = list(self.control_tokens)
+        if self.control_tokens_file:
+            path = Path(self.control_tokens_file)
+            try:
+                lines = path.read_text(encoding="utf-8").splitlines()
+            except OSError as e:
+                raise ConfigError(f"security.control_tokens_file: cannot read {path}: "
+                                  f"{e.strerror or e}") from None
+            tokens += [ln.strip() for ln in lines if ln.strip() and not ln.lstrip().startswith("#")]
+        for i, token in enumerate(tokens):
+            _check_token(f"security.control_tokens[{i}]", token)
+        return tuple(tokens)
+
+
+MIN_TOKEN_LEN = 16
+"""Shortest token the service accepts in its config, characters."""
+
+
+def _check_token(where: str, token: str) -> None:
+    try:
+        validate_token(token, where)
+    except ProtocolError as e:
+        raise ConfigError(f"{where}: {e.reason}") from None
+    if len(token) < MIN_TOKEN_LEN:
+        raise ConfigError(f"{where}: at least {MIN_TOKEN_LEN} characters, got {len(token)} "
+                          "(make one with: python -c 'import secrets; "
+                          "print(secrets.token_urlsafe(32))')")
+
+
 @dataclass(frozen=True)
 class ServiceConfig:
     """The whole configuration (see ``docs/service.md``).
@@ -315,6 +421,7 @@ class ServiceConfig:
         log_level, log_format: logging (text or one JSON object per line).
         gravity_pose: also publish every pose in a gravity-aligned frame (z up, from
             the rig's IMU attitude and T_cam_imu) on ``.../objects/<obj>/gravity_pose``.
+        security: rig and control tokens (:class:`SecurityConfig`).
     """
 
     instance: str | None = None
@@ -335,6 +442,7 @@ class ServiceConfig:
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     threads: ThreadsConfig = field(default_factory=ThreadsConfig)
     ros2: Ros2Config = field(default_factory=Ros2Config)
+    security: SecurityConfig = field(default_factory=SecurityConfig)
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -442,6 +550,20 @@ def _validate(cfg: ServiceConfig) -> None:
     if not ROS_NAMESPACE.fullmatch(cfg.ros2.namespace):
         raise ConfigError(f"ros2.namespace: expected a ROS 2 namespace like /vipose_ros, got "
                           f"{cfg.ros2.namespace!r}")
+    _validate_security(cfg.security)
+
+
+def _validate_security(sec: SecurityConfig) -> None:
+    if sec.pin_rigs not in PIN_MODES:
+        raise ConfigError(f"security.pin_rigs: expected one of {PIN_MODES}, got {sec.pin_rigs!r}")
+    rig_tokens = sec.load_rig_tokens()  # files read now: a bad one fails at start, not later
+    sec.load_control_tokens()
+    if sec.pin_rigs == "token" and not rig_tokens:
+        raise ConfigError('security.pin_rigs = "token" needs rig_tokens (or rig_tokens_file): '
+                          'rig id (or "*") -> token; without any, every rig would be refused')
+    if rig_tokens and sec.pin_rigs == "off":
+        raise ConfigError('security.rig_tokens are set but pin_rigs = "off": set pin_rigs = '
+                          '"token" (or "first") to require them, or remove them')
 
 
 # --------------------------------------------------------------------------- loading
@@ -452,6 +574,7 @@ _SECTIONS: dict[str, type] = {
     "tracking": TrackingConfig,
     "threads": ThreadsConfig,
     "ros2": Ros2Config,
+    "security": SecurityConfig,
 }
 _TOP_PATHS = ("state_dir", "catalogue_dir")
 _TYPES: dict[type, tuple[type, ...]] = {int: (int,), float: (int, float), bool: (bool,),
@@ -510,6 +633,10 @@ def _section(cls: type, section: str, table: Any, base: Path | None) -> Any:
             values["default"] = _resolve_path(values["default"], base)
         if "named" in values:
             values["named"] = {k: _resolve_path(v, base) for k, v in values["named"].items()}
+    if cls is SecurityConfig:
+        for key in ("rig_tokens_file", "control_tokens_file"):
+            if key in values:
+                values[key] = _resolve_path(values[key], base)
     return cls(**values)
 
 
@@ -666,5 +793,13 @@ gil_switch_ms = 1.0        # sys.setswitchinterval, ms (query threads wait less)
 enabled = false            # PoseStamped on <namespace>/<rig>/<obj>/pose (tracking poses only)
 namespace = "/vipose_ros"
 tf = true                  # and a TFMessage on /tf: camera frame -> <rig>/<obj>
+
+[security]                 # shared secrets in the Zenoh attachment (docs/security.md, tokens)
+pin_rigs = "off"           # off; token: a rig's frames / IMU / CameraInfo must carry its
+                           # token; first: a rig not listed is pinned to its first token
+rig_tokens = {}            # rig id (or "*": every other rig) -> token, e.g. { drone1 = "..." }
+rig_tokens_file = ""       # TOML or .json file of rig -> token (keeps secrets out of here)
+control_tokens = []        # set: init / reset / remove must carry one (else "forbidden")
+control_tokens_file = ""   # a file of control tokens, one per line
 '''
 """The default configuration, commented: what ``vipose-service config`` prints."""

@@ -23,6 +23,10 @@ Zenoh callback).
 - ``objects``: an ``ObjectList`` per matching rig.
 - ``stats``: the ``ServiceStats``.
 
+With ``security.control_tokens`` set, init / reset / remove without one of them in
+the query's attachment get ``reply_err`` forbidden before anything is decoded
+(:mod:`.auth`).
+
 Concrete keys naming something unknown get ``reply_err`` not_found; wildcard
 selectors that match nothing get no reply (as in any Zenoh storage).
 """
@@ -62,6 +66,7 @@ from vipose.protocol.messages import (
 )
 from vipose.service.vision.imu_propagation import integrate_gyro, propagate_pose
 
+from .auth import ControlAuth
 from .budgets import pose_problem
 from .catalogue import CatalogueError, LoadedMesh, MeshCatalogue, MeshError
 from .config import ServiceConfig
@@ -127,6 +132,7 @@ class QueryHandlers:
         self.wake_rig = wake_rig
         self.limits = Limits(max_payload_bytes=config.limits.max_payload_bytes)
         self.instance = config.instance_id
+        self.control_auth = ControlAuth(config)
 
     # ------------------------------------------------------------------ dispatch
 
@@ -141,6 +147,8 @@ class QueryHandlers:
                 return
             self.stats.inc(f"queries_{kind}")
             try:
+                if kind in ("init", "reset", "remove"):
+                    self._check_control_token(kind, query)
                 getattr(self, f"_{kind}")(query)
             except _BadRequest as e:
                 self.stats.inc("query_errors")
@@ -164,6 +172,21 @@ class QueryHandlers:
                 query.reply_err(error_payload("internal", f"{type(e).__name__}: {_short(e, 300)} "
                                               f"(see the logs of service {self.instance})"))
         self.stats.observe(f"query_{kind}", time.perf_counter() - t0)
+
+    def _check_control_token(self, kind: str, query: zenoh.Query) -> None:
+        """``security.control_tokens`` set: the query must carry one in its attachment,
+        else ``forbidden`` (counted ``queries_forbidden``), before anything is decoded."""
+        if not self.control_auth.enabled:
+            return
+        att = query.attachment
+        reason = self.control_auth.allow(att.to_bytes() if att is not None else None)
+        if reason is None:
+            return
+        self.stats.inc("queries_forbidden")
+        raise _BadRequest("forbidden", f"{kind} refused: "
+                          f"{'no control token' if reason == 'no_token' else 'wrong control token'}"
+                          f" (this service requires one of security.control_tokens; send it with "
+                          f"PoseClient(control_token=...) or vipose-pose --token-file)")
 
     def _parse(self, query: zenoh.Query, kind: KeyKind) -> ParsedKey:
         key = str(query.key_expr)

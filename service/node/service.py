@@ -50,6 +50,7 @@ from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch, ObjectEv
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.renderer import rasterize_inline
 
+from .auth import RigAuth
 from .budgets import frame_problem, implausible_imu_rows, pixels_problem
 from .catalogue import MeshCatalogue
 from .config import ServiceConfig
@@ -72,6 +73,11 @@ _rl = RateLimitedLog(log)
 
 _CONTROL = ("init", "reset", "remove")
 _INFO_REQUEST_PERIOD_S = 2.0
+
+
+def _short_key(key: object, n: int = 200) -> str:
+    text = str(key)
+    return text if len(text) <= n else text[:n] + "..."
 
 
 class ServiceError(RuntimeError):
@@ -162,6 +168,7 @@ class Service:
         path = config.state_path
         self.store = StateStore(path) if path is not None else None
         self._limits = Limits(max_payload_bytes=lim.max_payload_bytes)
+        self.rig_auth = RigAuth(config)
         self._stopping = threading.Event()
         self._started = False
         self._stopped = False
@@ -452,10 +459,38 @@ class Service:
         (a churn of bogus ids logs once per interval, not once per id)."""
         return f"{kind}-{rig}" if rig is not None and self.registry.get(rig) else f"{kind}-?"
 
+    def _authentic(self, kind: str, rig: str | None, key: object,
+                   attachment: zenoh.ZBytes | None) -> bool:
+        """Whether a sample on ``rig``'s sensor keys carries the rig's token
+        (``security.pin_rigs``); if not, it is counted (``<kind>_dropped_unauthenticated``,
+        totals only: never a counter per id) and logged, rate-limited, once per kind."""
+        if not self.rig_auth.enabled:
+            return True
+        reason = self.rig_auth.allow(rig, attachment.to_bytes() if attachment is not None
+                                     else None)
+        if reason is None:
+            return True
+        if kind == "frames":
+            self.stats.inc("frames_in")
+            drop_frame(self.stats, None, "unauthenticated")
+        else:
+            self.stats.inc("imu_batches_in" if kind == "imu" else "camera_info_in")
+            self.stats.inc(f"{kind}_dropped_unauthenticated")
+        what = {"no_token": "it carries no rig token",
+                "wrong_token": "its token is not the rig's",
+                "no_rig_token": "security.rig_tokens has no token for this rig (nor \"*\")",
+                "pin_limit": "too many rigs pinned (security.pin_rigs = \"first\")"}[reason]
+        _rl.warning(f"unauth-{kind}", "%s: dropped (%s; security.pin_rigs = %s). A rig's "
+                    "publisher sends its token with --token-file / SensorPublisher(token=...)",
+                    _short_key(key), what, self.rig_auth.mode)
+        return False
+
     def _on_image(self, sample: zenoh.Sample) -> None:
         try:
             t = time.perf_counter()
             rig = self._rig_of(sample)
+            if not self._authentic("frames", rig, sample.key_expr, sample.attachment):
+                return
             if self._no_slot(rig):
                 self.stats.inc("frames_in")
                 drop_frame(self.stats, None, "rig_limit")
@@ -544,6 +579,8 @@ class Service:
         rig = None
         try:
             rig = self._rig_of(sample)
+            if not self._authentic("imu", rig, sample.key_expr, sample.attachment):
+                return
             if self._no_slot(rig):  # (its samples are not counted: it was not decoded)
                 self.stats.inc("imu_batches_in")
                 self.stats.inc("imu_dropped_rig_limit")
@@ -609,15 +646,17 @@ class Service:
 
     def _on_info(self, sample: zenoh.Sample) -> None:
         try:
-            self._take_info(str(sample.key_expr), sample.payload.to_bytes())
+            self._take_info(str(sample.key_expr), sample.payload.to_bytes(), sample.attachment)
         except Exception:
             log.exception("camera info callback failed")
 
-    def _take_info(self, key: str, data: bytes) -> None:
+    def _take_info(self, key: str, data: bytes, attachment: zenoh.ZBytes | None) -> None:
         try:
             rig = parse_key(key, prefix=self.prefix).rig
         except ProtocolError:
             rig = None
+        if not self._authentic("camera_info", rig, key, attachment):
+            return
         if self._no_slot(rig):
             self.stats.inc("camera_info_in")
             self.stats.inc("camera_info_dropped_rig_limit")
@@ -719,7 +758,8 @@ class Service:
             def on_reply(reply: zenoh.Reply, key: str = key) -> None:
                 try:
                     if reply.ok is not None:
-                        self._take_info(str(reply.ok.key_expr), reply.ok.payload.to_bytes())
+                        self._take_info(str(reply.ok.key_expr), reply.ok.payload.to_bytes(),
+                                        reply.ok.attachment)
                 except Exception:
                     log.exception("camera info reply failed")
 

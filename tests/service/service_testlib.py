@@ -20,7 +20,7 @@ import torch
 import zenoh
 
 from vipose.protocol import codec
-from vipose.protocol.keys import camera_image_key, camera_info_key, imu_key
+from vipose.protocol.keys import camera_image_key, camera_info_key, imu_key, token_attachment
 from vipose.protocol.messages import (
     CameraImage,
     CameraInfo,
@@ -207,13 +207,15 @@ class FakeRig:
     at 200 Hz in batches of 4 (still, rotating about the camera's y axis at ``yaw_rate``),
     raw rgb8 frames of a fixed random texture at ``fps`` (``encoding="jpeg"``: the
     same texture as a JPEG). Stamps: the monotonic clock in ns (sensor clock).
-    ``send_frames`` / ``send_imu`` = False pause a stream."""
+    ``send_frames`` / ``send_imu`` = False pause a stream. ``token``: the rig token,
+    in the attachment of every sample (``security.pin_rigs``)."""
 
     def __init__(self, session: zenoh.Session, rig: str = "rig0", *, fps: float = 20.0,
                  info: bool = True, yaw_rate: float = 0.0, prefix: str = "vipose",
-                 encoding: str = "rgb8", imu: bool = True) -> None:
+                 encoding: str = "rgb8", imu: bool = True, token: str | None = None) -> None:
         self.session = session
         self.rig = rig
+        self.attachment = token_attachment(token) if token is not None else None
         self.fps = fps
         self.info = info
         self.yaw_rate = yaw_rate
@@ -261,13 +263,14 @@ class FakeRig:
         self.stop()
 
     def publish_info(self) -> None:
-        self._info.put(codec.encode(camera_info(self.now())))
+        self._info.put(codec.encode(camera_info(self.now())), attachment=self.attachment)
 
     def publish_frame(self, stamp: int | None = None) -> int:
         stamp = self.now() if stamp is None else stamp
         self._img.put(codec.encode(CameraImage(stamp_ns=stamp, frame_id="cam",
                                                encoding=self.encoding, width=W, height=H,
-                                               data=self.image)))
+                                               data=self.image)),
+                      attachment=self.attachment)
         self.frames_sent += 1
         self.last_frame_ns = stamp
         return stamp
@@ -291,7 +294,8 @@ class FakeRig:
                 if self.send_imu:
                     t = self.now()
                     stamps = t - np.arange(3, -1, -1, dtype=np.int64) * 5_000_000
-                    self._imu.put(codec.encode(self._imu_batch(stamps)))
+                    self._imu.put(codec.encode(self._imu_batch(stamps)),
+                                  attachment=self.attachment)
                 next_imu += period_imu
             if now >= next_frame:
                 if self.send_frames:
