@@ -194,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "tracker does (tracking.gyro_prior): train the fused head for the residual")
     p.add_argument("--min-visible", type=float, default=None,
                    help="recorded pairs need the object this visible in the previous frame "
-                   "(default 0.1; 0 trains through full occlusion)")
+                   "(default 0.1; 0: every frame where any of it shows, slivers included)")
     p.add_argument("--stage2-visual-weight", type=float, default=0.0,
                    help="stage 2 also trains the visual head on the same pairs with this "
                    "loss weight, so that the visual head (camera-only frames) is not eroded "
