@@ -38,7 +38,8 @@ from vipose.protocol.cli_args import JSON_STDOUT, add_json_option, write_json
 from vipose.protocol.keys import camera_image_key, camera_info_key, gt_key, imu_key
 from vipose.replay.recorder import message_stamp_ns
 from vipose.replay.recording import RecordingWriter
-from vipose.replay.replayer import PublishRecord, Replayer
+from vipose.replay.replay_summary import PublishRecord
+from vipose.replay.replayer import Replayer
 
 __all__ = ["build_recording", "format_report", "main", "run_bench"]
 

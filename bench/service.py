@@ -97,7 +97,8 @@ def _drive(recording: str, ep: str, speed: float, out: str) -> None:
     import zenoh
 
     from vipose.protocol import codec
-    from vipose.replay.replayer import Replayer, open_source
+    from vipose.replay.replayer import Replayer
+    from vipose.replay.sources import open_source
 
     received: list[tuple[int, str, float]] = []
     lock = threading.Lock()

@@ -189,7 +189,8 @@ def _load(spec_path: str) -> None:
     from vipose.protocol import codec
     from vipose.protocol.keys import reset_key, wildcard
     from vipose.protocol.messages import ObjectEvent, Reply, ResetRequest
-    from vipose.replay.replayer import Replayer, open_source
+    from vipose.replay.replayer import Replayer
+    from vipose.replay.sources import open_source
 
     spec = json.loads(Path(spec_path).read_text())
     prefix = spec["prefix"]

@@ -12,7 +12,7 @@ import logging
 import math
 import signal
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import Any
 
 from vipose.clients.camera_info import add_intrinsics_arguments, camera_info_from_args
@@ -27,14 +27,10 @@ from vipose.protocol.cli_args import add_json_option, non_negative, positive, wr
 from vipose.protocol.session_options import add_zenoh_arguments, make_zenoh_config
 
 from .recording import RecordingError
-from .replayer import (
-    ROS2_KINDS,
-    Replayer,
-    ReplaySummary,
-    key_filter,
-    open_source,
-    parse_assignments,
-)
+from .replay_summary import ReplaySummary
+from .replayer import Replayer, key_filter
+from .ros2_source import ROS2_KINDS
+from .sources import open_source
 
 __all__ = ["build_parser", "main"]
 
@@ -168,6 +164,17 @@ def _report(summary: ReplaySummary, args: argparse.Namespace) -> None:
     if args.json != "-":
         print(summary.format())
     write_json(summary.to_dict(), args.json)
+
+
+def parse_assignments(items: Iterable[str], what: str) -> dict[str, str]:
+    """``["A=B", ...]`` -> ``{"A": "B"}``; raises ValueError naming ``what``."""
+    out: dict[str, str] = {}
+    for item in items:
+        left, sep, right = item.partition("=")
+        if not sep or not left or not right:
+            raise ValueError(f"{what}: expected NAME=VALUE, got {item!r}")
+        out[left] = right
+    return out
 
 
 def _open(args: argparse.Namespace) -> Any:

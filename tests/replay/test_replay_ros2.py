@@ -14,7 +14,9 @@ from vipose.protocol import CameraImage, CameraInfo, ImuBatch, codec
 from vipose.protocol.keys import KeyKind
 from vipose.protocol.poses import quat_to_matrix
 from vipose.replay.recording import RecordingError
-from vipose.replay.replayer import Replayer, Ros2Source, is_ros2_file, open_source
+from vipose.replay.replayer import Replayer
+from vipose.replay.ros2_source import Ros2Source, is_ros2_file
+from vipose.replay.sources import open_source
 
 SEP = "=" * 80
 HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n"

@@ -12,7 +12,8 @@ from vipose.clients.camera_info import camera_info_from_intrinsics
 from vipose.clients.ros2 import tf_edges_from_ros, transform_between, typestore
 from vipose.protocol.poses import matrix_from_pose, quat_to_matrix
 from vipose.replay.recording import RecordingError
-from vipose.replay.replayer import Rosbag2Source, open_source
+from vipose.replay.ros2_source import Rosbag2Source
+from vipose.replay.sources import open_source
 
 T0 = 1_600_000_000_000_000_000
 W, H = 40, 30

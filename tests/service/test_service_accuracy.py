@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 from service_testlib import Collector, client, running, service_config
 
-from vipose.replay.replayer import Replayer, open_source
+from vipose.replay.replayer import Replayer
 from vipose.replay.sequences import load_sequence
+from vipose.replay.sources import open_source
 from vipose.replay.synth import SynthConfig, synthesize
 from vipose.service.vision.evaluate import evaluate
 from vipose.service.vision.metrics import add_error, auc

@@ -20,7 +20,8 @@ from service_testlib import (
 
 from vipose.protocol.keys import init_key, pose_selector
 from vipose.protocol.messages import ObjectPose, ServiceStats
-from vipose.replay.replayer import Replayer, open_source
+from vipose.replay.replayer import Replayer
+from vipose.replay.sources import open_source
 from vipose.service.node.config import TrackingConfig
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(60)]
