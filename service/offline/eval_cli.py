@@ -84,6 +84,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fractions of the network's rotation and translation residual applied "
                    "from the gyro prior, as the service's tracking.prior_rotation_gain / "
                    "prior_translation_gain (default 1 1: the network alone)")
+    p.add_argument("--prior-max-step", type=float, nargs=2, default=None,
+                   metavar=("DEG", "MM"),
+                   help="largest residual rotation (degrees) and translation (mm) per camera "
+                   "period applied from the gyro prior, as the service's "
+                   "tracking.prior_max_step (default: no limit)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     add_json_option(p, "every figure")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
@@ -99,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--iterations must be at least 1 and --recover-s not negative")
     if not all(0.0 < g <= 1.0 for g in args.prior_gain):
         parser.error("--prior-gain values must be in (0, 1]")
+    if args.prior_max_step is not None and not all(x > 0 for x in args.prior_max_step):
+        parser.error("--prior-max-step values must be positive")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     import torch
@@ -166,7 +173,10 @@ def main(argv: list[str] | None = None) -> int:
         config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode,
                                iterations=args.iterations, recover_s=args.recover_s,
                                prior_rotation_gain=args.prior_gain[0],
-                               prior_translation_gain=args.prior_gain[1])
+                               prior_translation_gain=args.prior_gain[1],
+                               prior_max_step=None if args.prior_max_step is None else
+                               (float(np.deg2rad(args.prior_max_step[0])),
+                                args.prior_max_step[1] * 1e-3))
         for protocol in protocols:
             results[protocol] = evaluate(seqs, args.methods, predictors, renderer, config,
                                          progress=bar.update, keep_poses=bool(args.plots),

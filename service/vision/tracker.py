@@ -109,6 +109,12 @@ class TrackerConfig:
     # drift back (an error shrinks by 1 - gain per frame). 1 = the network alone.
     prior_rotation_gain: float = 1.0
     prior_translation_gain: float = 1.0
+    # Largest residual rotation (rad) / translation (m) per camera period applied
+    # from the gyro prior (beyond the paper; None = no limit): a correction beyond
+    # it is shortened to it, so that one wild prediction (an occluded or blurred
+    # frame) moves the estimate a bounded step while steady drift is still pulled
+    # back over a few frames.
+    prior_max_step: tuple[float, float] | None = None
     light: Light = field(default_factory=Light)
     # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
     # (camera.decode_reduction); beyond the paper, for speed.
@@ -306,8 +312,12 @@ class Tracker:
         t1 = time.perf_counter()
         for tr, d in zip(ok, deltas, strict=True):
             if starts[tr.id] is not tr.T_co:  # from the gyro prior
-                d = prior_gain(d, self.config.prior_translation_gain,
-                               self.config.prior_rotation_gain)
+                cfg = self.config
+                d = prior_gain(d, cfg.prior_translation_gain, cfg.prior_rotation_gain)
+                if cfg.prior_max_step is not None:
+                    periods = max(1.0, (int(stamp_ns) - tr.stamp_ns) * 1e-9 / self.period_s)
+                    d = clamp_step(d, cfg.prior_max_step[0] * periods,
+                                   cfg.prior_max_step[1] * periods)
             self._update(tr, d, stamp_ns, starts[tr.id])
         tm.update_s = time.perf_counter() - t1
         return tm
@@ -385,6 +395,17 @@ def prior_gain(delta: np.ndarray, translation_gain: float, rotation_gain: float
     out = np.array(delta, dtype=np.float64)
     out[:3] *= translation_gain
     out[3:] *= rotation_gain
+    return out
+
+
+def clamp_step(delta: np.ndarray, max_rotation: float, max_translation: float) -> np.ndarray:
+    """``delta`` (``[t, w]``) with ``|w|`` shortened to ``max_rotation`` (rad) and
+    ``|t|`` to ``max_translation`` (m) where longer, directions kept."""
+    out = np.array(delta, dtype=np.float64)
+    for sl, limit in ((slice(0, 3), max_translation), (slice(3, 6), max_rotation)):
+        n = float(np.linalg.norm(out[sl]))
+        if n > limit:
+            out[sl] *= limit / n
     return out
 
 

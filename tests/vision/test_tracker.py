@@ -9,7 +9,13 @@ from vipose.service.vision.builtin_objects import builtin_model
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.geometry import apply_relative, axis_angle_to_matrix, make_pose
 from vipose.service.vision.imu_propagation import rotation_prior
-from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus, prior_gain
+from vipose.service.vision.tracker import (
+    Tracker,
+    TrackerConfig,
+    TrackStatus,
+    clamp_step,
+    prior_gain,
+)
 
 pytestmark = pytest.mark.render
 
@@ -141,3 +147,12 @@ def test_prior_gains_apply_from_the_prior_only(renderer):
     plain.init("box", builtin_model("sugar_box"), T, 0)
     plain.step(img, PERIOD)  # no gyro: the whole prediction
     np.testing.assert_allclose(plain.tracks["box"].T_co, apply_relative(T, d), atol=1e-12)
+
+
+def test_clamp_step_shortens_only_what_is_too_long():
+    d = np.array([0.003, 0.004, 0.0, 0.0, 0.0, 0.2])  # 5 mm, 0.2 rad
+    out = clamp_step(d, max_rotation=0.1, max_translation=0.01)
+    np.testing.assert_allclose(out, [0.003, 0.004, 0.0, 0.0, 0.0, 0.1])  # rotation halved
+    out = clamp_step(d, max_rotation=1.0, max_translation=0.0025)
+    np.testing.assert_allclose(out, [0.0015, 0.002, 0.0, 0.0, 0.0, 0.2])  # 5 mm -> 2.5 mm
+    np.testing.assert_array_equal(clamp_step(d, 1.0, 1.0), d)
