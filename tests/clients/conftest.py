@@ -1,9 +1,10 @@
-"""Fixtures of the client tests (helpers live in clients_helpers.py)."""
+"""Fixtures of the client tests (helpers live in tests/support/clients.py)."""
 
 from __future__ import annotations
 
 import pytest
-from clients_helpers import FakeService, peers
+
+from tests.support.clients import FakeService, peers
 
 
 @pytest.fixture

@@ -24,8 +24,8 @@ import textwrap
 
 import pytest
 import zenoh
-from clients_helpers import REPO, Collector, free_port, peer_config, wait_for
 
+from tests.support.clients import REPO, Collector, free_port, peer_config, wait_for
 from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch
 
 pytestmark = [

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from clients_helpers import EUROC_CAM_YAML, EUROC_IMU_YAML
 
+from tests.support.clients import EUROC_CAM_YAML, EUROC_IMU_YAML
 from vipose.clients.attitude import GravityAttitude, quat_from_up
 from vipose.clients.camera_info import CalibrationError, load_body_transform, load_camera_info
 from vipose.clients.image_codec import _png_zlib, encode_image

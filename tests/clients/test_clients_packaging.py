@@ -5,9 +5,8 @@ from __future__ import annotations
 import ast
 import sys
 
-from clients_helpers import REPO
-
 import vipose.clients as clients
+from tests.support.clients import REPO
 
 if sys.version_info >= (3, 11):
     import tomllib

@@ -12,8 +12,8 @@ import time
 
 import numpy as np
 import pytest
-from clients_helpers import REPO, T0, FakeService, free_port, peers, run_cli, wait_for
 
+from tests.support.clients import REPO, T0, FakeService, free_port, peers, run_cli, wait_for
 from vipose.clients.pose_cli import pose_line, rpy_degrees
 from vipose.clients.pose_client import NoServiceError, PoseClient, ServiceError
 from vipose.protocol import ObjectPose

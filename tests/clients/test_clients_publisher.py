@@ -13,7 +13,8 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from clients_helpers import (
+
+from tests.support.clients import (
     FRAME_NS,
     IMU_NS,
     REPO,
@@ -24,7 +25,6 @@ from clients_helpers import (
     wait_for,
     write_png,
 )
-
 from vipose.clients.sensor_publisher import SensorPublisher
 from vipose.clients.sources import (
     ImageFolderSource,

@@ -153,8 +153,8 @@ def test_vipose_publish_ros2_relays_bridged_topics(capsys) -> None:
     import time
 
     import zenoh
-    from clients_helpers import Collector, free_port, peer_config, wait_for
 
+    from tests.support.clients import Collector, free_port, peer_config, wait_for
     from vipose.clients import publish_cli
     from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch
 

@@ -9,8 +9,8 @@ import logging
 
 import numpy as np
 import pytest
-from clients_helpers import Collector, run_cli, wait_for, write_png
 
+from tests.support.clients import Collector, run_cli, wait_for, write_png
 from vipose.clients.camera_info import (
     CalibrationError,
     add_intrinsics_arguments,

@@ -19,7 +19,8 @@ import time
 import numpy as np
 import pytest
 import zenoh
-from clients_helpers import FRAME_NS, T0, free_port, wait_for
+
+from tests.support.clients import FRAME_NS, T0, free_port, wait_for
 
 foxglove = pytest.importorskip("foxglove")
 websockets = pytest.importorskip("websockets")

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import msgpack
 import pytest
-from protocol_strategies import examples
 
+from tests.support.protocol import examples
 from vipose.protocol import encode
 from vipose.protocol import messages as m
 from vipose.protocol.cli import WORKED_EXAMPLE, hexdump, main

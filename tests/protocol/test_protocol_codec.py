@@ -9,8 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
-from protocol_strategies import STRATEGIES, examples
 
+from tests.support.protocol import STRATEGIES, examples
 from vipose.protocol import DEFAULT_LIMITS, Limits, ProtocolError, decode, encode
 from vipose.protocol import messages as m
 from vipose.protocol.codec import MESSAGE_REGISTRY, message_type, unknown_fields
@@ -276,13 +276,16 @@ def test_limits_must_be_positive_ints() -> None:
 # --- speed ------------------------------------------------------------------------------
 
 
-def _median_seconds(fn, repeat: int = 30) -> float:
+def _best_seconds(fn, repeat: int = 30) -> float:
+    """The fastest of ``repeat`` calls: a loaded host (other jobs, preemption) slows
+    some calls, not the best one, so a bound on it does not flake; for timings, see
+    the benchmarks (bench/)."""
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+    return min(times)
 
 
 def test_image_decode_is_fast() -> None:
@@ -297,11 +300,12 @@ def test_image_decode_is_fast() -> None:
     )
     for msg, budget in ((jpeg, 0.5e-3), (raw, 2e-3)):
         data = encode(msg)
-        # Budgets are ~10x the measured medians (tens of microseconds), for noisy CI.
-        assert _median_seconds(lambda d=data: decode(d, m.CameraImage)) < budget
+        # A sanity bound, not a benchmark: ~10-20x the measured times (tens of
+        # microseconds), far below a per-pixel copy or a decode of the image.
+        assert _best_seconds(lambda d=data: decode(d, m.CameraImage)) < budget
     imu = m.ImuBatch(
         frame_id="imu", stamp_ns=np.arange(200), accel=rng.normal(size=(200, 3)),
         gyro=rng.normal(size=(200, 3)), orientation=np.tile([0.0, 0.0, 0.0, 1.0], (200, 1)),
     )
     data = encode(imu)
-    assert _median_seconds(lambda: decode(data, m.ImuBatch)) < 1e-3
+    assert _best_seconds(lambda: decode(data, m.ImuBatch)) < 1e-3

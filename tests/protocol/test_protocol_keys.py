@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from protocol_strategies import ID_ALPHABET, ids
 
+from tests.support.protocol import ID_ALPHABET, ids
 from vipose.protocol import ProtocolError
 from vipose.protocol import keys as k
 

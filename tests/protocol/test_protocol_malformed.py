@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from protocol_strategies import examples
 
+from tests.support.protocol import examples
 from vipose.protocol import Limits, ProtocolError, decode, encode
 from vipose.protocol import fields as f
 from vipose.protocol import messages as m

@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 from hypothesis import given, settings
-from protocol_strategies import STRATEGIES, examples, rigid_transforms
 
+from tests.support.protocol import STRATEGIES, examples, rigid_transforms
 from vipose.protocol import ProtocolError
 from vipose.protocol import messages as m
 from vipose.protocol.poses import quat_to_matrix

@@ -8,8 +8,8 @@ import json
 
 import pytest
 from hypothesis import given, settings
-from protocol_strategies import any_message, examples
 
+from tests.support.protocol import any_message, examples
 from vipose.protocol import messages as m
 from vipose.protocol import schemas
 from vipose.protocol.codec import SCHEMA_VERSION

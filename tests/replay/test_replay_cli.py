@@ -10,8 +10,8 @@ import sys
 import time
 
 import pytest
-from test_replay_fixtures import free_port, make_recording
 
+from tests.support.replay import free_port, make_recording
 from vipose.replay import record_cli, replay_cli
 
 BIN = os.path.dirname(sys.executable)

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 import zenoh
 from mcap.reader import make_reader
-from test_replay_fixtures import (
+
+from tests.support.replay import (
     T0,
     camera_info,
     free_port,
@@ -25,7 +26,6 @@ from test_replay_fixtures import (
     read_all,
     wait_matching,
 )
-
 from vipose.protocol import CameraImage, ObjectPose, codec
 from vipose.protocol.keys import camera_image_key, camera_info_key, gt_key, imu_key, pose_key
 from vipose.replay.recorder import Recorder

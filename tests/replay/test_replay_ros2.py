@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 from mcap_ros2.writer import Writer
-from test_replay_fixtures import peers, wait_matching
 
+from tests.support.replay import peers, wait_matching
 from vipose.protocol import CameraImage, CameraInfo, ImuBatch, codec
 from vipose.protocol.keys import KeyKind
 from vipose.protocol.poses import quat_to_matrix

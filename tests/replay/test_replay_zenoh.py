@@ -9,7 +9,8 @@ import time
 import numpy as np
 import pytest
 import trimesh
-from test_replay_fixtures import (
+
+from tests.support.replay import (
     FRAME_NS,
     T0,
     make_recording,
@@ -17,7 +18,6 @@ from test_replay_fixtures import (
     read_all,
     wait_matching,
 )
-
 from vipose.protocol import ErrorReply, InitRequest, Reply, codec
 from vipose.protocol.keys import init_key
 from vipose.replay.recorder import Recorder

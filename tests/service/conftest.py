@@ -7,7 +7,8 @@ import os
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")  # before pyrender is imported
 
 import pytest  # noqa: E402
-from service_testlib import make_model  # noqa: E402
+
+from tests.support.service import make_model  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from service_testlib import Collector, client, running, service_config
 
+from tests.support.service import Collector, client, running, service_config
 from vipose.replay.replayer import Replayer
 from vipose.replay.sequences import load_sequence
 from vipose.replay.sources import open_source

@@ -16,8 +16,11 @@ internal error. What tests/protocol/test_protocol_malformed.py does for the
 codec alone, and tests/service/test_service_inputs.py / test_service_queries.py
 for a few hand-written cases, this does in bulk over the network.
 
-The number of bad inputs sent is counted per category (``SENT``), printed by the
-last test and written to ``bad_input_count.json`` in that test's tmp dir.
+The number of bad inputs sent is counted per category (``Env.sent``). No test
+depends on another's having run: the module's service (fixture ``env``) checks the
+healthy rig once more in its teardown, whichever tests ran in whatever order, and
+prints the count and writes it to ``bad_input_count.json`` in its tmp dir (at least
+500 inputs when the whole module ran).
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ import os
 import pickle
 import time
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import msgpack
@@ -40,7 +43,8 @@ import trimesh
 import zenoh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     H,
@@ -53,7 +57,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.protocol import codec
 from vipose.protocol.keys import (
     camera_image_key,
@@ -80,7 +83,6 @@ from vipose.service.node.config import LimitsConfig, ModelsConfig
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(90)]
 
-SENT: Counter[str] = Counter()  # bad inputs sent, by category
 FUZZ = settings(max_examples=int(os.environ.get("VIPOSE_BAD_INPUT_EXAMPLES", "60")),
                 deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -163,6 +165,7 @@ class Env:
     errors: _Errors
     sha0: str
     pubs: dict
+    sent: Counter[str] = field(default_factory=Counter)  # bad inputs sent, by category
 
     def put(self, key: str, payload: bytes) -> None:
         pub = self.pubs.get(key)
@@ -180,7 +183,7 @@ class Env:
 
 
 @pytest.fixture(scope="module")
-def env(tmp_path_factory, still_model):
+def env(request, tmp_path_factory, still_model):
     tmp = tmp_path_factory.mktemp("bad_input")
     marker = tmp / "PWNED"
     _catalogue(tmp / "catalogue", tmp / "outside")
@@ -206,10 +209,36 @@ def env(tmp_path_factory, still_model):
                     rep_sha(svc), {})
             wait_for(lambda: e.tracked() >= 3, 10, "the healthy rig tracked")
             yield e
-            for pub in e.pubs.values():
-                pub.undeclare()
+            try:  # afterwards, whichever of the module's tests ran: all of it survived
+                _afterwards(e, _ran_whole_module(request))
+            finally:
+                for pub in e.pubs.values():
+                    pub.undeclare()
     finally:
         logging.getLogger("vipose").removeHandler(errors)
+
+
+def _ran_whole_module(request: pytest.FixtureRequest) -> bool:
+    """Whether every test of this module was selected in this session."""
+    ran = {getattr(i, "originalname", i.name) for i in request.session.items
+           if getattr(i, "module", None) is request.module}
+    return ran >= {n for n, f in vars(request.module).items()
+                   if n.startswith("test_") and callable(f)}
+
+
+def _afterwards(env: Env, whole_module: bool) -> None:
+    """The healthy rig kept being tracked through all the tests that ran, and the count
+    (checked against the bulk only when the whole module ran)."""
+    c = check_healthy(env)
+    total = sum(env.sent.values())
+    summary = {"total": total, "categories": len(env.sent),
+               "by_category": dict(sorted(env.sent.items()))}
+    (env.tmp / "bad_input_count.json").write_text(json.dumps(summary, indent=1))
+    print(f"\nbad inputs sent: {total} in {len(env.sent)} categories "
+          f"({env.tmp / 'bad_input_count.json'})")
+    if whole_module:
+        assert c["inits_ok"] >= 3 and c["query_errors"] > 100, c
+        assert total > 500, summary
 
 
 def rep_sha(svc) -> str:
@@ -258,7 +287,7 @@ def expect_rejected(env: Env, category: str, selector: str, payload: bytes | Non
                     says: str | None = None) -> str:
     """One query; exactly one answer, an error: ``reply_err`` with one of ``codes``,
     or (``refused``) ``Reply(ok=False)``. Returns the message."""
-    SENT[category] += 1
+    env.sent[category] += 1
     replies = get(env.s, selector, payload, timeout=10)
     assert len(replies) == 1, f"{category}: {selector}: {len(replies)} replies"
     ok, msg = replies[0]
@@ -424,10 +453,10 @@ def test_pose_at_and_read_queries(env):
     for sel, cls in ((key, ObjectPose), (objects_key(HEALTHY), ObjectList),
                      (stats_key("svc"), ServiceStats)):
         for payload in (rng.bytes(64), b"", b"\xc1" * 1000, codec.encode(reset_req())):
-            SENT["reads with a junk payload (answered normally)"] += 1
+            env.sent["reads with a junk payload (answered normally)"] += 1
             [(ok, msg)] = get(env.s, sel, payload)
             assert ok and isinstance(msg, cls), msg
-        SENT["reads with unknown parameters (answered normally)"] += 1
+        env.sent["reads with unknown parameters (answered normally)"] += 1
         [(ok, msg)] = get(env.s, sel + "?zzz=1;at_=2")
         assert ok and isinstance(msg, cls), msg
 
@@ -522,7 +551,7 @@ def test_random_bytes_as_meshes(env, fmt, data):
     """Random bytes in every format, to an object of rig 'hand' (so that a random
     file that happens to be a valid mesh could do no harm): refused, or accepted
     only if it really is a mesh that the service's loader takes."""
-    SENT[f"mesh: random bytes as {fmt}"] += 1
+    env.sent[f"mesh: random bytes as {fmt}"] += 1
     [(ok, msg)] = get(env.s, init_key(HAND, "junk"),
                       tamper(init_request("junk", 1, mesh=b"x", fmt=fmt), mesh_bytes=data),
                       timeout=10)
@@ -553,11 +582,11 @@ def test_catalogue_confinement(env):
     # the unit: names that are not ids never reach the file system
     for name in ("../x", "..", "/etc/passwd", "a/b", "", "x" * 65, "box.glb", "%2e%2e", "\0",
                  "box\n", "~root"):
-        SENT["catalogue: not an id (unit)"] += 1
+        env.sent["catalogue: not an id (unit)"] += 1
         with pytest.raises(CatalogueError, match="not an id"):
             cat.lookup(name)
     for name, says in CATALOGUE_REFUSED.items():
-        SENT["catalogue: refused entry (unit)"] += 1
+        env.sent["catalogue: refused entry (unit)"] += 1
         with pytest.raises(Exception, match=says):
             cat.lookup(name)
     assert cat.lookup("box").model.n_faces > 0
@@ -688,7 +717,7 @@ def test_bad_stream_messages(env):
             delta[f"{drop}--{rig}"] += 1
     counts = {name: env.counter(name) + n for name, n in delta.items()}
     for kind, label, rig, payload in sends:
-        SENT[f"{kind}: {label}"] += 1
+        env.sent[f"{kind}: {label}"] += 1
         env.put(f"vipose/{rig}/{_LEAVES[kind]}", payload)
     settle(env, counts)
     # the junk rig was never created (nothing it sent decoded): no counters of its own
@@ -699,7 +728,7 @@ def test_bad_stream_messages(env):
 @FUZZ
 @given(kind=st.sampled_from(sorted(_KEYS)), data=st.binary(max_size=500))
 def test_random_bytes_to_streams(env, kind, data):
-    SENT[f"{kind}: random bytes"] += 1
+    env.sent[f"{kind}: random bytes"] += 1
     n = env.counter(_DROP_COUNTERS[kind])
     env.put(_KEYS[kind](JUNK), data)
     settle(env, {_DROP_COUNTERS[kind]: n + 1})
@@ -712,7 +741,7 @@ def test_frames_that_decode_but_do_not_fit(env):
     t = 10**12  # hand's clock
 
     def one(frame: CameraImage | bytes, reason: str) -> None:
-        SENT[f"image: {reason}"] += 1
+        env.sent[f"image: {reason}"] += 1
         name = f"frames_dropped_{reason}--{HAND}"
         n, d = env.counter(name), env.counter(f"frames_dropped--{HAND}")
         p = env.counter(f"frames_processed--{HAND}")
@@ -777,7 +806,7 @@ def test_image_bomb_is_not_decoded(env, monkeypatch):
         return img
 
     monkeypatch.setattr(cv2, "imdecode", spy)
-    SENT["image: decompression bomb (6000x6000 PNG as 160x120)"] += 1
+    env.sent["image: decompression bomb (6000x6000 PNG as 160x120)"] += 1
     n = env.counter(f"frames_dropped_decode--{HAND}")
     env.put(camera_image_key(HAND), codec.encode(_frame(10**12 + 10**9, _png_of_zeros(6000, 6000),
                                                         encoding="png")))
@@ -791,7 +820,7 @@ def test_undecodable_frame_does_not_move_the_clock(env):
     p, d = env.counter(f"frames_processed--{HAND}"), env.counter(f"frames_dropped--{HAND}")
     env.put(key, codec.encode(_frame(t)))
     settle(env, {f"frames_processed--{HAND}": p + 1})
-    SENT["image: undecodable, stamped 3 s ahead"] += 1
+    env.sent["image: undecodable, stamped 3 s ahead"] += 1
     env.put(key, codec.encode(_frame(t + 3 * 10**9, b"\xff\xd8\xff" + b"\0" * 50, "jpeg")))
     settle(env, {f"frames_dropped--{HAND}": d + 1})
     env.put(key, codec.encode(_frame(t + 10**8)))  # the camera's next real frame
@@ -806,11 +835,12 @@ def _encode(img: np.ndarray, ext: str) -> bytes:
     return buf.tobytes()
 
 
-# --------------------------------------------------------------------------- afterwards
+# --------------------------------------------------------------------------- through a burst
 
 
-def test_zz_healthy_rig_still_tracks_and_the_count(env, tmp_path):
-    """Run last (file order): the healthy rig kept being tracked through all of it."""
+def check_healthy(env: Env) -> dict[str, int]:
+    """The healthy rig is still being tracked, unmoved (still model), its registration
+    untouched; nothing failed inside the service. Returns the service's counters."""
     n = env.tracked()
     wait_for(lambda: env.tracked() >= n + 5, 10, "poses of the healthy rig still arriving")
     [(ok, pose)] = get(env.s, pose_key(HEALTHY, OBJ))
@@ -826,13 +856,32 @@ def test_zz_healthy_rig_still_tracks_and_the_count(env, tmp_path):
     for name in ("imu_callback_errors", f"frames_dropped_error--{HEALTHY}",
                  f"frames_dropped_error--{HAND}", "queries_dropped"):
         assert c.get(name, 0) == 0, (name, c.get(name))
-    assert c["inits_ok"] >= 3 and c["query_errors"] > 100
+    assert c["inits_ok"] >= 2  # the env's two
     assert not env.marker.exists()
     internal = [r.getMessage() for r in env.errors.records]
     assert not internal, internal  # no "a bug: report it" and no callback failure
-    total = sum(SENT.values())
-    summary = {"total": total, "categories": len(SENT), "by_category": dict(sorted(SENT.items()))}
-    (tmp_path / "bad_input_count.json").write_text(json.dumps(summary, indent=1))
-    print(f"\nbad inputs sent: {total} in {len(SENT)} categories "
-          f"({tmp_path / 'bad_input_count.json'})")
-    assert total > 500
+    return c
+
+
+BURST = 40  # bad inputs per kind in the burst below
+
+
+def test_healthy_rig_still_tracks_through_a_burst(env):
+    """Its own burst (so in any order, or alone): random bytes to init / reset and to
+    the junk rig's image / IMU / camera info keys, each answered by an error or counted
+    as a drop, and the healthy rig still tracks through it (fixture ``env`` checks
+    that again after the whole module)."""
+    rng = np.random.default_rng(17)
+    q0 = env.counter("query_errors")
+    for i in range(BURST):
+        kind = sorted(QUERY_KEYS)[i % len(QUERY_KEYS)]
+        expect_rejected(env, f"{kind}: random bytes (burst)", QUERY_KEYS[kind],
+                        rng.bytes(int(rng.integers(0, 600))), refused=False)
+    wait_for(lambda: env.counter("query_errors") >= q0 + BURST, 10, "the query errors counted")
+    counts = {name: env.counter(name) + BURST for name in _DROP_COUNTERS.values()}
+    for kind, key in _KEYS.items():
+        for _ in range(BURST):
+            env.sent[f"{kind}: random bytes (burst)"] += 1
+            env.put(key(JUNK), rng.bytes(int(rng.integers(0, 500))))
+    settle(env, counts)
+    check_healthy(env)

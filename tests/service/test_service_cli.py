@@ -10,8 +10,16 @@ import time
 import pytest
 import tomllib
 import zenoh
-from service_testlib import client, endpoint, get, running, service_config, start_cli, wait_for
 
+from tests.support.service import (
+    client,
+    endpoint,
+    get,
+    running,
+    service_config,
+    start_cli,
+    wait_for,
+)
 from vipose.service.node.cli import main
 from vipose.service.node.config import DEFAULT_CONFIG_TOML, ServiceConfig, parse_config
 

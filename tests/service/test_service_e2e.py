@@ -7,7 +7,8 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     client,
@@ -17,7 +18,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.protocol.keys import init_key, pose_selector
 from vipose.protocol.messages import ObjectPose, ServiceStats
 from vipose.replay.replayer import Replayer

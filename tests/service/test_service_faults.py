@@ -24,7 +24,8 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 import zenoh
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     H,
@@ -40,7 +41,6 @@ from service_testlib import (
     start_cli,
     wait_for,
 )
-
 from vipose.protocol import codec
 from vipose.protocol.keys import (
     camera_image_key,

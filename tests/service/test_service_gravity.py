@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     client,
@@ -15,7 +16,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.protocol.keys import init_key
 from vipose.protocol.messages import ImuBatch
 

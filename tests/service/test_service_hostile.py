@@ -10,13 +10,17 @@ went on being tracked. Bounded in count and time.
 
 from __future__ import annotations
 
+import contextlib
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zenoh
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     H,
@@ -29,7 +33,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.bench.hostile import PHASES, run_hostile
 from vipose.clients.pose_client import PoseClient
 from vipose.protocol import codec
@@ -77,9 +80,9 @@ class Env:
         return self.counter(f"frames_processed--{LEGIT}")
 
 
-@pytest.fixture(scope="module")
-def env(tmp_path_factory, still_model):
-    tmp = tmp_path_factory.mktemp("hostile")
+@contextlib.contextmanager
+def legit_env(tmp: Path, still_model: Path) -> Iterator[Env]:
+    """A service with rig ``legit`` tracking ``OBJ``."""
     cfg = service_config(tmp, still_model, limits=LimitsConfig(max_rigs=8, rig_release_s=1.0))
     with running(cfg) as (svc, ep), client(ep) as s, \
             FakeRig(s, LEGIT, fps=20, encoding="jpeg") as rig:
@@ -90,6 +93,13 @@ def env(tmp_path_factory, still_model):
         assert ok and rep.ok, rep
         e = Env(svc, s, rig, poses, ep)
         wait_for(lambda: e.processed() >= 5, 20, "the legit rig tracked")
+        yield e
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory, still_model):
+    """The service the module's tests share (each test checks by counter deltas)."""
+    with legit_env(tmp_path_factory.mktemp("hostile"), still_model) as e:
         yield e
 
 
@@ -331,21 +341,24 @@ def test_reinit_of_a_tracking_object_only_when_allowed(tmp_path, still_model):
         assert ok and rep.ok, rep
 
 
-def test_zz_bounded_hostile_run(env):
+def test_bounded_hostile_run(tmp_path, still_model):
     """Every phase of vipose-soak --hostile, 40 cases each (320 in all), while
     rig 'legit2' (25 Hz) and 'legit' track: no internal reply, the stats decode,
-    both rigs got poses in every phase, and the attacks were counted."""
-    before = {k: env.counter(k) for k in ("frames_dropped_ahead", "imu_samples_implausible",
-                                          "frames_dropped_too_large", "camera_info_errors")}
-    n = env.processed()
-    res = run_hostile(env.svc, env.svc_endpoint, cases_per_phase=40, legit="legit2",
-                      timeout_s=100)
-    assert res.internal_replies == 0 and "error:internal" not in res.answers
-    assert res.stats_decodes and res.stats_counters < 2000
-    assert set(res.phases) == set(PHASES) and sum(res.cases.values()) == 40 * len(PHASES)
-    for phase, fig in res.phases.items():
-        assert fig["legit_pose_hz"] > 0, (phase, fig)
-    for name, value in before.items():
-        assert env.counter(name) > value, name
-    assert env.processed() > n
-    still_tracked(env)
+    both rigs got poses in every phase, and the attacks were counted. On a service
+    of its own (its rigs and attackers would otherwise stay in the shared one's
+    bookkeeping, e.g. the bogus-rig churn test's)."""
+    with legit_env(tmp_path, still_model) as env:
+        before = {k: env.counter(k) for k in ("frames_dropped_ahead", "imu_samples_implausible",
+                                              "frames_dropped_too_large", "camera_info_errors")}
+        n = env.processed()
+        res = run_hostile(env.svc, env.svc_endpoint, cases_per_phase=40, legit="legit2",
+                          timeout_s=100)
+        assert res.internal_replies == 0 and "error:internal" not in res.answers
+        assert res.stats_decodes and res.stats_counters < 2000
+        assert set(res.phases) == set(PHASES) and sum(res.cases.values()) == 40 * len(PHASES)
+        for phase, fig in res.phases.items():
+            assert fig["legit_pose_hz"] > 0, (phase, fig)
+        for name, value in before.items():
+            assert env.counter(name) > value, name
+        assert env.processed() > n
+        still_tracked(env)

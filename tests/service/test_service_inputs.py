@@ -7,7 +7,8 @@ import time
 import msgpack
 import numpy as np
 import pytest
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     H,
@@ -20,7 +21,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.protocol import codec
 from vipose.protocol.keys import camera_image_key, camera_info_key, imu_key, init_key
 from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch

@@ -19,8 +19,8 @@ import time
 import msgpack
 import pytest
 import zenoh
-from service_testlib import client, running, service_config, wait_for
 
+from tests.support.service import client, running, service_config, wait_for
 from vipose.protocol.cli import main as protocol_main
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(90)]

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     client,
@@ -17,7 +18,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.protocol.keys import (
     init_key,
     objects_key,

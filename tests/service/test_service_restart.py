@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 import trimesh
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     client,
@@ -17,7 +18,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.protocol.keys import init_key, objects_key, pose_key
 from vipose.service.node.service import Service, ServiceError
 

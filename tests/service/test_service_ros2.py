@@ -13,7 +13,8 @@ import time
 
 import numpy as np
 import pytest
-from service_testlib import (
+
+from tests.support.service import (
     FX,
     Collector,
     FakeRig,
@@ -26,7 +27,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.clients.ros2_bridge import Ros2SensorRelay
 from vipose.clients.sensor_publisher import SensorPublisher
 from vipose.protocol.keys import init_key

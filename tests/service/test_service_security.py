@@ -30,8 +30,8 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from service_testlib import Collector, FakeRig, free_port, wait_for
 
+from tests.support.service import Collector, FakeRig, free_port, wait_for
 from vipose.clients.pose_cli import main as pose_cli
 from vipose.clients.pose_client import NoServiceError, PoseClient
 from vipose.protocol.keys import camera_image_key, init_key, pose_key, reset_key

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import pytest
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     client,
@@ -14,7 +15,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.protocol.keys import init_key, pose_key
 from vipose.protocol.messages import ObjectList
 

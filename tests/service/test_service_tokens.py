@@ -22,7 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 import zenoh
-from service_testlib import (
+
+from tests.support.service import (
     Collector,
     FakeRig,
     H,
@@ -35,7 +36,6 @@ from service_testlib import (
     service_config,
     wait_for,
 )
-
 from vipose.clients.pose_cli import main as pose_cli
 from vipose.clients.pose_client import PoseClient, ServiceError
 from vipose.clients.sensor_publisher import SensorPublisher

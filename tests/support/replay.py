@@ -1,5 +1,6 @@
-"""Helpers shared by the replay/record tests (imported by the other test_replay_* files):
-small recordings written with RecordingWriter, Zenoh peers on loopback."""
+"""Helpers shared by the replay/record tests (``from tests.support.replay import ...``):
+small recordings written with RecordingWriter, Zenoh peers on loopback.
+tests/replay/test_replay_support.py checks them."""
 
 from __future__ import annotations
 
@@ -129,15 +130,4 @@ def read_all(path: Path) -> list[tuple[str, int, bytes]]:
     """(key, log time, data) of every vipose message, in log-time order."""
     with RecordingReader(path) as r:
         return [(m.key, m.log_time_ns, m.data) for m in r.messages() if m.type_name]
-
-
-def test_fixture_recording_reads_back(tmp_path):
-    path = make_recording(tmp_path / "r.mcap", 0.2, objects=("box", "can"))
-    msgs = read_all(path)
-    kinds = [k.rsplit("/", 1)[-1] for k, _, _ in msgs]
-    assert kinds.count("image") == 5 and kinds.count("imu") == 10 and kinds.count("gt") == 10
-    assert kinds.count("info") == 1
-    with RecordingReader(path) as r:
-        assert set(r.attachments()) == {"objects/box.glb", "objects/can.glb"}
-    assert trimesh.load(trimesh.util.wrap_as_stream(glb_box()), file_type="glb")
 

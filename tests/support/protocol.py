@@ -1,8 +1,5 @@
-"""Hypothesis strategies producing valid vipose messages (shared by the protocol tests).
-
-Named ``protocol_strategies`` rather than ``strategies`` because test folders have no
-``__init__.py``: module basenames must be unique across the whole test tree.
-"""
+"""Hypothesis strategies producing valid vipose messages (shared by the protocol tests:
+``from tests.support.protocol import ...``)."""
 
 from __future__ import annotations
 
