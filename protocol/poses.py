@@ -4,6 +4,9 @@ Conventions (docs/protocol.md):
 - A pose is ``T_co``, object -> camera: ``x_cam = R @ x_obj + t``, metres.
 - Quaternions are ``[x, y, z, w]`` (ROS / Foxglove order), unit norm.
 - Internally poses are 4x4 float64 homogeneous matrices.
+
+Own quaternion helpers rather than scipy's ``Rotation``: the light install
+(protocol + clients, e.g. on a drone) has numpy and msgpack only, no scipy.
 """
 
 from __future__ import annotations

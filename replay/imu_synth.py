@@ -17,8 +17,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from vipose.protocol.poses import matrix_to_quat
+from vipose.protocol.poses import quat_normalize
 from vipose.replay.trajectory import GRAVITY, Trajectory
 
 __all__ = ["EUROC_ADIS16448", "ImuNoise", "ImuSamples", "synthesize_imu"]
@@ -55,18 +56,6 @@ class ImuSamples:
     orientation: np.ndarray
 
 
-def _small_rotations(w: np.ndarray) -> np.ndarray:
-    """Rotation matrices (N,3,3) of small rotation vectors (N,3), by Rodrigues."""
-    th = np.linalg.norm(w, axis=1)[:, None, None]
-    K = np.zeros((len(w), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
-    K = K - K.transpose(0, 2, 1)
-    safe = np.where(th > 1e-12, th, 1.0)
-    a = np.where(th > 1e-12, np.sin(safe) / safe, 1.0)
-    b = np.where(th > 1e-12, (1 - np.cos(safe)) / safe**2, 0.5)
-    return np.eye(3) + a * K + b * (K @ K)
-
-
 def synthesize_imu(
     traj: Trajectory,
     t0: float,
@@ -100,7 +89,7 @@ def synthesize_imu(
     yaw = np.cumsum(rng.normal(0.0, noise.heading_drift * np.sqrt(dt), n))
     err = rng.normal(0.0, noise.orientation_noise, (n, 3))
     err[:, 2] += yaw  # world z is up: heading drift is about world z
-    R_err = _small_rotations(err)
-    q = matrix_to_quat(R_err @ st.R_wb)
+    R_err = Rotation.from_rotvec(err).as_matrix()
+    q = quat_normalize(Rotation.from_matrix(R_err @ st.R_wb).as_quat())  # xyzw, w >= 0
     stamps = stamp0_ns + np.round((t - t0) * 1e9).astype(np.int64)
     return ImuSamples(stamps, accel, gyro, q)

@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 __all__ = [
     "GRAVITY",
@@ -213,9 +214,7 @@ class Trajectory:
         w_look = np.stack([W[:, 2, 1], W[:, 0, 2], W[:, 1, 0]], -1)
         # roll about the optical axis: R_wc = R_look Rz(psi)
         psi, dpsi, _ = self.roll.eval(t)
-        cp, sp = np.cos(psi), np.sin(psi)
-        Rz = np.zeros((len(t), 3, 3))
-        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = cp, -sp, sp, cp, 1.0
+        Rz = Rotation.from_euler("z", psi[:, None]).as_matrix()
         R_wc = R_look @ Rz
         w_c = np.einsum("nji,nj->ni", Rz, w_look) + np.stack(
             [np.zeros_like(dpsi), np.zeros_like(dpsi), dpsi], -1
@@ -293,18 +292,6 @@ def random_trajectory(
     )
 
 
-
-def _rotvec_matrix(r: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotation vectors (N,3) -> rotation matrices (N,3,3)."""
-    th = np.linalg.norm(r, axis=-1)
-    k = r / np.maximum(th, 1e-12)[:, None]
-    K = np.zeros((len(r), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K = K - K.transpose(0, 2, 1)
-    s, c = np.sin(th)[:, None, None], (1 - np.cos(th))[:, None, None]
-    return np.eye(3) + s * K + c * (K @ K)
-
-
 @dataclass(frozen=True)
 class ObjectTrajectory:
     """A held object's world pose over time: ``T_wo(t)`` (object -> world).
@@ -323,7 +310,7 @@ class ObjectTrajectory:
         r = np.stack([s.eval(t)[0] for s in self.rotvec], -1)
         off = np.stack([s.eval(t)[0] for s in self.offset], -1)
         T = np.tile(np.eye(4), (len(t), 1, 1))
-        T[:, :3, :3] = _rotvec_matrix(r) @ self.T_wo0[:3, :3]
+        T[:, :3, :3] = Rotation.from_rotvec(r).as_matrix() @ self.T_wo0[:3, :3]
         T[:, :3, 3] = self.T_wo0[:3, 3] + off
         return T
 

@@ -20,11 +20,19 @@ Rotating about the object origin rather than the camera origin keeps the object
 inside the crop for sampled rotations, and decouples the rotation from the
 translation label. :func:`relative_label` and :func:`apply_relative` are exact
 inverses of each other.
+
+Euler angles, batch sampling and the rotation mean use scipy's ``Rotation``.
+The rotation vector <-> matrix pair keeps its own numpy formulas: the tracker
+calls it per object per frame, where scipy's per-call overhead made it slower
+(docs/performance.md).
 """
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from vipose.protocol.poses import (
     matrix_from_pose,
@@ -98,7 +106,8 @@ def axis_angle_to_matrix(w: np.ndarray) -> np.ndarray:
     """Rodrigues' formula: rotation by ``|w|`` radians about ``w / |w|``.
 
     ``R = I + sin|w|/|w| [w]x + (1 - cos|w|)/|w|^2 [w]x^2``, with the Taylor
-    series of both coefficients near zero so small angles stay exact.
+    series of both coefficients near zero so small angles stay exact. Not
+    scipy's ``from_rotvec``: this is faster per call (module docstring).
     """
     w = np.asarray(w, dtype=np.float64).reshape(3)
     th2 = float(w @ w)
@@ -117,7 +126,8 @@ def matrix_to_axis_angle(R: np.ndarray) -> np.ndarray:
     """Rotation vector ``w`` (radians, ``|w|`` in [0, pi]) of a rotation matrix.
 
     Goes through the quaternion, which is well conditioned at every angle
-    (the ``acos(trace)`` form loses the axis near 0 and near pi).
+    (the ``acos(trace)`` form loses the axis near 0 and near pi). Not scipy's
+    ``as_rotvec``: this is faster per call (module docstring).
     """
     q = matrix_to_quat(R)  # w >= 0, so the angle is in [0, pi]
     v, s = q[:3], q[3]
@@ -138,31 +148,18 @@ def euler_to_matrix(angles: np.ndarray) -> np.ndarray:
 
     Extrinsic x-y-z: ``R = Rz(c) @ Ry(b) @ Rx(a)`` (scipy's ``"xyz"``).
     """
-    a, b, c = np.asarray(angles, dtype=np.float64).reshape(3)
-    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
-    Rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
-    Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
-    Rz = np.array([[cc, -sc, 0], [sc, cc, 0], [0, 0, 1]])
-    return Rz @ Ry @ Rx
+    return Rotation.from_euler("xyz", np.asarray(angles, dtype=np.float64).reshape(3)).as_matrix()
 
 
 def matrix_to_euler(R: np.ndarray) -> np.ndarray:
     """Inverse of :func:`euler_to_matrix`; ``b`` in [-pi/2, pi/2].
 
     At gimbal lock (``|b| = pi/2``) the split between ``a`` and ``c`` is not
-    unique; ``c = 0`` is returned there.
+    unique; ``c = 0`` is returned there (scipy's choice; its warning is silenced).
     """
-    R = np.asarray(R, dtype=np.float64)
-    sb = -R[2, 0]
-    b = np.arcsin(np.clip(sb, -1.0, 1.0))
-    if abs(sb) < 1.0 - 1e-12:
-        a = np.arctan2(R[2, 1], R[2, 2])
-        c = np.arctan2(R[1, 0], R[0, 0])
-    else:
-        # With c = 0 the matrix is Ry(b) @ Rx(a), whose middle row is [0, cos a, -sin a].
-        c = 0.0
-        a = np.arctan2(-R[1, 2], R[1, 1])
-    return np.array([a, b, c])
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "Gimbal lock", UserWarning)
+        return Rotation.from_matrix(np.asarray(R, dtype=np.float64)).as_euler("xyz")
 
 
 def pseudo_exp(v: np.ndarray) -> np.ndarray:
@@ -227,7 +224,7 @@ def sample_relative(
     m = 1 if n is None else n
     eul = rng.normal(0.0, rot_sigma, size=(m, 3))
     t = rng.normal(0.0, trans_sigma, size=(m, 3))
-    w = np.stack([matrix_to_axis_angle(euler_to_matrix(e)) for e in eul])
+    w = Rotation.from_euler("xyz", eul).as_rotvec()
     out = np.concatenate([t, w], axis=1)
     return out[0] if n is None else out
 
@@ -280,13 +277,11 @@ def pose_distance(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
 
 
 def average_rotations(Rs: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """Chordal L2 mean of rotations (N, 3, 3) (Markley et al. 2007).
+    """Chordal L2 mean of rotations (N, 3, 3) (Markley et al. 2007; scipy's ``mean``).
 
     The eigenvector of the largest eigenvalue of ``sum_i w_i q_i q_i^T``: exact
     for identical inputs and insensitive to the quaternion sign.
     """
-    q = matrix_to_quat(np.asarray(Rs, dtype=np.float64).reshape(-1, 3, 3))
-    w = np.ones(len(q)) if weights is None else np.asarray(weights, dtype=np.float64)
-    M = (q * w[:, None]).T @ q
-    _, vecs = np.linalg.eigh(M)
-    return quat_to_matrix(vecs[:, -1])
+    R = Rotation.from_matrix(np.asarray(Rs, dtype=np.float64).reshape(-1, 3, 3))
+    w = None if weights is None else np.asarray(weights, dtype=np.float64)
+    return R.mean(weights=w).as_matrix()
