@@ -15,9 +15,9 @@ Rules:
   containers where multicast does not.
 - ``--mode`` sets ``mode``; without it the file's mode holds, else peer.
 - In client mode the session keeps trying to reach a router instead of failing
-  (``connect/timeout_ms: -1``, ``connect/exit_on_failure: false``); measured
-  with zenoh 1.10: ``zenoh.open`` then blocks until a router answers, rather than
-  raising at once (zenoh's client default). A peer opens at once either way and
+  (``connect/timeout_ms: -1``, ``connect/exit_on_failure: false``): with zenoh
+  1.10 ``zenoh.open`` then blocks until a router answers, rather than raising at
+  once (zenoh's client default). A peer opens at once either way and
   connects in the background when its endpoints come up. When the mode comes
   from the config file, the file's connect settings are left alone.
 

@@ -116,8 +116,8 @@ class ModelsConfig:
             call per forward, so Python threads beside it cannot stall it on the GIL).
         precision: ``float32``, ``bfloat16`` (the visual branch's convolutions and
             correlation in bf16, under autocast) or ``auto`` (bf16 where native: CPUs with
-            AMX, CUDA; else float32). See the README for its measured speed and
-            accuracy.
+            AMX, CUDA; else float32). docs/performance.md, "Precision", has its
+            speed and accuracy.
     """
 
     default: str | None = None
@@ -269,7 +269,7 @@ class ThreadsConfig:
             a query thread waits for it; 0 leaves Python's default (5 ms).
     """
 
-    torch: int = 1  # measured: 2 threads beside the render thread on 2 cores can stall 10-100x
+    torch: int = 1  # 2 threads beside the render thread on 2 cores can stall 10-100x
     opencv: int = 1
     gil_switch_ms: float = 1.0
 

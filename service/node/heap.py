@@ -1,16 +1,10 @@
 """Keep Python's cyclic garbage collector off the frame path.
 
-After start-up the process holds a few hundred thousand long-lived objects
-(torch, trimesh, pyrender, scipy, the models). Every full (generation 2)
-collection walks all of them: in an 8 s, 1-object replay through the service
-(gc callbacks around ``vipose-bench-service``'s ``run_once``) one full
-collection ran on the rig's thread and took 126 ms, three frames' worth; with
-the heap settled the same collection took 1 ms. :func:`settle` collects once and moves everything
-alive into the permanent generation (:func:`gc.freeze`), so later full
-collections only walk what was allocated since. Objects freed by reference
-counting are still freed at once; only cyclic garbage among the frozen objects
-stays (it was alive when frozen, so that is bounded by what start-up and
-warm-ups built).
+A full collection walks every long-lived object start-up left (torch, trimesh,
+pyrender, scipy, the models) and stalls a rig's thread for frames (docs/service.md,
+"Why the network is traced and the heap frozen"). :func:`settle` collects once
+and freezes the survivors (:func:`gc.freeze`), so later collections walk only
+what was allocated since; cyclic garbage among the frozen objects stays.
 """
 
 from __future__ import annotations

@@ -184,7 +184,7 @@ def decode_reduction(windows: Iterable[tuple[CropBox, int, int]],
     frame will give. A frame decoded at 1/r still has at least one pixel per crop
     pixel in every window when ``box.w >= r * out_w`` and ``box.h >= r * out_h``
     for all of them: the crops lose nothing a full decode would have given them,
-    and a 640x480 JPEG decodes in about 0.6x the time at 1/2 (measured: README).
+    and a 640x480 JPEG decodes in about 0.6x the time at 1/2 (docs/performance.md).
     1 when no reduction qualifies, or there are no crops.
     """
     windows = list(windows)

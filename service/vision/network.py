@@ -219,22 +219,20 @@ def paper_config(**overrides: Any) -> NetConfig:
 
 
 def lite_config(**overrides: Any) -> NetConfig:
-    """Real-time-on-CPU preset, chosen by measurement (``vipose-bench-network``).
+    """Real-time-on-CPU preset, chosen by measurement (``vipose-bench-network``;
+    the timings are in docs/performance.md, "Network").
 
-    - 120x160 crops (a quarter of the paper's pixels; the paper-width
-      net is still about 22 ms there, docs/performance.md).
-    - FlowNetC widths / 4: 16, 32, 64 | 81 + 8 -> 64, 128, 128, 128, 128, 256.
-      Widths / 2 cost 2.5-3x the visual time (9.6 vs 3.3 ms at batch 1).
+    - 120x160 crops (a quarter of the paper's pixels; the paper-width net is
+      still too slow there).
+    - FlowNetC widths / 4: 16, 32, 64 | 81 + 8 -> 64, 128, 128, 128, 128, 256
+      (widths / 2 cost 2.5-3x the visual time).
     - Correlation scaled to the 15x20 conv3 map: max_disp 4, stride 1 -> 81
       channels, +-32 input pixels (+-20 % of the crop width); the paper's
       2-cm / 10-deg inter-frame motions move the object ~1-2 conv3 pixels.
-    - 1D ResNet-18 with 32 base channels (32...256; 0.96 M parameters, ~1.4 ms)
-      instead of RoNIN's 64 (3.8 M, ~2.6 ms): without RoNIN's pre-trained
-      weights there is nothing to keep the width for, and it is the price of
-      the 5-ms budget.
+    - 1D ResNet-18 with 32 base channels (32...256; 0.96 M parameters)
+      instead of RoNIN's 64 (3.8 M): without RoNIN's pre-trained weights there
+      is nothing to keep the width for, and it is the price of the 5-ms budget.
 
-    Measured on 2 CPU threads, batch 1, fused (visual + inertial): ~4.5 ms
-    with :func:`fold_batchnorm`, ~5.7 ms without; visual-only ~3 ms.
     3.28 M parameters (two heads included).
     """
     base = NetConfig(
@@ -333,11 +331,10 @@ def correlation(f1: Tensor, f2: Tensor, max_disp: int, stride: int) -> Tensor:
     :func:`correlation_reference`. One ``(H*W, C) @ (C, H*W)`` product per batch
     item computes every dot product, and a gather picks each position's window
     (a zero column stands for positions outside the map). On CPU this is
-    ~14x faster than the loop of shifted products (4.6 vs 66 ms measured at
-    C=256, 30x40, 441 displacements), because one large GEMM beats 441
-    memory-bound multiply-adds even though it computes ~(H*W) / D^2 more
-    products than needed. Memory is ``B * (H*W)^2`` values: fine at the conv3
-    maps of 240x320 (1200 positions); quadratic for much larger maps.
+    ~14x faster than the loop of shifted products (docs/performance.md), because
+    one large GEMM beats 441 memory-bound multiply-adds even though it computes
+    ~(H*W) / D^2 more products than needed. Memory is ``B * (H*W)^2`` values:
+    fine at the conv3 maps of 240x320 (1200 positions); quadratic for much larger maps.
     Gradients flow through the product and the gather (a scatter-add).
     """
     _check_corr_inputs(f1, f2, max_disp, stride)

@@ -29,11 +29,9 @@ blur), which is applied to the real image ``I_t`` only, never to ``I^R``.
 ``I^R`` is rendered with :data:`REFERENCE_LIGHT`; the tracker must render its
 ``I^R_{t-1}`` the same way (that image is synthetic at test time too).
 
-Cost (2-core CPU, llvmpipe, one process, measured under a load average of ~4.7):
-80-120 pairs/s at 120x160 and ~50-55 at 240x320 with the 5 built-in objects;
-the ``I^R`` render is ~2.5 ms, ``I_t`` with distractors 4-9 ms (shaded,
-label and, when a distractor may be in front, unoccluded-silhouette passes).
-``max_distractors=0`` gives ~150-175 pairs/s at 120x160.
+Cost: a few ms of rendering per pair on llvmpipe, most of it ``I_t``'s passes
+(shaded, label and, when a distractor may be in front, unoccluded silhouettes);
+pairs per second are in docs/performance.md, "Training data".
 
 Processes: a sampler owns one :class:`~.renderer.Renderer` (one GL context),
 created on first use; give each data-loader worker its own sampler and seed.
@@ -498,7 +496,7 @@ class PairSampler:
             # Down to the camera's own sampling of the window (area average, like
             # pixel integration) and back up as the tracker's crop_image does.
             # Rendering at the native size instead would need a framebuffer per
-            # size: measured 5x slower. Both resizes map pixel-area edges onto
+            # size, 5x slower. Both resizes map pixel-area edges onto
             # edges, as crop_affine does, so no geometry moves.
             img = cv2.resize(cv2.resize(img, native, interpolation=cv2.INTER_AREA),
                              (w, h), interpolation=cv2.INTER_LINEAR)

@@ -34,13 +34,11 @@ would see if its previous estimate were the ground truth ``xi_{t-1}``:
 Meshes come with the sequences (a recording's attachments); the same mesh in
 several sequences (same content hash) is one model.
 
-Memory vs speed: frames stay in memory as the recorded JPEG bytes (~50-75 kB
-each at 640x480 q90: ~50 MB for a 30 s, 750-frame recording) and are decoded at
-full resolution when a pair needs them (~1 ms, a fraction of the ~2.5 ms render
-of ``I^R``), with a small LRU of decoded frames so that the objects of one frame
-share a decode. Caching decoded frames instead would take 0.9 MB per frame
-(690 MB per 30 s recording; 170 MB at half resolution), and half resolution
-would throw away the detail of small crops (an object 1 m away fills ~60 px).
+Frames stay in memory as the recorded JPEG bytes and are decoded at full
+resolution when a pair needs them, with a small LRU of decoded frames so that
+the objects of one frame share a decode: decoded frames would take over ten
+times the memory, and half resolution would lose small crops' detail
+(docs/performance.md, "Training data").
 """
 
 from __future__ import annotations

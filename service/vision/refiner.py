@@ -28,7 +28,7 @@ class _Autocast(torch.nn.Module):
     """The model with its visual branch under autocast to bfloat16 (its
     convolutions and the correlation's matrix product in bf16: nearly all of the
     compute); the inertial branch and the heads stay float32, which keeps the
-    output closer to float32's (measured: README, "precision")."""
+    output closer to float32's (docs/performance.md, "Precision")."""
 
     def __init__(self, model: VIPoseNet, device_type: str) -> None:
         super().__init__()
@@ -51,11 +51,10 @@ class NetworkPredictor:
     ``trace=True`` (the default) runs a frozen TorchScript trace of the model
     (made on the first call of each head, checked once against the eager
     forward, eager kept if they disagree): one C++ call per forward instead of
-    ~100 Python-dispatched ops. That is ~20 % faster alone, and it is what keeps
-    the forward fast beside other Python threads (Zenoh callbacks, queries):
-    eager torch takes the GIL back after every op, and each time can wait a
-    whole switch interval (5 ms) for a thread that holds it (measured: 6 ms
-    alone, 480 ms beside a busy Python thread; traced 4.8 and 23 ms).
+    ~100 Python-dispatched ops, so other Python threads (Zenoh callbacks,
+    queries) cannot stall it: eager torch takes the GIL back after every op and
+    may wait a whole switch interval each time (docs/service.md, "Why the
+    network is traced and the heap frozen"; timings in docs/performance.md).
 
     ``precision="bfloat16"`` runs the visual branch (convolutions, correlation)
     in bfloat16 under autocast (``"auto"``: where that is native, see
@@ -67,7 +66,7 @@ class NetworkPredictor:
                  precision: str = "float32") -> None:
         # channels-last weights: the camera crops arrive as NHWC arrays (permuted
         # to NCHW views with channels-last strides), and oneDNN's convolutions run
-        # channels-last without reordering every layer's input (measured: README).
+        # channels-last without reordering every layer's input (docs/performance.md).
         self.model = model.to(device).eval().to(memory_format=torch.channels_last)
         self.use_imu = use_imu
         self.device = torch.device(device)

@@ -15,7 +15,7 @@ Conventions (the project's, docs/design.md):
   coordinates: a point projecting to ``(u, v)`` is drawn at column ``round(u)``,
   row ``round(v)``. OpenGL puts pixel centres at +0.5, so pyrender's
   IntrinsicsCamera taken verbatim draws everything half a pixel up and left of
-  where OpenCV projects it (measured: -0.50 px in u and v); ``_to_pyrender``
+  where OpenCV projects it; ``_to_pyrender``
   shifts the principal point by +0.5 px to undo it.
 
 Threads: a GL context can be current in one thread at a time. A Renderer makes
@@ -24,24 +24,22 @@ serialises calls, so it may be created in one thread and used in another; for
 parallel rendering use one Renderer per thread (GPU buffers are per context, so
 each renderer uploads its own copy of each mesh).
 
-Implementation notes (pyrender 0.1.45; timings on 2 CPU cores, Mesa llvmpipe):
+Implementation notes (pyrender 0.1.45; costs in docs/performance.md, "Rendering"):
 
 * pyrender's offscreen framebuffer is 4x multisampled, which about halves the
   speed on llvmpipe. ``_GLRenderer`` draws into single-sample framebuffers (no
   anti-aliasing: mask edges are exact) with a 32-bit float depth buffer, and
   reads back only what a pass needs, straight from the framebuffer drawn into.
 * One framebuffer per image size is kept (LRU, ``size_cache``), so alternating
-  frames and crops does not reallocate; on llvmpipe that saves at most ~1 ms
-  per size switch (allocation is cheap there), more on drivers that stall.
+  frames and crops does not reallocate (cheap on llvmpipe, a stall on some drivers).
 * Meshes are uploaded once per ``render_key`` and stay in the persistent scene,
   hidden when unused (pyrender frees the buffers of any mesh that leaves the
   scene); visible ones are drawn nearest first so the depth test culls early.
 * Masks: with one object the mask is where depth was written (no extra pass);
   with several, one flat-colour (SEG) pass labels the front-most object per
-  pixel (~1 ms at 640x480). Unoccluded masks for ``visibility`` come from one
-  more flat pass with depth testing off and the colour logic op OR, each object
-  writing its own bit, so all objects' silhouettes (24 per pass) arrive at once:
-  5 objects at 640x480 cost ~2-3 ms that way against ~5 ms for one pass each.
+  pixel. Unoccluded masks for ``visibility`` come from one more flat pass with
+  depth testing off and the colour logic op OR, each object writing its own
+  bit, so all objects' silhouettes (24 per pass) arrive at once.
 """
 
 from __future__ import annotations
@@ -71,10 +69,7 @@ def rasterize_inline() -> None:
     unless the user chose otherwise; call before the process's first GL context.
 
     For the tracker's crop-size renders (160x120) llvmpipe's rasterizer threads
-    cost more than they share. Measured with ``vipose-bench --preset lite
-    --objects 1 5 --no-service``, ``LP_NUM_THREADS`` 2 and 0 alternating twice:
-    5 objects render 11.0 / 11.6 -> 9.3 / 9.5 ms, step 32.2 / 34.3 -> 30.5 /
-    31.3 ms; 1 object no difference (step 9.1 / 9.5 vs 9.4 / 9.0 ms). Full-frame
+    cost more than they share (docs/performance.md, "Rendering"). Full-frame
     renders (``vipose-synth``) keep llvmpipe's threads: they are big enough to split.
     """
     os.environ.setdefault("LP_NUM_THREADS", "0")
@@ -210,10 +205,9 @@ class _GLRenderer(pyrender.Renderer):
         Returns (N, H, W, 3) uint8 RGB, top row first. Every object is drawn at the
         framebuffer's origin, cleared in between, and read straight into its slot:
         drawn at other offsets of one big framebuffer (one read for all), llvmpipe
-        rounds a few pixels per image differently from a lone render (measured:
-        up to 21 pixels by one level at 160x120, growing with the offset), and the
-        renders must stay the ones the network was trained and evaluated on.
-        (Those few pixels moved the evaluator's visual-only ADD AUC by 2.8 points.)
+        rounds a few pixels per image differently from a lone render, and the
+        renders must stay the ones the network was trained and evaluated on
+        (docs/performance.md, "Several objects on one rig").
         """
         self._configure_forward_pass_viewport(flags)
         GL.glClearColor(*scene.bg_color)
