@@ -30,7 +30,12 @@ except ModuleNotFoundError:  # Python 3.10: the same parser as a package
 from vipose.protocol.errors import ProtocolError
 from vipose.protocol.keys import DEFAULT_PREFIX, is_valid_id, validate_prefix, validate_token
 from vipose.protocol.session_options import MODES
-from vipose.service.vision.imu_propagation import DEFAULT_GYRO_PRIOR
+from vipose.service.vision.imu_propagation import (
+    DEFAULT_GYRO_PRIOR,
+    DEFAULT_PRIOR_MAX_STEP,
+    DEFAULT_PRIOR_ROTATION_GAIN,
+    DEFAULT_PRIOR_TRANSLATION_GAIN,
+)
 from vipose.service.vision.precision import PRECISIONS
 
 __all__ = [
@@ -234,6 +239,13 @@ class TrackingConfig:
             its orientation turned by the camera rotation the gyro measured since,
             its position kept in the camera frame) instead of the previous pose;
             rigs without IMU always start from the previous pose.
+        prior_rotation_gain, prior_translation_gain: fractions of the network's
+            residual rotation / translation applied from the gyro prior, in (0, 1]
+            (a complementary filter: below 1 averages the network's per-frame
+            noise; an error still shrinks by ``1 - gain`` each frame).
+        prior_max_step_deg, prior_max_step_mm: the largest residual rotation
+            (degrees) / translation (mm) per camera period applied from the
+            prior; a longer one is shortened to it. 0 = no limit.
         revalidate_frames: after a gap of more than ``stale_after_s`` between a
             track's last pose and a frame, the object reports ``stale`` until the
             loss criterion has passed this many frames.
@@ -254,6 +266,10 @@ class TrackingConfig:
     gyro_prior: bool = DEFAULT_GYRO_PRIOR
     recover_s: float = 1.0
     iterations: int = 1
+    prior_rotation_gain: float = DEFAULT_PRIOR_ROTATION_GAIN
+    prior_translation_gain: float = DEFAULT_PRIOR_TRANSLATION_GAIN
+    prior_max_step_deg: float = 0.0 if DEFAULT_PRIOR_MAX_STEP is None else DEFAULT_PRIOR_MAX_STEP[0]
+    prior_max_step_mm: float = 0.0 if DEFAULT_PRIOR_MAX_STEP is None else DEFAULT_PRIOR_MAX_STEP[1]
 
 
 @dataclass(frozen=True)
@@ -538,7 +554,12 @@ def _validate(cfg: ServiceConfig) -> None:
     _positive("tracking", tr, ("imu_window", "imu_rate_hz", "imu_capacity_s", "imu_max_gap_s",
                                "face_budget", "stale_after_s", "rig_idle_s", "clock_reset_s",
                                "frame_queue", "max_frame_lead_s", "iterations"))
-    _positive("tracking", tr, ("revalidate_frames", "recover_s"), allow_zero=True)
+    _positive("tracking", tr, ("revalidate_frames", "recover_s", "prior_max_step_deg",
+                               "prior_max_step_mm"), allow_zero=True)
+    for name in ("prior_rotation_gain", "prior_translation_gain"):
+        g = getattr(tr, name)
+        if not 0.0 < g <= 1.0:
+            raise ConfigError(f"tracking.{name}: expected a fraction in (0, 1], got {g}")
     if tr.imu_capacity_s * tr.imu_rate_hz < tr.imu_window:
         raise ConfigError(
             f"tracking.imu_capacity_s: {tr.imu_capacity_s} s at {tr.imu_rate_hz} Hz holds fewer "
@@ -783,6 +804,10 @@ revalidate_frames = 10     # after a gap: "stale" until the loss criterion passe
 gyro_prior = true          # start each step from the gyro-rotated previous pose (IMU rigs)
 recover_s = 1.0            # a lost object is still tracked this long and may come back by itself
 iterations = 1             # network passes per frame (2+: render again at the estimate, correct)
+prior_rotation_gain = 1.0  # fraction of the network's residual rotation applied from the prior
+prior_translation_gain = 1.0  # the same for translation (1 = the network alone)
+prior_max_step_deg = 0.0   # longest residual rotation per frame from the prior (0 = no limit)
+prior_max_step_mm = 0.0    # longest residual translation per frame from the prior (0 = no limit)
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

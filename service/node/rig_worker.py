@@ -52,6 +52,7 @@ from vipose.service.vision.tracker import (
     TrackerConfig,
     TrackStatus,
     frame_decode_reduction,
+    prior_settings,
 )
 from vipose.service.vision.undistort import undistort_image
 
@@ -359,10 +360,16 @@ class RigWorker(threading.Thread):
         if tracker is None:
             if self._renderer is None:
                 self._renderer = Renderer()  # GL context made on first render, here
+            trk = self.config.tracking
             tracker = Tracker(net.predict, self._renderer, intr,
                               TrackerConfig(net_hw=net.net_hw,
-                                            recover_s=self.config.tracking.recover_s,
-                                            iterations=self.config.tracking.iterations))
+                                            recover_s=trk.recover_s,
+                                            iterations=trk.iterations,
+                                            **prior_settings(
+                                                trk.prior_rotation_gain,
+                                                trk.prior_translation_gain,
+                                                trk.prior_max_step_deg,
+                                                trk.prior_max_step_mm)))
             self._trackers[net.path] = tracker
         return tracker
 

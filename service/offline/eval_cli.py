@@ -117,7 +117,7 @@ def main(argv: list[str] | None = None) -> int:
     from vipose.service.vision.network import CheckpointError, load_checkpoint
     from vipose.service.vision.refiner import NetworkPredictor
     from vipose.service.vision.renderer import Renderer, rasterize_inline
-    from vipose.service.vision.tracker import TrackerConfig
+    from vipose.service.vision.tracker import TrackerConfig, prior_settings
 
     rasterize_inline()  # the tracker's crop renders, as in the service
 
@@ -172,11 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     with Renderer() as renderer:
         config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode,
                                iterations=args.iterations, recover_s=args.recover_s,
-                               prior_rotation_gain=args.prior_gain[0],
-                               prior_translation_gain=args.prior_gain[1],
-                               prior_max_step=None if args.prior_max_step is None else
-                               (float(np.deg2rad(args.prior_max_step[0])),
-                                args.prior_max_step[1] * 1e-3))
+                               **prior_settings(*args.prior_gain, *(args.prior_max_step
+                                                                    or (0.0, 0.0))))
         for protocol in protocols:
             results[protocol] = evaluate(seqs, args.methods, predictors, renderer, config,
                                          progress=bar.update, keep_poses=bool(args.plots),

@@ -24,14 +24,24 @@ import numpy as np
 
 from .geometry import invert, make_pose
 
-__all__ = ["DEFAULT_GYRO_PRIOR", "camera_rotation", "gyro_camera_rotation", "integrate_gyro",
-           "propagate_pose", "rotation_prior"]
+__all__ = ["DEFAULT_GYRO_PRIOR", "DEFAULT_PRIOR_MAX_STEP", "DEFAULT_PRIOR_ROTATION_GAIN",
+           "DEFAULT_PRIOR_TRANSLATION_GAIN", "camera_rotation", "gyro_camera_rotation",
+           "integrate_gyro", "propagate_pose", "rotation_prior"]
 
 
 #: Whether the tracker starts each step from the gyro prior by default (the
 #: service's ``tracking.gyro_prior`` and the evaluator's ``vipose`` method): on,
 #: chosen on held-out recordings (docs/accuracy.md).
 DEFAULT_GYRO_PRIOR = True
+
+#: Fractions of the network's residual rotation / translation applied from the
+#: gyro prior (the tracker's ``prior_*_gain``, the service's
+#: ``tracking.prior_*_gain``): a complementary filter between the gyro and vision.
+DEFAULT_PRIOR_ROTATION_GAIN = 1.0
+DEFAULT_PRIOR_TRANSLATION_GAIN = 1.0
+#: Largest residual (degrees, mm) per camera period applied from the prior
+#: (``tracking.prior_max_step_deg`` / ``_mm``); None = no limit.
+DEFAULT_PRIOR_MAX_STEP: tuple[float, float] | None = None
 
 
 def integrate_gyro(stamps_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: int

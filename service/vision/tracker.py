@@ -58,12 +58,18 @@ from .camera import (
     enlarged_box,
 )
 from .geometry import apply_relative, mean_motion, relative_label
-from .imu_propagation import rotation_prior
+from .imu_propagation import (
+    DEFAULT_PRIOR_MAX_STEP,
+    DEFAULT_PRIOR_ROTATION_GAIN,
+    DEFAULT_PRIOR_TRANSLATION_GAIN,
+    rotation_prior,
+)
 from .meshes import ObjectModel
 from .renderer import Light, Renderer
 
 __all__ = ["CameraRotation", "Predictor", "StepTimings", "Track", "TrackStatus", "Tracker",
-           "TrackerConfig", "frame_decode_reduction"]
+           "TrackerConfig", "clamp_step", "frame_decode_reduction", "prior_gain",
+           "prior_settings"]
 
 #: img_t (B,H,W,3) uint8 RGB, img_r (B,H,W,3) uint8, imu (1,6,K) float32 (the rig's
 #: window, shared by all B objects) or None -> (B, 6) float64 relative poses
@@ -107,14 +113,16 @@ class TrackerConfig:
     # The gyro carries the orientation between frames almost exactly, so a gain
     # below 1 averages the network's per-frame noise while it still pulls the
     # drift back (an error shrinks by 1 - gain per frame). 1 = the network alone.
-    prior_rotation_gain: float = 1.0
-    prior_translation_gain: float = 1.0
+    prior_rotation_gain: float = DEFAULT_PRIOR_ROTATION_GAIN
+    prior_translation_gain: float = DEFAULT_PRIOR_TRANSLATION_GAIN
     # Largest residual rotation (rad) / translation (m) per camera period applied
     # from the gyro prior (beyond the paper; None = no limit): a correction beyond
     # it is shortened to it, so that one wild prediction (an occluded or blurred
     # frame) moves the estimate a bounded step while steady drift is still pulled
     # back over a few frames.
-    prior_max_step: tuple[float, float] | None = None
+    prior_max_step: tuple[float, float] | None = (
+        None if DEFAULT_PRIOR_MAX_STEP is None else
+        (float(np.deg2rad(DEFAULT_PRIOR_MAX_STEP[0])), DEFAULT_PRIOR_MAX_STEP[1] * 1e-3))
     light: Light = field(default_factory=Light)
     # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
     # (camera.decode_reduction); beyond the paper, for speed.
@@ -396,6 +404,17 @@ def prior_gain(delta: np.ndarray, translation_gain: float, rotation_gain: float
     out[:3] *= translation_gain
     out[3:] *= rotation_gain
     return out
+
+
+def prior_settings(rotation_gain: float, translation_gain: float, max_step_deg: float,
+                   max_step_mm: float) -> dict:
+    """:class:`TrackerConfig` keyword arguments of the prior's filter from the units
+    a user writes (the service's ``tracking.prior_*``, ``vipose-eval --prior-*``):
+    gains as fractions, the step limit in degrees and mm (0 or less = no limit)."""
+    limit = None if max_step_deg <= 0 or max_step_mm <= 0 else \
+        (float(np.deg2rad(max_step_deg)), float(max_step_mm) * 1e-3)
+    return {"prior_rotation_gain": float(rotation_gain),
+            "prior_translation_gain": float(translation_gain), "prior_max_step": limit}
 
 
 def clamp_step(delta: np.ndarray, max_rotation: float, max_translation: float) -> np.ndarray:

@@ -15,6 +15,7 @@ from vipose.service.vision.tracker import (
     TrackStatus,
     clamp_step,
     prior_gain,
+    prior_settings,
 )
 
 pytestmark = pytest.mark.render
@@ -156,3 +157,11 @@ def test_clamp_step_shortens_only_what_is_too_long():
     out = clamp_step(d, max_rotation=1.0, max_translation=0.0025)
     np.testing.assert_allclose(out, [0.0015, 0.002, 0.0, 0.0, 0.0, 0.2])  # 5 mm -> 2.5 mm
     np.testing.assert_array_equal(clamp_step(d, 1.0, 1.0), d)
+
+
+def test_prior_settings_from_user_units():
+    got = prior_settings(0.5, 1.0, 2.0, 5.0)
+    assert got["prior_rotation_gain"] == 0.5 and got["prior_translation_gain"] == 1.0
+    assert got["prior_max_step"] == pytest.approx((np.deg2rad(2.0), 0.005))
+    assert prior_settings(1.0, 1.0, 0.0, 5.0)["prior_max_step"] is None  # 0 = no limit
+    TrackerConfig(**got)  # the keywords are the config's
