@@ -12,27 +12,23 @@ Pillow) and runs the README's drone-side example against a listening peer here:
 JPEG frames arrive, and neither torch nor OpenCV is installed.
 
 Most of their time is pip's. ``VIPOSE_SKIP_BASE_INSTALL=1`` skips both (e.g. a
-machine without the local index).
+machine without the local index); the other extras: test_clients_extras.py
+(``-m install`` selects them all).
 """
 
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 import textwrap
 
 import pytest
 import zenoh
 
 from tests.support.clients import REPO, Collector, free_port, peer_config, wait_for
+from tests.support.venv import SKIP_INSTALLS, _fresh_venv, _run, clean_env
 from vipose.protocol.messages import CameraImage, CameraInfo, ImuBatch
 
-pytestmark = [
-    pytest.mark.timeout(240),
-    pytest.mark.skipif(os.environ.get("VIPOSE_SKIP_BASE_INSTALL") == "1",
-                       reason="VIPOSE_SKIP_BASE_INSTALL=1"),
-]
+pytestmark = [pytest.mark.timeout(240), pytest.mark.install, SKIP_INSTALLS]
 
 CHECK = textwrap.dedent("""
     import importlib.util, sys
@@ -55,24 +51,6 @@ CHECK = textwrap.dedent("""
         raise AssertionError("jpeg without OpenCV should fail")
     print("OK")
 """)
-
-
-def _run(cmd: list[str], timeout: float = 120) -> subprocess.CompletedProcess:
-    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env,
-                          cwd="/")
-
-
-def _fresh_venv(tmp_path, *installs: list[str]) -> str:
-    """A new venv under ``tmp_path`` after each ``pip install <args>``; its python."""
-    venv = tmp_path / "venv"
-    r = _run([sys.executable, "-m", "venv", str(venv)])
-    assert r.returncode == 0, r.stderr
-    quiet = ["--quiet", "--disable-pip-version-check", "--no-input"]
-    for args in installs:
-        r = _run([str(venv / "bin" / "pip"), "install", *quiet, *args], timeout=180)
-        assert r.returncode == 0, r.stdout + r.stderr
-    return str(venv / "bin" / "python")
 
 
 def test_base_install_has_no_torch_or_opencv(tmp_path):
@@ -129,8 +107,7 @@ def test_jpeg_extra_runs_the_readme_drone_example_without_torch(tmp_path):
     session = zenoh.open(peer_config(listen=endpoint))
     try:
         session.declare_subscriber("vipose/rig0/**", got)
-        env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-        proc = subprocess.Popen([py, str(script), str(done)], env=env, cwd="/",
+        proc = subprocess.Popen([py, str(script), str(done)], env=clean_env(), cwd="/",
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
             wait_for(lambda: got.of("/camera/image") and got.of("/imu")
