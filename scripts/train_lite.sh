@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The command that produced service/weights/lite.pt (generic over the five built-in
-# objects, CPU, about 80 minutes on 2 cores). Training recordings use seeds 1000+,
-# which no test recording uses (scripts/eval.sh: seeds 1 and 2).
+# The command that produced the first lite weights (generic over the five built-in
+# objects, CPU, about 80 minutes on 2 cores): the start of scripts/train_lite_v2.sh,
+# which makes the shipped service/weights/lite.pt from them. Training recordings
+# use seeds 1000+, which no test recording uses (scripts/eval.sh: seeds < 1000).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh

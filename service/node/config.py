@@ -31,6 +31,7 @@ from vipose.protocol.errors import ProtocolError
 from vipose.protocol.keys import DEFAULT_PREFIX, is_valid_id, validate_prefix, validate_token
 from vipose.protocol.session_options import MODES
 from vipose.service.vision.imu_propagation import (
+    DEFAULT_FUSED_HEAD,
     DEFAULT_GYRO_PRIOR,
     DEFAULT_PRIOR_MAX_STEP,
     DEFAULT_PRIOR_ROTATION_GAIN,
@@ -114,7 +115,9 @@ class ModelsConfig:
         default: checkpoint used when an init names no model; None: the shipped
             :func:`shipped_model_path`.
         named: model id (``InitRequest.model``) -> checkpoint path.
-        use_imu: feed the IMU window (fused head); False: the visual head only.
+        use_imu: feed the IMU window to the inertial branch (fused head); False:
+            the visual head, from the gyro prior when ``tracking.gyro_prior`` is on
+            (the IMU then works through the prior).
         fold_batchnorm: fold BatchNorm into convolutions for inference (~15 % faster,
             same outputs).
         trace: run a frozen TorchScript trace of the network (same outputs; one C++
@@ -127,7 +130,7 @@ class ModelsConfig:
 
     default: str | None = None
     named: dict[str, str] = field(default_factory=dict)
-    use_imu: bool = True
+    use_imu: bool = DEFAULT_FUSED_HEAD
     fold_batchnorm: bool = True
     trace: bool = True
     precision: str = "float32"
@@ -759,7 +762,7 @@ gravity_pose = false       # also <prefix>/<rig>/objects/<obj>/gravity_pose: the
 
 [models]
 default = ""               # "" = the shipped weights: <vipose.service>/weights/lite.pt
-use_imu = true             # fused visual-inertial head; false = visual only
+use_imu = false            # inertial branch (fused head); false: visual head from the gyro prior
 fold_batchnorm = true      # fold BatchNorm for inference (same outputs, faster)
 trace = true               # TorchScript trace of the network (same outputs; GIL-proof)
 precision = "float32"      # float32, bfloat16 (autocast) or auto (bf16 where native)
@@ -804,7 +807,7 @@ revalidate_frames = 10     # after a gap: "stale" until the loss criterion passe
 gyro_prior = true          # start each step from the gyro-rotated previous pose (IMU rigs)
 recover_s = 1.0            # a lost object is still tracked this long and may come back by itself
 iterations = 1             # network passes per frame (2+: render again at the estimate, correct)
-prior_rotation_gain = 1.0  # fraction of the network's residual rotation applied from the prior
+prior_rotation_gain = 0.25 # fraction of the network's residual rotation applied from the prior
 prior_translation_gain = 1.0  # the same for translation (1 = the network alone)
 prior_max_step_deg = 0.0   # longest residual rotation per frame from the prior (0 = no limit)
 prior_max_step_mm = 0.0    # longest residual translation per frame from the prior (0 = no limit)

@@ -23,9 +23,6 @@ from vipose.service.vision.precision import PRECISIONS
 log = logging.getLogger("vipose.eval")
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "weights" / "lite.pt"
-# The visual-only baseline is the stage-1 model of the same run (its visual head was
-# trained with the stage-1 visual branch; stage 2 moves the branch on).
-DEFAULT_VISUAL_MODEL = DEFAULT_MODEL.with_name("lite.visual.pt")
 
 #: The methods run when ``--methods`` is not given (every one is in --help).
 DEFAULT_METHODS = ("vipose", "visual", "prior", "imu", "constant")
@@ -59,8 +56,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--model", default=str(DEFAULT_MODEL),
                    help="checkpoint (default: the shipped lite weights)")
     p.add_argument("--visual-model", default=None,
-                   help="checkpoint of the visual-only baseline (default: lite.visual.pt beside "
-                   "the default model when --model is not given, else --model's visual head)")
+                   help="checkpoint whose visual head the visual methods (visual, visual+prior, "
+                   "and vipose where it is the visual head) run, e.g. another run's stage-1 model "
+                   "(default: --model's visual head, as the service)")
     p.add_argument("--methods", nargs="+", choices=list(METHODS), default=list(DEFAULT_METHODS),
                    help=f"default: {' '.join(DEFAULT_METHODS)}")
     p.add_argument("--protocol", choices=[*PROTOCOLS, "both"], default="both",
@@ -144,8 +142,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         net_hw = (model.cfg.in_h, model.cfg.in_w)
         visual = model
-        vpath = args.visual_model or (str(DEFAULT_VISUAL_MODEL) if args.model == str(
-            DEFAULT_MODEL) and DEFAULT_VISUAL_MODEL.exists() else None)
+        vpath = args.visual_model
         if vpath:
             try:
                 visual, _ = load_checkpoint(vpath)

@@ -34,9 +34,10 @@ examples:
       --synth-recordings 8 --data-dir data/train_procedural
   # one object, the paper's schedule (long on CPU), from your own recordings:
   vipose-train --out my_part.pt --objects ./my_part.ply --recordings rec1.mcap rec2.mcap
-  # fine-tune the shipped visual model on one mesh for 20 minutes (no recordings:
-  # stage 1 on synthetic pairs only, the perturbation mixture a tracker meets):
-  vipose-train --out my_part.pt --init service/weights/lite.visual.pt --objects ./my_part.ply \
+  # fine-tune the shipped model's visual head (what the service runs by default) on
+  # one mesh for 20 minutes (no recordings: stage 1 on synthetic pairs only, the
+  # perturbation mixture a tracker meets):
+  vipose-train --out my_part.pt --init service/weights/lite.pt --objects ./my_part.ply \
       --stage2-epochs 0 --stage1-minutes 20 --optimizer adam --perturb tracking
 """
 

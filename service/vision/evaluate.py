@@ -48,6 +48,7 @@ import numpy as np
 from . import imu_window as imuw
 from .geometry import relative_label
 from .imu_propagation import (
+    DEFAULT_FUSED_HEAD,
     DEFAULT_GYRO_PRIOR,
     gyro_camera_rotation,
     integrate_gyro,
@@ -79,9 +80,11 @@ class MethodSpec:
         return self.head == "fused" or self.prior or self.baseline == "imu"
 
 
-#: The service's default on a rig with an IMU: the fused head (``models.use_imu``),
-#: from the gyro prior when ``tracking.gyro_prior`` is on by default.
-DEFAULT_METHOD = MethodSpec("fused", prior=DEFAULT_GYRO_PRIOR)
+#: The service's default on a rig with an IMU: the fused head when
+#: ``models.use_imu`` is on by default, else the visual head; from the gyro prior
+#: when ``tracking.gyro_prior`` is on by default.
+DEFAULT_METHOD = MethodSpec("fused" if DEFAULT_FUSED_HEAD else "visual",
+                            prior=DEFAULT_GYRO_PRIOR)
 #: The service on a camera-only rig: the visual head, no prior.
 CAMERA_ONLY_METHOD = MethodSpec("visual")
 

@@ -24,9 +24,9 @@ import numpy as np
 
 from .geometry import invert, make_pose
 
-__all__ = ["DEFAULT_GYRO_PRIOR", "DEFAULT_PRIOR_MAX_STEP", "DEFAULT_PRIOR_ROTATION_GAIN",
-           "DEFAULT_PRIOR_TRANSLATION_GAIN", "camera_rotation", "gyro_camera_rotation",
-           "integrate_gyro", "propagate_pose", "rotation_prior"]
+__all__ = ["DEFAULT_FUSED_HEAD", "DEFAULT_GYRO_PRIOR", "DEFAULT_PRIOR_MAX_STEP",
+           "DEFAULT_PRIOR_ROTATION_GAIN", "DEFAULT_PRIOR_TRANSLATION_GAIN", "camera_rotation",
+           "gyro_camera_rotation", "integrate_gyro", "propagate_pose", "rotation_prior"]
 
 
 #: Whether the tracker starts each step from the gyro prior by default (the
@@ -34,10 +34,18 @@ __all__ = ["DEFAULT_GYRO_PRIOR", "DEFAULT_PRIOR_MAX_STEP", "DEFAULT_PRIOR_ROTATI
 #: chosen on held-out recordings (docs/accuracy.md).
 DEFAULT_GYRO_PRIOR = True
 
+#: Whether a rig's IMU window also goes to the network's inertial branch (the
+#: fused head; the service's ``models.use_imu``, the evaluator's ``vipose``) by
+#: default. Off: the IMU works through the gyro prior and the visual head
+#: predicts the residual, which tracked objects the model never saw far better
+#: with the shipped weights, whose fused head fails on unfamiliar IMU windows
+#: (docs/accuracy.md).
+DEFAULT_FUSED_HEAD = False
+
 #: Fractions of the network's residual rotation / translation applied from the
 #: gyro prior (the tracker's ``prior_*_gain``, the service's
 #: ``tracking.prior_*_gain``): a complementary filter between the gyro and vision.
-DEFAULT_PRIOR_ROTATION_GAIN = 1.0
+DEFAULT_PRIOR_ROTATION_GAIN = 0.25
 DEFAULT_PRIOR_TRANSLATION_GAIN = 1.0
 #: Largest residual (degrees, mm) per camera period applied from the prior
 #: (``tracking.prior_max_step_deg`` / ``_mm``); None = no limit.

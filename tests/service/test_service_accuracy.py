@@ -64,7 +64,9 @@ def test_live_poses_match_the_offline_evaluator(tmp_path):
 
     model, _ = load_checkpoint(WEIGHTS)
     with Renderer() as r:
-        res = evaluate([seq], ["vipose"], {"fused": NetworkPredictor(model)}, r,
+        heads = {"fused": NetworkPredictor(model),
+                 "visual": NetworkPredictor(model, use_imu=False)}
+        res = evaluate([seq], ["vipose"], heads, r,
                        TrackerConfig(net_hw=(model.cfg.in_h, model.cfg.in_w)), keep_poses=True)
     live_add, off_add = [], []
     for oid, m in seq.models.items():
