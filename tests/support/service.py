@@ -92,15 +92,18 @@ def wait_matching(session: zenoh.Session, key: str, timeout: float = 5.0) -> Non
 def make_model(path: Path, still: bool = True) -> Path:
     """A random-init lite checkpoint; ``still`` zeroes the output layers so that it
     always predicts no motion (objects stay 'tracking': the tests check the plumbing,
-    not tracking quality)."""
+    not tracking quality); otherwise both heads also add 3 cm along x every frame,
+    so that whichever head the service runs trips the loss criterion (1 cm)."""
     torch.manual_seed(0)
     model = network.VIPoseNet(network.lite_config())
-    if still:
-        with torch.no_grad():
-            for head in (model.head_visual, model.head_fused):
+    with torch.no_grad():
+        for head in (model.head_visual, model.head_fused):
+            if still:
                 for fc in (head.fc_t, head.fc_w):
                     fc.weight.zero_()
                     fc.bias.zero_()
+            else:
+                head.fc_t.bias[0] += 0.03 / model.cfg.t_scale
     network.save_checkpoint(path, model, {"stage": "test"})
     return path
 
