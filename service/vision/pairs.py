@@ -57,6 +57,7 @@ __all__ = [
     "DEFAULT_INTRINSICS",
     "REFERENCE_LIGHT",
     "TRACKING_PERTURB_MIX",
+    "PerturbationMix",
     "Pair",
     "PairSampler",
     "augment",
@@ -214,6 +215,28 @@ def _may_occlude(T_a: np.ndarray, a: _ModelInfo, T_b: np.ndarray, b: _ModelInfo)
     return bool(angle < np.arcsin(a.radius / da) + np.arcsin(b.radius / db))
 
 
+class PerturbationMix:
+    """A ``((probability, scale), ...)`` mixture of perturbation sizes: each pair's
+    sigmas are multiplied by one draw. ValueError unless the probabilities sum to
+    1 and the scales are positive."""
+
+    def __init__(self, mix: Sequence[tuple[float, float]]) -> None:
+        probs = np.array([p for p, _ in mix], np.float64)
+        if len(probs) == 0 or np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6 or any(
+                sc <= 0 for _, sc in mix):
+            raise ValueError(f"perturb_mix needs probabilities summing to 1 and positive "
+                             f"scales, got {mix!r}")
+        self.probs = probs / probs.sum()
+        self.scales = np.array([sc for _, sc in mix], np.float64)
+
+    def scale(self, rng: np.random.Generator) -> float:
+        """One draw; a one-component mixture draws nothing from ``rng`` (so the
+        stream of pairs is that of no mixture)."""
+        if len(self.probs) == 1:
+            return float(self.scales[0])
+        return float(self.scales[rng.choice(len(self.probs), p=self.probs)])
+
+
 def _primitive_distractors(rng: np.random.Generator, n: int) -> list[ObjectModel]:
     """Boxes, cylinders and spheres of hand-held sizes (3-15 cm), procedurally
     coloured by the mesh loader (seeded by their hash), as generic clutter."""
@@ -286,13 +309,7 @@ class PairSampler:
     ) -> None:
         if not models:
             raise ValueError("PairSampler needs at least one model")
-        probs = np.array([p for p, _ in perturb_mix], np.float64)
-        if len(probs) == 0 or np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6 or any(
-                sc <= 0 for _, sc in perturb_mix):
-            raise ValueError(f"perturb_mix needs probabilities summing to 1 and positive "
-                             f"scales, got {perturb_mix!r}")
-        self._mix_p = probs / probs.sum()
-        self._mix_scale = np.array([sc for _, sc in perturb_mix], np.float64)
+        self._mix = PerturbationMix(perturb_mix)
         self.models = list(models)
         self.out_h, self.out_w = int(out_hw[0]), int(out_hw[1])
         self.intr = intr
@@ -329,9 +346,7 @@ class PairSampler:
         model, info = self.models[mi], self._infos[mi]
         for _ in range(100):
             T_cur = self._random_pose(rng, info)
-            # one component draws nothing: the paper's stream of pairs is unchanged
-            k = float(self._mix_scale[0] if len(self._mix_p) == 1 else
-                      self._mix_scale[rng.choice(len(self._mix_p), p=self._mix_p)])
+            k = self._mix.scale(rng)
             delta = sample_relative(rng, rot_sigma=k * self.rot_sigma,
                                     trans_sigma=k * self.trans_sigma)
             T_prev = previous_from_relative(T_cur, delta)

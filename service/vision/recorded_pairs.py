@@ -57,7 +57,7 @@ from .geometry import apply_relative, relative_label, sample_relative
 from .imu_propagation import gyro_camera_rotation, rotation_prior
 from .imu_window import DEFAULT_K, gravity_aligned, imu_window
 from .meshes import ObjectModel
-from .pairs import REFERENCE_LIGHT, Pair, augment, stack_pairs
+from .pairs import REFERENCE_LIGHT, Pair, PerturbationMix, augment, stack_pairs
 from .renderer import Renderer
 from .sequence import Sequence as RecordedSequence
 
@@ -163,13 +163,7 @@ class RecordedPairs:
         prior: bool = False,
     ) -> None:
         given = _as_sequences(paths)  # before a renderer is made: a path is refused
-        probs = np.array([p for p, _ in perturb_mix], np.float64)
-        if len(probs) == 0 or np.any(probs < 0) or abs(probs.sum() - 1.0) > 1e-6 or any(
-                sc <= 0 for _, sc in perturb_mix):
-            raise ValueError(f"perturb_mix needs probabilities summing to 1 and positive "
-                             f"scales, got {perturb_mix!r}")
-        self._mix_p = probs / probs.sum()
-        self._mix_scale = np.array([sc for _, sc in perturb_mix], np.float64)
+        self._mix = PerturbationMix(perturb_mix)
         self.prior = bool(prior)
         self.out_h, self.out_w = int(out_hw[0]), int(out_hw[1])
         self.K = int(K)
@@ -282,9 +276,7 @@ class RecordedPairs:
         T_prev = seq.T[oi][t - 1].copy()
         # Draw both numbers always, so that the stream does not depend on outcomes.
         do_perturb = rng.random() < self.perturb
-        # one component draws nothing: the default stream of pairs is unchanged
-        k = float(self._mix_scale[0] if len(self._mix_p) == 1 else
-                  self._mix_scale[rng.choice(len(self._mix_p), p=self._mix_p)])
+        k = self._mix.scale(rng)
         delta = sample_relative(rng, rot_sigma=k * self.perturb_rot,
                                 trans_sigma=k * self.perturb_trans)
         stamp = int(seq.frame_stamps[t])
