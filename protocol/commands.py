@@ -51,8 +51,8 @@ COMMANDS: dict[str, Command] = {
     "vipose-synth": Command("vipose.replay.synth_cli:main", ("synth",)),
     # the service, training and evaluation
     "vipose-service": Command("vipose.service.node.cli:main", ("service",)),
-    "vipose-train": Command("vipose.service.offline.train_cli:main", ("service", "replay")),
-    "vipose-eval": Command("vipose.service.offline.eval_cli:main", ("service", "replay")),
+    "vipose-train": Command("vipose.training.train_cli:main", ("service", "replay")),
+    "vipose-eval": Command("vipose.evaluation.eval_cli:main", ("service", "replay")),
     # benchmarks and soaks measure every part
     "vipose-bench-service": Command("vipose.bench.service:main", ("service", "replay")),
     "vipose-bench": Command("vipose.bench.step:main", ("service", "replay")),

@@ -22,8 +22,9 @@ PARTS: dict[str, str] = {
     "vipose.replay": "replay",
     "vipose.service": "service",  # the package itself: a docstring and the shipped weights
     "vipose.service.vision": "service.vision",
-    "vipose.service.offline": "service.offline",
     "vipose.service.node": "service.node",
+    "vipose.training": "training",
+    "vipose.evaluation": "evaluation",
     "vipose.bench": "bench",
 }
 
@@ -33,6 +34,8 @@ FOLDERS: dict[str, str] = {
     "clients": "vipose.clients",
     "replay": "vipose.replay",
     "service": "vipose.service",
+    "training": "vipose.training",
+    "evaluation": "vipose.evaluation",
     "bench": "vipose.bench",
 }
 
@@ -50,14 +53,16 @@ ALLOWED: dict[str, set[str]] = {
     "service": set(),
     # the vision core: no Zenoh, no recordings (callers load sequences and hand them in)
     "service.vision": {"protocol"},
-    # vipose-train / vipose-eval: glue between the recordings and the vision core
-    "service.offline": {"protocol", "service.vision", "replay"},
+    # vipose-train: pair samplers and the loop on the vision core, sequences from recordings
+    "training": {"protocol", "service.vision", "replay"},
+    # vipose-eval: metrics and the evaluator on the vision core's tracker, recordings in
+    "evaluation": {"protocol", "service.vision", "replay"},
     # the Zenoh node: the vision core, the shipped weights (vipose.service) and the
     # clients' pose outputs (gravity-aligned, ROS 2); never the recordings package
     "service.node": {"protocol", "service", "service.vision", "clients"},
     # benchmarks and soaks measure every part; nothing imports them
-    "bench": {"protocol", "clients", "replay", "service", "service.vision", "service.offline",
-              "service.node"},
+    "bench": {"protocol", "clients", "replay", "service", "service.vision", "service.node",
+              "training", "evaluation"},
 }
 
 #: Arrows that are allowed only inside ``try: ... except ImportError`` (the
@@ -69,7 +74,8 @@ FORBIDDEN_THIRD_PARTY: dict[str, set[str]] = {
     # runs in the service, the trainer and the evaluator alike: no network I/O, no MCAP
     "service.vision": {"zenoh", "mcap", "mcap_ros2"},
     # offline training and evaluation talk to no one
-    "service.offline": {"zenoh"},
+    "training": {"zenoh"},
+    "evaluation": {"zenoh"},
 }
 
 

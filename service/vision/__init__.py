@@ -1,1 +1,2 @@
-"""Vision core: geometry, camera + crops, meshes, renderer, metrics. No Zenoh, no network I/O."""
+"""Vision core: what the running tracker needs (geometry, camera + crops, meshes, renderer,
+network, tracker, IMU windows). No Zenoh, no network I/O."""

@@ -187,7 +187,7 @@ def test_import_bop_scene(tmp_path):
 
 @pytest.mark.render
 def test_vipose_eval_scores_an_imported_recording_without_imu(tmp_path):
-    from vipose.service.offline.eval_cli import main as eval_main
+    from vipose.evaluation.eval_cli import main as eval_main
 
     frames, mesh, poses = _user_data(tmp_path, n=3)
     out = tmp_path / "mine.mcap"

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from vipose.evaluation.evaluate import evaluate, summarize
 from vipose.replay.sequences import load_sequence
 from vipose.replay.synth import SynthConfig, synthesize
 from vipose.service.vision.camera import Intrinsics
-from vipose.service.vision.evaluate import evaluate, summarize
 from vipose.service.vision.geometry import relative_label
 from vipose.service.vision.renderer import Renderer
 

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from vipose.evaluation.metrics import accuracy_curve, add_error, adds_error, auc, auc_table
 from vipose.service.vision import geometry as g
-from vipose.service.vision.metrics import accuracy_curve, add_error, adds_error, auc, auc_table
 
 
 def cube_points(n: int = 500, seed: int = 0) -> np.ndarray:

@@ -5,10 +5,10 @@ import json
 
 import pytest
 
+from vipose.evaluation.eval_cli import main as eval_main
 from vipose.replay.synth import SynthConfig, synthesize
-from vipose.service.offline.eval_cli import main as eval_main
-from vipose.service.offline.train_cli import main as train_main
 from vipose.service.vision.network import load_checkpoint
+from vipose.training.train_cli import main as train_main
 
 pytestmark = pytest.mark.render
 

@@ -12,8 +12,8 @@ from vipose.service.vision.builtin_objects import builtin_model
 from vipose.service.vision.camera import CropBox, crop_image, crop_intrinsics, project_points
 from vipose.service.vision.geometry import apply_relative, pose_distance, relative_label
 from vipose.service.vision.imu_window import gravity_aligned, imu_window
-from vipose.service.vision.pairs import DEFAULT_INTRINSICS, PairSampler, augment
-from vipose.service.vision.recorded_pairs import RecordedPairs
+from vipose.training.pairs import DEFAULT_INTRINSICS, PairSampler, augment
+from vipose.training.recorded_pairs import RecordedPairs
 
 pytestmark = pytest.mark.render
 

@@ -6,8 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vipose.service.offline.train_cli import main as train_main
-from vipose.service.offline.train_cli import scene_objects
 from vipose.service.vision.builtin_objects import builtin_model
 from vipose.service.vision.geometry import axis_angle_to_matrix, make_pose
 from vipose.service.vision.meshes import load_mesh
@@ -26,6 +24,8 @@ from vipose.service.vision.procedural_objects import (
     procedural_seed,
 )
 from vipose.service.vision.renderer import Renderer
+from vipose.training.train_cli import main as train_main
+from vipose.training.train_cli import scene_objects
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 SEEDS = range(30)

@@ -102,8 +102,8 @@ def test_precision_names():
 
 
 def test_the_evaluator_defaults_to_the_service_precision():
+    from vipose.evaluation.eval_cli import build_parser
     from vipose.service.node.config import ConfigError, ModelsConfig, parse_config
-    from vipose.service.offline.eval_cli import build_parser
 
     args = build_parser().parse_args(["x.mcap"])
     assert args.precision == ModelsConfig().precision

@@ -2,7 +2,7 @@
 under the tracking protocol (never reset: the headline) and the paper's (reset
 from ground truth on loss).
 
-Offline (no Zenoh), on the service's tracking code path (:mod:`..vision.tracker`).
+Offline (no Zenoh), on the service's tracking code path (:mod:`vipose.service.vision.tracker`).
 Exit codes: 0 done, 2 bad arguments or unreadable inputs, 1 failure.
 """
 
@@ -22,7 +22,7 @@ from vipose.service.vision.precision import PRECISIONS
 
 log = logging.getLogger("vipose.eval")
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "weights" / "lite.pt"
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "service" / "weights" / "lite.pt"
 
 #: The methods run when ``--methods`` is not given (every one is in --help).
 DEFAULT_METHODS = ("vipose", "visual", "prior", "imu", "constant")
@@ -39,7 +39,7 @@ examples:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
-    from vipose.service.vision.evaluate import METHODS, PROTOCOLS
+    from vipose.evaluation.evaluate import METHODS, PROTOCOLS
 
     p = argparse.ArgumentParser(
         prog="vipose-eval",
@@ -109,9 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
+    from vipose.evaluation.evaluate import PROTOCOLS, evaluate, method_spec, summarize
     from vipose.replay.recording import RecordingError
     from vipose.replay.sequences import load_sequences
-    from vipose.service.vision.evaluate import PROTOCOLS, evaluate, method_spec, summarize
     from vipose.service.vision.network import CheckpointError, load_checkpoint
     from vipose.service.vision.refiner import NetworkPredictor
     from vipose.service.vision.renderer import Renderer, rasterize_inline
@@ -243,8 +243,8 @@ def write_plots(out_dir: Path, results: dict, seqs: list) -> None:
     """accuracy_add.png, accuracy_adds.png and contact_sheet.png under ``out_dir``."""
     import cv2
 
-    from vipose.service.vision.drawing import PALETTE, contact_sheet, draw_model, plot_curves
-    from vipose.service.vision.metrics import accuracy_curve
+    from vipose.evaluation.drawing import PALETTE, contact_sheet, draw_model, plot_curves
+    from vipose.evaluation.metrics import accuracy_curve
 
     out_dir.mkdir(parents=True, exist_ok=True)
     for kind in ("add", "adds"):

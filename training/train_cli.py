@@ -88,16 +88,16 @@ def _models(objects: list[str]):
 
 
 def _pair_sampler(objects: list[str], out_hw: tuple[int, int], seed: int, **options):
-    from vipose.service.vision.pairs import PairSampler
+    from vipose.training.pairs import PairSampler
 
     return PairSampler(_models(objects), out_hw=out_hw, seed=seed, **options)
 
 
 def sampler_options(perturb: str, occluder_prob: float | None) -> dict:
     """PairSampler keyword arguments of ``--perturb`` (``paper``: N(0, 10 deg^2) /
-    N(0, (2 cm)^2) per axis; ``tracking``: :data:`~..vision.pairs.TRACKING_PERTURB_MIX`)
+    N(0, (2 cm)^2) per axis; ``tracking``: :data:`~.pairs.TRACKING_PERTURB_MIX`)
     and ``--occluder-prob`` (None: the sampler's default)."""
-    from vipose.service.vision.pairs import TRACKING_PERTURB_MIX
+    from vipose.training.pairs import TRACKING_PERTURB_MIX
 
     out: dict = {}
     if perturb == "tracking":
@@ -111,9 +111,9 @@ def sampler_options(perturb: str, occluder_prob: float | None) -> dict:
 
 def recorded_options(perturb: str, prior: bool, min_visible: float | None) -> dict:
     """RecordedPairs keyword arguments of ``--recorded-perturb`` (``default``: 2 deg /
-    5 mm half the time; ``tracking``: :data:`~..vision.recorded_pairs.TRACKING_RECORDED_MIX`
+    5 mm half the time; ``tracking``: :data:`~.recorded_pairs.TRACKING_RECORDED_MIX`
     on 80 % of pairs), ``--prior`` and ``--min-visible`` (None: the default)."""
-    from vipose.service.vision.recorded_pairs import TRACKING_RECORDED_MIX
+    from vipose.training.recorded_pairs import TRACKING_RECORDED_MIX
 
     out: dict = {"prior": bool(prior)}
     if perturb == "tracking":
@@ -130,7 +130,7 @@ def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int
     if not recordings:
         return None
     from vipose.replay.sequences import load_sequences
-    from vipose.service.vision.recorded_pairs import RecordedPairs
+    from vipose.training.recorded_pairs import RecordedPairs
 
     return RecordedPairs(load_sequences(recordings), out_hw=out_hw, K=imu_len, seed=seed,
                          **options)
@@ -139,7 +139,7 @@ def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int
 def _validation(objects: list[str], recordings: list[str], out_hw, imu_len: int, seed: int,
                 n: int, device: torch.device, rec_options: dict | None = None):
     """Fixed held-out pairs and a function scoring a model on them (median errors)."""
-    from vipose.service.vision.training import batch_to_torch
+    from vipose.training.loop import batch_to_torch
 
     sets: dict[str, dict] = {"synthetic": _pair_sampler(objects, out_hw, seed).sample_batch(n)}
     rec = _recorded_pairs(recordings, out_hw, imu_len, seed, **(rec_options or {}))
@@ -252,9 +252,9 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     from tqdm import tqdm
 
     from vipose.service.vision import network as netm
-    from vipose.service.vision import training as tr
     from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
     from vipose.service.vision.procedural_objects import expand_object_names
+    from vipose.training import loop as tr
 
     try:
         objects = expand_object_names(list(args.objects or BUILTIN_OBJECTS))
@@ -358,7 +358,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
             model = (init_model if init_model is not None else netm.VIPoseNet(net_cfg)).to(device)
             init_model = None
         if stage.name == "joint" and state is None and args.imu_pretrain_minutes > 0:
-            from vipose.service.offline.imu_pretrain import pretrain_inertial
+            from vipose.training.imu_pretrain import pretrain_inertial
 
             report["imu_pretrain"] = pretrain_inertial(model, args.imu_pretrain_minutes,
                                                        args.seed, device=device)

@@ -33,7 +33,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from .network import NetConfig, VIPoseNet, load_checkpoint, pose_loss, save_checkpoint
+from vipose.service.vision.network import (
+    NetConfig,
+    VIPoseNet,
+    load_checkpoint,
+    pose_loss,
+    save_checkpoint,
+)
 
 log = logging.getLogger("vipose.train")
 

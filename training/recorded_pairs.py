@@ -52,14 +52,21 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera import CropBox, Intrinsics, crop_image, crop_intrinsics, enlarged_box
-from .geometry import apply_relative, relative_label, sample_relative
-from .imu_propagation import gyro_camera_rotation, rotation_prior
-from .imu_window import DEFAULT_K, gravity_aligned, imu_window
-from .meshes import ObjectModel
+from vipose.service.vision.camera import (
+    CropBox,
+    Intrinsics,
+    crop_image,
+    crop_intrinsics,
+    enlarged_box,
+)
+from vipose.service.vision.geometry import apply_relative, relative_label, sample_relative
+from vipose.service.vision.imu_propagation import gyro_camera_rotation, rotation_prior
+from vipose.service.vision.imu_window import DEFAULT_K, gravity_aligned, imu_window
+from vipose.service.vision.meshes import ObjectModel
+from vipose.service.vision.renderer import Renderer
+from vipose.service.vision.sequence import Sequence as RecordedSequence
+
 from .pairs import REFERENCE_LIGHT, Pair, PerturbationMix, augment, stack_pairs
-from .renderer import Renderer
-from .sequence import Sequence as RecordedSequence
 
 __all__ = ["TRACKING_RECORDED_MIX", "RecordedPairs"]
 

@@ -8,8 +8,8 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
-from .camera import project_points
-from .meshes import ObjectModel
+from vipose.service.vision.camera import project_points
+from vipose.service.vision.meshes import ObjectModel
 
 __all__ = ["PALETTE", "contact_sheet", "draw_model", "plot_curves"]
 

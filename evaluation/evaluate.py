@@ -45,19 +45,27 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import imu_window as imuw
-from .geometry import relative_label
-from .imu_propagation import (
+from vipose.service.vision import imu_window as imuw
+from vipose.service.vision.geometry import relative_label
+from vipose.service.vision.imu_propagation import (
     DEFAULT_FUSED_HEAD,
     DEFAULT_GYRO_PRIOR,
     gyro_camera_rotation,
     integrate_gyro,
     propagate_pose,
 )
+from vipose.service.vision.renderer import Renderer
+from vipose.service.vision.sequence import Sequence
+from vipose.service.vision.tracker import (
+    CameraRotation,
+    Predictor,
+    StepTimings,
+    Tracker,
+    TrackerConfig,
+    TrackStatus,
+)
+
 from .metrics import add_error, adds_error, auc
-from .renderer import Renderer
-from .sequence import Sequence
-from .tracker import CameraRotation, Predictor, StepTimings, Tracker, TrackerConfig, TrackStatus
 
 __all__ = ["DEFAULT_METHOD", "FALSE_LOSS_M", "METHODS", "MISSED_LOSS_M", "PROTOCOLS",
            "MethodResult", "MethodSpec", "ObjectScores", "VISIBILITY_BINS", "evaluate",

@@ -47,11 +47,22 @@ import cv2
 import numpy as np
 import trimesh
 
-from .camera import CropBox, Intrinsics, crop_affine, crop_intrinsics, enlarged_box
-from .geometry import make_pose, previous_from_relative, quat_to_matrix, sample_relative
-from .meshes import ObjectModel, model_from_trimesh
-from .renderer import Light, Renderer
-from .textures import TEXTURE_KINDS, texture
+from vipose.service.vision.camera import (
+    CropBox,
+    Intrinsics,
+    crop_affine,
+    crop_intrinsics,
+    enlarged_box,
+)
+from vipose.service.vision.geometry import (
+    make_pose,
+    previous_from_relative,
+    quat_to_matrix,
+    sample_relative,
+)
+from vipose.service.vision.meshes import ObjectModel, model_from_trimesh
+from vipose.service.vision.renderer import Light, Renderer
+from vipose.service.vision.textures import TEXTURE_KINDS, texture
 
 __all__ = [
     "DEFAULT_INTRINSICS",
