@@ -18,8 +18,9 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from vipose.datagen.models import builtin_model
+from vipose.objects.builtin import BUILTIN_OBJECTS
 from vipose.protocol.cli_args import add_json_option, write_json
-from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_model
 from vipose.service.vision.camera import Intrinsics, crop_intrinsics, enlarged_box
 from vipose.service.vision.renderer import Renderer
 

@@ -66,8 +66,8 @@ def _untrained_model(path: Path) -> Path:
 
 
 def _recording(cache: Path, n_objects: int, seconds: float, width: int, height: int) -> Path:
-    from vipose.replay.synth import SynthConfig, synthesize
-    from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
+    from vipose.datagen.synth import SynthConfig, synthesize
+    from vipose.objects.builtin import BUILTIN_OBJECTS
 
     path = cache / f"bench-{n_objects}obj-{seconds:g}s-{width}x{height}.mcap"
     if not path.exists():

@@ -395,9 +395,9 @@ def run_scenario(name: str, recording: Path, model: Path, *, minutes: float, war
     """Run scenario ``name`` (``a`` or ``b``) against a fresh in-process service."""
     import subprocess
 
+    from vipose.objects.builtin import BUILTIN_OBJECTS
     from vipose.service.node.config import ModelsConfig, ServiceConfig
     from vipose.service.node.service import Service
-    from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
 
     objs = list(objects or BUILTIN_OBJECTS[:_RECORDED_OBJECTS])
     rigs = _layout(name, objs)

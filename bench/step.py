@@ -349,8 +349,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import torch
     import zenoh
 
+    from vipose.datagen.sequences import load_sequence
     from vipose.protocol.session_options import make_zenoh_config
-    from vipose.replay.sequences import load_sequence
     from vipose.service.node.heap import settle
 
     from . import service as bench

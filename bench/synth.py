@@ -21,8 +21,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seconds", type=float, default=4.0, help="recording length per case")
     add_json_option(p, "the figures")
     args = p.parse_args(argv)
+    from vipose.datagen.synth import SynthConfig, synthesize
     from vipose.replay import synth
-    from vipose.replay.synth import SynthConfig, synthesize
     from vipose.service.vision.renderer import Renderer
 
     render_time = [0.0]

@@ -5,7 +5,8 @@ and object poses (the tracking service's stream), and logs them to Foxglove
 channels served by foxglove-sdk's WebSocket server (``foxglove.start_server``),
 so that a person sees the tracked objects drawn over the live video (Image
 panel with the calibration, or the 3D panel). Needs the ``view`` extra
-(``foxglove-sdk``); the built-in object meshes also need the ``service`` extra.
+(``foxglove-sdk``); the built-in object meshes also need trimesh and Pillow
+(the ``service`` or ``synth`` extra).
 
 Channels (``<rig>`` the rig id; schemas are Foxglove's protobuf ones):
 
@@ -204,22 +205,22 @@ def load_mesh_file(path: str | Path, scale: float = 1.0) -> Mesh:
 
 
 def builtin_mesh_names() -> tuple[str, ...] | None:
-    """Names of the built-in objects, or None without the service extra."""
+    """Names of the built-in objects, or None without the catalogue's packages."""
     try:
-        from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
+        from vipose.objects.builtin import BUILTIN_OBJECTS
     except ImportError:
         return None
     return tuple(BUILTIN_OBJECTS)
 
 
 def builtin_mesh(name: str) -> Mesh | None:
-    """The built-in object ``name`` as GLB, or None (unknown name, or no service extra).
+    """The built-in object ``name`` as GLB, or None (unknown name, or no catalogue).
 
-    The built-in catalogue lives in the service's vision core (it needs trimesh
-    and Pillow), so it is imported here, on demand, and only if installed.
+    The catalogue (vipose.objects) needs trimesh and Pillow (the service or synth
+    extra), so it is imported here, on demand, and only if installed.
     """
     try:
-        from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_glb
+        from vipose.objects.builtin import BUILTIN_OBJECTS, builtin_glb
     except ImportError:
         return None
     if name not in BUILTIN_OBJECTS:

@@ -109,9 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
     from tqdm import tqdm
 
+    from vipose.datagen.sequences import load_sequences
     from vipose.evaluation.evaluate import PROTOCOLS, evaluate, method_spec, summarize
     from vipose.replay.recording import RecordingError
-    from vipose.replay.sequences import load_sequences
     from vipose.service.vision.network import CheckpointError, load_checkpoint
     from vipose.service.vision.refiner import NetworkPredictor
     from vipose.service.vision.renderer import Renderer, rasterize_inline

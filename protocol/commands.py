@@ -48,7 +48,7 @@ COMMANDS: dict[str, Command] = {
     "vipose-replay": Command("vipose.replay.replay_cli:main", ("replay",)),
     "vipose-record": Command("vipose.replay.record_cli:main", ("replay",)),
     "vipose-import": Command("vipose.replay.import_cli:main", ("replay",)),
-    "vipose-synth": Command("vipose.replay.synth_cli:main", ("synth",)),
+    "vipose-synth": Command("vipose.datagen.synth_cli:main", ("synth",)),
     # the service, training and evaluation
     "vipose-service": Command("vipose.service.node.cli:main", ("service",)),
     "vipose-train": Command("vipose.training.train_cli:main", ("service", "replay")),

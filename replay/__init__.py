@@ -1,1 +1,1 @@
-"""MCAP recordings: synthesize, record, replay."""
+"""MCAP recordings over the protocol: the format, record, replay, import users' data."""

@@ -153,9 +153,9 @@ def _report(rec: Path, live: dict, stats: dict, out: Path, env: dict,
     import cv2
     import numpy as np
 
+    from vipose.datagen.sequences import load_sequence
     from vipose.evaluation.drawing import PALETTE, contact_sheet, draw_model, plot_curves
     from vipose.evaluation.metrics import accuracy_curve, add_error, adds_error, auc
-    from vipose.replay.sequences import load_sequence
 
     seq = load_sequence(rec)
     idx = {int(s): i for i, s in enumerate(seq.frame_stamps)}

@@ -17,8 +17,8 @@ import time
 import numpy as np
 import torch
 
-from vipose.replay.imu_synth import synthesize_imu
-from vipose.replay.trajectory import MOTION_PROFILES, random_trajectory
+from vipose.datagen.imu_synth import synthesize_imu
+from vipose.datagen.trajectory import MOTION_PROFILES, random_trajectory
 from vipose.service.vision import imu_window as imuw
 from vipose.service.vision.network import VIPoseNet
 

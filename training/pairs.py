@@ -47,6 +47,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from vipose.objects.textures import TEXTURE_KINDS, texture
 from vipose.service.vision.camera import (
     CropBox,
     Intrinsics,
@@ -62,7 +63,6 @@ from vipose.service.vision.geometry import (
 )
 from vipose.service.vision.meshes import ObjectModel, model_from_trimesh
 from vipose.service.vision.renderer import Light, Renderer
-from vipose.service.vision.textures import TEXTURE_KINDS, texture
 
 __all__ = [
     "DEFAULT_INTRINSICS",

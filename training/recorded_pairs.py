@@ -1,7 +1,7 @@
 """Training pairs from recordings: stage 1's recorded 1/8 and all of stage 2.
 
 Works on in-memory :class:`~.sequence.Sequence` objects only: load them from
-MCAP recordings with :func:`vipose.replay.sequences.load_sequences` first (as
+MCAP recordings with :func:`vipose.datagen.sequences.load_sequences` first (as
 ``vipose-train`` does). The vision core reads no files and never imports the
 recordings package (replay depends on the vision core, not the other way);
 a recording path is refused with a :class:`TypeError` that says so.
@@ -117,7 +117,7 @@ def _as_sequences(sources: Sequence[RecordedSequence]) -> list[RecordedSequence]
     if bad:
         raise TypeError(
             f"RecordedPairs takes in-memory sequences, not {bad[0]!r}: load recordings "
-            f"with vipose.replay.sequences.load_sequences(paths) first")
+            f"with vipose.datagen.sequences.load_sequences(paths) first")
     return list(sources)
 
 
@@ -126,7 +126,7 @@ class RecordedPairs:
 
     Args:
         paths: sequences in memory (:class:`~.sequence.Sequence`, one per rig of
-            a recording), from :func:`vipose.replay.sequences.load_sequences`
+            a recording), from :func:`vipose.datagen.sequences.load_sequences`
             of recordings made by ``vipose-synth`` or ``vipose-record``; a path
             is refused (:class:`TypeError`).
         out_hw: network input (height, width), pixels.

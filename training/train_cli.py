@@ -81,8 +81,9 @@ class PairStream(IterableDataset):
 
 
 def _models(objects: list[str]):
+    from vipose.datagen.models import named_model
+    from vipose.objects.procedural import is_named_object
     from vipose.service.vision.meshes import load_mesh
-    from vipose.service.vision.procedural_objects import is_named_object, named_model
 
     return [named_model(o) if is_named_object(o) else load_mesh(o) for o in objects]
 
@@ -129,7 +130,7 @@ def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int
                     **options):
     if not recordings:
         return None
-    from vipose.replay.sequences import load_sequences
+    from vipose.datagen.sequences import load_sequences
     from vipose.training.recorded_pairs import RecordedPairs
 
     return RecordedPairs(load_sequences(recordings), out_hw=out_hw, K=imu_len, seed=seed,
@@ -251,9 +252,9 @@ def main(argv: list[str] | None = None) -> int:
 def _train(args: argparse.Namespace, argv: list[str]) -> int:
     from tqdm import tqdm
 
+    from vipose.objects.builtin import BUILTIN_OBJECTS
+    from vipose.objects.procedural import expand_object_names
     from vipose.service.vision import network as netm
-    from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
-    from vipose.service.vision.procedural_objects import expand_object_names
     from vipose.training import loop as tr
 
     try:
@@ -287,7 +288,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     if recordings and init_model is None:
         # normalise the IMU input with the statistics of the recordings (per channel of
         # imu_window.CHANNELS, in the gravity-aligned frame)
-        from vipose.replay.sequences import load_sequences
+        from vipose.datagen.sequences import load_sequences
         from vipose.service.vision.imu_window import gravity_aligned
 
         six = np.concatenate([gravity_aligned(s.imu_accel, s.imu_gyro, s.imu_orientation)
@@ -413,7 +414,7 @@ def scene_objects(objects: list[str], k: int, per_scene: int = _SCENE_OBJECTS) -
 
 def _synthesize_training_data(args: argparse.Namespace, objects: list[str]) -> list[str]:
     """Training recordings with seeds 1000+ (test recordings use seeds below 1000)."""
-    from vipose.replay.synth import SynthConfig, synthesize
+    from vipose.datagen.synth import SynthConfig, synthesize
 
     d = Path(args.data_dir)
     d.mkdir(parents=True, exist_ok=True)

@@ -6,7 +6,7 @@ Sources:
   :func:`vipose.service.vision.meshes.load_mesh` reads from bytes);
 - catalogue: a name, looked up first as ``<catalogue_dir>/<name>.glb|.ply|.obj|.stl``
   (the operator's files win), then among the built-in objects
-  (:data:`~vipose.service.vision.builtin_objects.BUILTIN_OBJECTS`).
+  (:data:`~vipose.objects.builtin.BUILTIN_OBJECTS`).
 
 Names are key-safe ids (no ``/``, no ``..``), and every candidate path is
 resolved (symlinks followed) and must still lie inside the catalogue directory:
@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vipose.objects.builtin import BUILTIN_OBJECTS, builtin_glb
 from vipose.protocol.keys import is_valid_id
-from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_glb
 from vipose.service.vision.meshes import MeshError, ObjectModel, load_mesh
 
 from .budgets import mesh_counts, mesh_problem

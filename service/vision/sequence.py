@@ -2,9 +2,9 @@
 
 The offline tools (training on recorded pairs, the evaluator) work on
 :class:`Sequence` objects. Loading one from an MCAP recording is the job of
-:func:`vipose.replay.sequences.load_sequence`, so that the vision core never
-imports the recordings package (replay depends on the vision core, not the
-other way round).
+:func:`vipose.datagen.sequences.load_sequence`, so that the vision core never
+imports the recordings package (datagen depends on the vision core and replay,
+not the other way round).
 """
 
 from __future__ import annotations

@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 import trimesh
 
+from vipose.datagen.sequences import load_sequence
 from vipose.protocol.poses import matrix_from_pose
 from vipose.replay import importer as imp
 from vipose.replay.import_cli import main as import_main
-from vipose.replay.sequences import load_sequence
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -26,7 +26,7 @@ def random_model(tmp_path_factory):
 @pytest.fixture(scope="session")
 def recording(tmp_path_factory):
     """A 1 s synthetic recording of two objects (320x240 to keep it quick)."""
-    from vipose.replay.synth import SynthConfig, synthesize
+    from vipose.datagen.synth import SynthConfig, synthesize
 
     path = tmp_path_factory.mktemp("rec") / "two.mcap"
     synthesize(SynthConfig(seconds=1.0, objects=("sugar_box", "tomato_soup_can"), width=320,

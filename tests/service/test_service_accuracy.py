@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 
 from tests.support.service import Collector, client, running, service_config
+from vipose.datagen.sequences import load_sequence
+from vipose.datagen.synth import SynthConfig, synthesize
 from vipose.evaluation.evaluate import evaluate
 from vipose.evaluation.metrics import add_error, auc
 from vipose.replay.replayer import Replayer
-from vipose.replay.sequences import load_sequence
 from vipose.replay.sources import open_source
-from vipose.replay.synth import SynthConfig, synthesize
 from vipose.service.vision.network import load_checkpoint
 from vipose.service.vision.refiner import NetworkPredictor
 from vipose.service.vision.renderer import Renderer

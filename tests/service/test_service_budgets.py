@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from vipose.objects.builtin import builtin_glb
 from vipose.service.node.budgets import (
     ENCODED_SLACK_BYTES,
     LeadGuard,
@@ -33,7 +34,6 @@ from vipose.service.node.logs import RateLimitedLog
 from vipose.service.node.registry import Registry
 from vipose.service.node.state_store import QuotaError, StateStore
 from vipose.service.node.stats import Stats, capped_counters
-from vipose.service.vision.builtin_objects import builtin_glb
 from vipose.service.vision.sequence import JPEG_HEADER_MARKERS, encoded_size
 
 SOI = b"\xff\xd8"

@@ -9,5 +9,6 @@ stay in the folders' ``conftest.py`` files, which import what they need from her
 - :mod:`tests.support.clients`: the client tests (loopback peers, a fake service, CLIs)
 - :mod:`tests.support.protocol`: Hypothesis strategies of valid protocol messages
 - :mod:`tests.support.replay`: the replay/record tests (small recordings, peers)
+- :mod:`tests.support.render`: the headless renderer fixture (vision, objects)
 - :mod:`tests.support.venv`: fresh venvs of the install tests (base install, each extra)
 """

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from vipose.datagen.sequences import load_sequence
+from vipose.datagen.synth import SynthConfig, synthesize
 from vipose.evaluation.evaluate import evaluate, summarize
-from vipose.replay.sequences import load_sequence
-from vipose.replay.synth import SynthConfig, synthesize
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.geometry import relative_label
 from vipose.service.vision.renderer import Renderer
@@ -121,7 +121,7 @@ def test_unknown_method_or_missing_predictor(seq):
 def test_loss_criterion_judges_motion_per_camera_period():
     """A 2 cm prediction over 4 skipped periods is 0.5 cm per period: still tracking;
     the same prediction one period after the last frame is lost."""
-    from vipose.service.vision.builtin_objects import builtin_model
+    from vipose.datagen.models import builtin_model
     from vipose.service.vision.geometry import make_pose
     from vipose.service.vision.tracker import Tracker, TrackStatus
 

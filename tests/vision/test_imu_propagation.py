@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from vipose.replay.imu_synth import NOISE_FREE, synthesize_imu
-from vipose.replay.trajectory import random_trajectory
+from vipose.datagen.imu_synth import NOISE_FREE, synthesize_imu
+from vipose.datagen.trajectory import random_trajectory
 from vipose.service.vision.geometry import axis_angle_to_matrix, invert, make_pose, rotation_angle
 from vipose.service.vision.imu_propagation import (
     camera_rotation,

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
+from vipose.datagen.synth import SynthConfig, synthesize
 from vipose.evaluation.eval_cli import main as eval_main
-from vipose.replay.synth import SynthConfig, synthesize
 from vipose.service.vision.network import load_checkpoint
 from vipose.training.train_cli import main as train_main
 

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from vipose.datagen.models import builtin_model
+from vipose.datagen.sequences import load_sequences
+from vipose.datagen.synth import SynthConfig, synthesize
 from vipose.replay.recording import RecordingReader
-from vipose.replay.sequences import load_sequences
-from vipose.replay.synth import SynthConfig, synthesize
-from vipose.service.vision.builtin_objects import builtin_model
 from vipose.service.vision.camera import CropBox, crop_image, crop_intrinsics, project_points
 from vipose.service.vision.geometry import apply_relative, pose_distance, relative_label
 from vipose.service.vision.imu_window import gravity_aligned, imu_window

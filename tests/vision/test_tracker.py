@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vipose.service.vision.builtin_objects import builtin_model
+from vipose.datagen.models import builtin_model
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.geometry import apply_relative, axis_angle_to_matrix, make_pose
 from vipose.service.vision.imu_propagation import rotation_prior

@@ -15,8 +15,8 @@ import numpy as np
 import trimesh
 from PIL import Image
 
+from vipose.objects.textures import texture
 from vipose.service.vision.meshes import ObjectModel, model_from_trimesh
-from vipose.service.vision.textures import texture
 
 __all__ = ["Environment", "build_environment", "distractor_box"]
 

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from vipose.datagen.imu_synth import NOISE_FREE, synthesize_imu
+from vipose.datagen.trajectory import GRAVITY, random_trajectory
 from vipose.protocol.poses import quat_to_matrix
-from vipose.replay.imu_synth import NOISE_FREE, synthesize_imu
-from vipose.replay.trajectory import GRAVITY, random_trajectory
 from vipose.service.vision.geometry import axis_angle_to_matrix, rotation_angle
 
 

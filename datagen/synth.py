@@ -41,30 +41,30 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vipose.protocol import CameraImage, CameraInfo, GroundTruth, ImuBatch
-from vipose.protocol.keys import camera_image_key, camera_info_key, gt_key, imu_key
-from vipose.protocol.poses import pose_from_matrix
-from vipose.replay.foxglove_views import ViewingWriter
-from vipose.replay.imu_synth import EUROC_ADIS16448, ImuNoise, synthesize_imu
-from vipose.replay.layout import layout_objects
-from vipose.replay.recording import RecordingWriter
-from vipose.replay.scene import build_environment, distractor_box
-from vipose.replay.trajectory import (
+from vipose.datagen.imu_synth import EUROC_ADIS16448, ImuNoise, synthesize_imu
+from vipose.datagen.layout import layout_objects
+from vipose.datagen.models import named_model
+from vipose.datagen.scene import build_environment, distractor_box
+from vipose.datagen.trajectory import (
     MOTION_PROFILES,
     ObjectTrajectory,
     random_object_trajectory,
     random_trajectory,
 )
-from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
-from vipose.service.vision.camera import Intrinsics
-from vipose.service.vision.geometry import invert
-from vipose.service.vision.meshes import ObjectModel, load_mesh
-from vipose.service.vision.procedural_objects import (
+from vipose.objects.builtin import BUILTIN_OBJECTS
+from vipose.objects.procedural import (
     expand_object_names,
     is_named_object,
     named_glb,
-    named_model,
 )
+from vipose.protocol import CameraImage, CameraInfo, GroundTruth, ImuBatch
+from vipose.protocol.keys import camera_image_key, camera_info_key, gt_key, imu_key
+from vipose.protocol.poses import pose_from_matrix
+from vipose.replay.foxglove_views import ViewingWriter
+from vipose.replay.recording import RecordingWriter
+from vipose.service.vision.camera import Intrinsics
+from vipose.service.vision.geometry import invert
+from vipose.service.vision.meshes import ObjectModel, load_mesh
 from vipose.service.vision.renderer import Light, Renderer
 from vipose.service.vision.undistort import distort_maps, distortion_coefficients, undistort_pixels
 

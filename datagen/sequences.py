@@ -1,8 +1,8 @@
 """Load a recording into a :class:`vipose.service.vision.sequence.Sequence`.
 
-The bridge between the recording format (this package) and the vision core's
-offline tools (training on recorded pairs, evaluation), which take in-memory
-sequences and never read files themselves.
+The bridge between the recording format (vipose.replay) and the offline tools
+(training on recorded pairs, evaluation), which take in-memory sequences and
+never read files themselves.
 """
 
 from __future__ import annotations

@@ -20,7 +20,7 @@ places on a procedural background from :mod:`.textures`), so the pose is
 observable, as it is for the built-in objects. Object frame as for the built-in
 objects: origin at the bounding-box centre, metres.
 
-The geometry helpers are those of :mod:`.builtin_objects` (one mesh-building kit);
+The geometry helpers are those of :mod:`.builtin` (one mesh-building kit);
 this module only draws the random parameters.
 """
 
@@ -34,8 +34,7 @@ import numpy as np
 import trimesh
 from PIL import Image, ImageDraw
 
-from . import builtin_objects as kit
-from .meshes import ObjectModel, load_mesh
+from . import builtin as kit
 from .textures import TEXTURE_KINDS, texture
 
 __all__ = [
@@ -45,11 +44,9 @@ __all__ = [
     "is_named_object",
     "is_procedural",
     "named_glb",
-    "named_model",
     "procedural_family",
     "procedural_glb",
     "procedural_mesh",
-    "procedural_model",
     "procedural_seed",
 ]
 
@@ -124,14 +121,6 @@ def procedural_mesh(seed: int) -> trimesh.Trimesh:
 def procedural_glb(seed: int) -> bytes:
     """The object as GLB bytes (texture embedded): how it travels as a mesh."""
     return procedural_mesh(seed).export(file_type="glb")
-
-
-@functools.lru_cache(maxsize=256)
-def procedural_model(seed: int, face_budget: int = 4000) -> ObjectModel:
-    """The object as an :class:`ObjectModel`, loaded from its own GLB bytes (so its
-    content hash is that of ``procedural_glb(seed)``)."""
-    return load_mesh(procedural_glb(seed), file_type="glb",
-                     name=f"{PROCEDURAL_PREFIX}{seed}", face_budget=face_budget)
 
 
 # --------------------------------------------------------------------------- painting
@@ -263,24 +252,15 @@ def is_named_object(name: str) -> bool:
     return name in kit.BUILTIN_OBJECTS or is_procedural(name)
 
 
-def named_model(name: str) -> ObjectModel:
-    """The model of a built-in or procedural object name.
+def named_glb(name: str) -> bytes:
+    """GLB bytes of a built-in or procedural object name.
 
     Raises:
         KeyError: neither a built-in name nor ``procedural:<seed>``.
     """
     if name in kit.BUILTIN_OBJECTS:
-        return kit.builtin_model(name)
-    if is_procedural(name):
-        return procedural_model(procedural_seed(name))
-    raise KeyError(f"unknown object {name!r}: not a built-in ({', '.join(kit.BUILTIN_OBJECTS)}) "
-                   f"nor procedural:<seed>")
-
-
-def named_glb(name: str) -> bytes:
-    """GLB bytes of a built-in or procedural object name (KeyError as :func:`named_model`)."""
-    if name in kit.BUILTIN_OBJECTS:
         return kit.builtin_glb(name)
     if is_procedural(name):
         return procedural_glb(procedural_seed(name))
-    raise KeyError(f"unknown object {name!r}")
+    raise KeyError(f"unknown object {name!r}: not a built-in ({', '.join(kit.BUILTIN_OBJECTS)}) "
+                   f"nor procedural:<seed>")

@@ -32,15 +32,12 @@ import numpy as np
 import trimesh
 from PIL import Image, ImageDraw
 
-from .meshes import ObjectModel, load_mesh
-
 __all__ = [
     "BUILTIN_EXTENTS",
     "BUILTIN_OBJECTS",
     "builtin_glb",
     "builtin_hash",
     "builtin_mesh",
-    "builtin_model",
     "export_builtin",
 ]
 
@@ -85,16 +82,6 @@ def builtin_mesh(name: str) -> trimesh.Trimesh:
 def builtin_glb(name: str) -> bytes:
     """The built-in object as GLB bytes (textures embedded): how it travels as a mesh."""
     return builtin_mesh(name).export(file_type="glb")
-
-
-@functools.lru_cache(maxsize=32)
-def builtin_model(name: str, face_budget: int = 4000) -> ObjectModel:
-    """The built-in object as an :class:`ObjectModel` (cached per name and budget).
-
-    Loaded from its own GLB bytes, so it is exactly what a client sending
-    ``builtin_glb(name)`` to the service gets, with the same content hash.
-    """
-    return load_mesh(builtin_glb(name), file_type="glb", name=name, face_budget=face_budget)
 
 
 def export_builtin(name: str, path: str | Path) -> Path:

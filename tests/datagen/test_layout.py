@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from vipose.replay.layout import layout_objects, resting_rotation
+from vipose.datagen.layout import layout_objects, resting_rotation
 
 EXTENTS = [np.array(e) for e in ([0.16, 0.21, 0.07], [0.09, 0.175, 0.045], [0.068, 0.068, 0.10],
                                  [0.095, 0.19, 0.06], [0.2, 0.12, 0.04])]

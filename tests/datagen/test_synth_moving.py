@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from vipose.replay.layout import layout_objects
+from vipose.datagen.layout import layout_objects
+from vipose.datagen.models import builtin_model
+from vipose.datagen.synth import SynthConfig, resolve_objects, synthesize
+from vipose.datagen.synth_cli import main as synth_main
+from vipose.datagen.trajectory import HELD_PROFILES, random_object_trajectory
+from vipose.objects.builtin import BUILTIN_OBJECTS
 from vipose.replay.recording import RecordingReader
-from vipose.replay.synth import SynthConfig, resolve_objects, synthesize
-from vipose.replay.synth_cli import main as synth_main
-from vipose.replay.trajectory import HELD_PROFILES, random_object_trajectory
-from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_model
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.renderer import Renderer
 

@@ -6,23 +6,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vipose.service.vision.builtin_objects import builtin_model
-from vipose.service.vision.geometry import axis_angle_to_matrix, make_pose
-from vipose.service.vision.meshes import load_mesh
-from vipose.service.vision.network import load_checkpoint
-from vipose.service.vision.procedural_objects import (
+from vipose.datagen.models import builtin_model, named_model, procedural_model
+from vipose.objects.procedural import (
     PROCEDURAL_FAMILIES,
     expand_object_names,
     is_named_object,
     is_procedural,
     named_glb,
-    named_model,
     procedural_family,
     procedural_glb,
     procedural_mesh,
-    procedural_model,
     procedural_seed,
 )
+from vipose.service.vision.geometry import axis_angle_to_matrix, make_pose
+from vipose.service.vision.meshes import load_mesh
+from vipose.service.vision.network import load_checkpoint
 from vipose.service.vision.renderer import Renderer
 from vipose.training.train_cli import main as train_main
 from vipose.training.train_cli import scene_objects
@@ -114,8 +112,8 @@ def test_training_scenes_go_round_all_objects() -> None:
 
 @pytest.mark.render
 def test_synth_and_train_take_procedural_names(tmp_path) -> None:
-    from vipose.replay.sequences import load_sequences
-    from vipose.replay.synth import SynthConfig, resolve_objects, synthesize
+    from vipose.datagen.sequences import load_sequences
+    from vipose.datagen.synth import SynthConfig, resolve_objects, synthesize
 
     objs = resolve_objects(["procedural:2-3", "procedural:2"])
     assert [o.id for o in objs] == ["procedural_2", "procedural_3", "procedural_2_2"]

@@ -19,8 +19,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from vipose.datagen.trajectory import GRAVITY, Trajectory
 from vipose.protocol.poses import quat_normalize
-from vipose.replay.trajectory import GRAVITY, Trajectory
 
 __all__ = ["EUROC_ADIS16448", "ImuNoise", "ImuSamples", "synthesize_imu"]
 

@@ -11,9 +11,9 @@ import sys
 import time
 from dataclasses import asdict
 
+from vipose.datagen.layout import OCCLUSION_LEVELS
+from vipose.datagen.trajectory import MOTION_PROFILES
 from vipose.protocol.cli_args import add_json_option, write_json
-from vipose.replay.layout import OCCLUSION_LEVELS
-from vipose.replay.trajectory import MOTION_PROFILES
 
 log = logging.getLogger("vipose.synth")
 
@@ -29,7 +29,7 @@ examples:
 
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface."""
-    from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS
+    from vipose.objects.builtin import BUILTIN_OBJECTS
 
     p = argparse.ArgumentParser(
         prog="vipose-synth",
@@ -82,8 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.getLogger("OpenGL").setLevel(logging.WARNING)  # "no OpenGL_accelerate" chatter
     from tqdm import tqdm
 
+    from vipose.datagen.synth import SynthConfig, resolve_objects, synthesize
     from vipose.protocol.keys import validate_id, validate_prefix
-    from vipose.replay.synth import SynthConfig, resolve_objects, synthesize
     from vipose.service.vision.meshes import MeshError
 
     try:

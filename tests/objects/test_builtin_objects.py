@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from vipose.service.vision.builtin_objects import (
+from vipose.datagen.models import builtin_model
+from vipose.objects.builtin import (
     BUILTIN_EXTENTS,
     BUILTIN_OBJECTS,
     builtin_glb,
     builtin_hash,
     builtin_mesh,
-    builtin_model,
     export_builtin,
 )
 from vipose.service.vision.meshes import load_mesh

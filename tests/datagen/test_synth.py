@@ -5,10 +5,11 @@ import cv2
 import numpy as np
 import pytest
 
+from vipose.datagen.models import builtin_model
+from vipose.datagen.synth import SynthConfig, synthesize
+from vipose.datagen.synth_cli import main as synth_main
+from vipose.objects.builtin import BUILTIN_OBJECTS, builtin_hash
 from vipose.replay.recording import RecordingReader
-from vipose.replay.synth import SynthConfig, synthesize
-from vipose.replay.synth_cli import main as synth_main
-from vipose.service.vision.builtin_objects import BUILTIN_OBJECTS, builtin_hash, builtin_model
 from vipose.service.vision.camera import Intrinsics, project_points
 from vipose.service.vision.meshes import load_mesh
 from vipose.service.vision.renderer import Renderer
@@ -170,7 +171,7 @@ def test_mesh_objects_are_named_after_the_file_or_an_id(tmp_path):
     the user gives them with ID=PATH; without one, the stem (made unique)."""
     import trimesh
 
-    from vipose.replay.synth import resolve_objects
+    from vipose.datagen.synth import resolve_objects
 
     for d in ("a", "b"):
         (tmp_path / d).mkdir()

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vipose.replay.sequences import load_sequence
-from vipose.replay.synth import SynthConfig, synthesize
-from vipose.replay.synth_cli import main as synth_main
+from vipose.datagen.sequences import load_sequence
+from vipose.datagen.synth import SynthConfig, synthesize
+from vipose.datagen.synth_cli import main as synth_main
 
 pytestmark = [pytest.mark.render, pytest.mark.timeout(120)]
 

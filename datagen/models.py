@@ -1,0 +1,49 @@
+"""The catalogue's named objects as :class:`ObjectModel` for rendering and training.
+
+Each is loaded from its own GLB bytes (:mod:`vipose.objects`), so it is exactly
+what a client sending those bytes to the service gets, with the same content
+hash. Here, not in :mod:`vipose.objects`, because loading needs the vision core's
+meshes and the service imports the catalogue.
+"""
+
+from __future__ import annotations
+
+import functools
+
+from vipose.objects.builtin import BUILTIN_OBJECTS, builtin_glb
+from vipose.objects.procedural import (
+    PROCEDURAL_PREFIX,
+    is_procedural,
+    procedural_glb,
+    procedural_seed,
+)
+from vipose.service.vision.meshes import ObjectModel, load_mesh
+
+__all__ = ["builtin_model", "named_model", "procedural_model"]
+
+
+@functools.lru_cache(maxsize=32)
+def builtin_model(name: str, face_budget: int = 4000) -> ObjectModel:
+    """The built-in object ``name`` (cached per name and budget)."""
+    return load_mesh(builtin_glb(name), file_type="glb", name=name, face_budget=face_budget)
+
+
+@functools.lru_cache(maxsize=256)
+def procedural_model(seed: int, face_budget: int = 4000) -> ObjectModel:
+    """The object ``procedural:<seed>`` (cached per seed and budget)."""
+    return load_mesh(procedural_glb(seed), file_type="glb",
+                     name=f"{PROCEDURAL_PREFIX}{seed}", face_budget=face_budget)
+
+
+def named_model(name: str) -> ObjectModel:
+    """The model of a built-in or procedural object name.
+
+    Raises:
+        KeyError: neither a built-in name nor ``procedural:<seed>``.
+    """
+    if name in BUILTIN_OBJECTS:
+        return builtin_model(name)
+    if is_procedural(name):
+        return procedural_model(procedural_seed(name))
+    raise KeyError(f"unknown object {name!r}: not a built-in ({', '.join(BUILTIN_OBJECTS)}) "
+                   f"nor procedural:<seed>")
