@@ -368,6 +368,11 @@ class InitRequest(Message, _Posed):
         catalogue: id of a mesh known to the service, or None with mesh_bytes.
         mesh_scale: factor turning mesh units into metres (0.001 for a mesh in mm).
         model: id of the tracking network to use, or None for the service default.
+        colour: float64 [3], the object's uniform colour as sRGB [r, g, b], each in
+            [0, 1] (gamma-encoded, as in an image file or a colour picker: 8-bit
+            values / 255); the mesh is rendered in this one colour, which
+            replaces any texture or colours of its own; None keeps the mesh's
+            colours (procedural ones for a mesh without any).
     """
 
     object: str = wire(ID)
@@ -379,9 +384,16 @@ class InitRequest(Message, _Posed):
     catalogue: str | None = wire(Optional(ID), default=None)
     mesh_scale: float = wire(Float(0.0, 1e6), default=1.0)
     model: str | None = wire(Optional(ID), default=None)
+    colour: np.ndarray | None = wire(Optional(Array("<f8", (3,))), default=None)
 
     def _validate(self) -> None:
         _check_unit_quaternions(self.orientation, "InitRequest.orientation")
+        if self.colour is not None and not ((self.colour >= 0) & (self.colour <= 1)).all():
+            raise ProtocolError(
+                f"expected sRGB values in [0, 1] (8-bit values / 255), got "
+                f"{self.colour.tolist()}",
+                "InitRequest.colour",
+            )
         if (self.mesh_bytes is None) == (self.catalogue is None):
             raise ProtocolError(
                 "expected exactly one of mesh_bytes and catalogue, got "

@@ -162,8 +162,8 @@ def test_a_defaulted_field_left_out_gets_its_default() -> None:
             "orientation": {"dtype": "<f8", "shape": [4], "data": struct.pack("<4d", 0, 0, 0, 1)},
             "catalogue": "mug"}
     init = decode(pack(body), m.InitRequest)
-    assert (init.mesh_bytes, init.mesh_format, init.mesh_scale, init.model) == (
-        None, None, 1.0, None)
+    assert (init.mesh_bytes, init.mesh_format, init.mesh_scale, init.model, init.colour) == (
+        None, None, 1.0, None, None)
     assert decode(pack({"v": 1, "type": "Reply", "ok": True}), m.Reply) == m.Reply(ok=True)
     info = wire_map(EX[m.CameraInfo])
     del info["T_cam_imu"]
@@ -219,6 +219,30 @@ def test_optional_fields_travel_as_nil() -> None:
     assert body["objects"][1]["stamp_ns"] is None
     init = wire_map(EX[m.InitRequest])
     assert init["catalogue"] is None and init["model"] is None
+
+
+def test_init_colour_on_the_wire() -> None:
+    # Written from docs/protocol.md: sRGB orange, 8-bit (255, 128, 0) / 255, as an
+    # array map of three little-endian float64.
+    body = {"v": 1, "type": "InitRequest", "object": "mug", "stamp_ns": 5,
+            "position": {"dtype": "<f8", "shape": [3], "data": struct.pack("<3d", 0, 0, 0.5)},
+            "orientation": {"dtype": "<f8", "shape": [4], "data": struct.pack("<4d", 0, 0, 0, 1)},
+            "catalogue": "mug",
+            "colour": {"dtype": "<f8", "shape": [3], "data": struct.pack("<3d", 1, 128 / 255, 0)}}
+    init = decode(pack(body), m.InitRequest)
+    assert init.colour.tolist() == [1.0, 128 / 255, 0.0]
+    assert wire_map(init)["colour"] == body["colour"]
+    assert_round_trip(init)
+    for bad in ([1.0, 2.0, 0.0], [255.0, 128.0, 0.0]):
+        body["colour"]["data"] = struct.pack("<3d", *bad)
+        with pytest.raises(ProtocolError, match=r"InitRequest.colour: expected sRGB values"):
+            decode(pack(body))
+    body["colour"] = {"dtype": "<f8", "shape": [4], "data": struct.pack("<4d", 1, 1, 1, 1)}
+    with pytest.raises(ProtocolError, match="InitRequest.colour"):
+        decode(pack(body))
+    body["colour"] = [1.0, 0.5, 0.0]  # a bare list is not an array map
+    with pytest.raises(ProtocolError, match="InitRequest.colour"):
+        decode(pack(body))
 
 
 # --- limits ---------------------------------------------------------------------------

@@ -110,6 +110,7 @@ def init_requests(draw: st.DrawFn) -> m.InitRequest:
         catalogue=None if inline else draw(ids),
         mesh_scale=draw(st.floats(1e-6, 1e6)),
         model=draw(st.none() | ids),
+        colour=draw(st.none() | st.lists(st.floats(0.0, 1.0), min_size=3, max_size=3)),
     )
 
 
@@ -236,6 +237,7 @@ def examples() -> dict[type[m.Message], m.Message]:
         m.InitRequest: m.InitRequest(
             object="box", stamp_ns=42, position=[0.0, 0.0, 0.5], orientation=q,
             mesh_bytes=b"solid box\nendsolid box\n", mesh_format="stl", mesh_scale=0.001,
+            colour=[1.0, 0.5, 0.0],
         ),
         m.ResetRequest: m.ResetRequest(
             object="box", stamp_ns=43, position=[0.0, 0.1, 0.5], orientation=q
