@@ -18,6 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from vipose.protocol.cli_args import add_json_option, write_json
+from vipose.service.vision.imu_propagation import (
+    DEFAULT_PRIOR_ROTATION_GAIN,
+    DEFAULT_PRIOR_TRANSLATION_GAIN,
+)
 from vipose.service.vision.precision import PRECISIONS
 
 log = logging.getLogger("vipose.eval")
@@ -77,11 +81,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--recover-s", type=float, default=1.0, metavar="S",
                    help="seconds a lost object is still tracked and may come back, as the "
                    "service's tracking.recover_s (tracking protocol; default 1.0)")
-    p.add_argument("--prior-gain", type=float, nargs=2, default=(1.0, 1.0),
+    p.add_argument("--prior-gain", type=float, nargs=2,
+                   default=(DEFAULT_PRIOR_ROTATION_GAIN, DEFAULT_PRIOR_TRANSLATION_GAIN),
                    metavar=("ROT", "TRANS"),
                    help="fractions of the network's rotation and translation residual applied "
                    "from the gyro prior, as the service's tracking.prior_rotation_gain / "
-                   "prior_translation_gain (default 1 1: the network alone)")
+                   "prior_translation_gain (default: the service's, "
+                   f"{DEFAULT_PRIOR_ROTATION_GAIN:g} {DEFAULT_PRIOR_TRANSLATION_GAIN:g})")
     p.add_argument("--prior-max-step", type=float, nargs=2, default=None,
                    metavar=("DEG", "MM"),
                    help="largest residual rotation (degrees) and translation (mm) per camera "
@@ -90,6 +96,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     add_json_option(p, "every figure")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
+    p.add_argument("--poses", metavar="OUT.npz",
+                   help="write the first method's estimates under the first protocol: one "
+                   "(frames, 4, 4) array per recording/object, NaN where not scored; "
+                   "vipose-train --rollouts trains from them (the tracker's own drift)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
@@ -173,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
                                                                     or (0.0, 0.0))))
         for protocol in protocols:
             results[protocol] = evaluate(seqs, args.methods, predictors, renderer, config,
-                                         progress=bar.update, keep_poses=bool(args.plots),
+                                         progress=bar.update,
+                                         keep_poses=bool(args.plots or args.poses),
                                          protocol=protocol)
             summaries[protocol] = summarize(results[protocol])
     bar.close()
@@ -183,6 +194,9 @@ def main(argv: list[str] | None = None) -> int:
                                                          "training_command", "stage")},
            "precision": predictors["fused"].precision if predictors else None,
            "reduced_decode": config.reduced_decode,
+           "tracker": {"iterations": config.iterations, "recover_s": config.recover_s,
+                       "prior_gain": list(args.prior_gain),
+                       "prior_max_step": args.prior_max_step},
            "wall_s": round(time.perf_counter() - t0, 2), "protocols": summaries}
     for protocol in protocols:
         print(format_table(summaries[protocol], protocol))
@@ -191,7 +205,24 @@ def main(argv: list[str] | None = None) -> int:
     write_json(json.loads(json.dumps(out, default=float)), args.json)
     if args.plots:
         write_plots(Path(args.plots), results[protocols[0]], seqs)
+    if args.poses:
+        first = results[protocols[0]][args.methods[0]]
+        np.savez_compressed(args.poses, **estimate_arrays(first, seqs))
+        log.info("wrote %s (%s, %s protocol)", args.poses, args.methods[0], protocols[0])
     return 0
+
+
+def estimate_arrays(result, seqs) -> dict[str, np.ndarray]:
+    """``{"<recording>/<object>": (frames, 4, 4)}`` of a method's kept estimates
+    (camera-from-object, m), NaN on frames it did not score."""
+    n_frames = {s.name: s.n_frames for s in seqs}
+    out = {}
+    for key, sc in result.objects.items():
+        arr = np.full((n_frames[key.rsplit("/", 1)[0]], 4, 4), np.nan)
+        for f, T in sc.poses.items():
+            arr[f] = T
+        out[key] = arr
+    return out
 
 
 def _truncate(seq, n: int) -> None:

@@ -20,6 +20,10 @@ would see if its previous estimate were the ground truth ``xi_{t-1}``:
   relative pose (Euler angles ~ N(0, 2 deg^2), translation ~ N(0, (5 mm)^2),
   each pair's sigmas scaled by a draw from ``perturb_mix``) to mimic tracking
   error; the crop box and ``I^R`` follow the perturbed pose;
+* with ``rollouts`` (the tracker's own estimates, ``vipose-eval --poses``), a
+  share ``rollout_prob`` of pairs starts from the tracker's estimate of ``t - 1``
+  instead (when it is within ``rollout_max`` of the ground truth): the drift the
+  tracker itself meets, DAgger-style, rather than a drawn one;
 * with ``prior=True`` the step starts where the tracker's gyro prior starts it
   (:func:`~.imu_propagation.rotation_prior`: that pose's orientation turned by
   the camera rotation the recorded gyro measured between the two frames, from
@@ -45,7 +49,7 @@ from __future__ import annotations
 
 import logging
 from collections import OrderedDict
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,7 +63,12 @@ from vipose.service.vision.camera import (
     crop_intrinsics,
     enlarged_box,
 )
-from vipose.service.vision.geometry import apply_relative, relative_label, sample_relative
+from vipose.service.vision.geometry import (
+    apply_relative,
+    relative_label,
+    rotation_angle,
+    sample_relative,
+)
 from vipose.service.vision.imu_propagation import gyro_camera_rotation, rotation_prior
 from vipose.service.vision.imu_window import DEFAULT_K, gravity_aligned, imu_window
 from vipose.service.vision.meshes import ObjectModel
@@ -68,7 +77,7 @@ from vipose.service.vision.sequence import Sequence as RecordedSequence
 
 from .pairs import REFERENCE_LIGHT, Pair, PerturbationMix, augment, stack_pairs
 
-__all__ = ["TRACKING_RECORDED_MIX", "RecordedPairs"]
+__all__ = ["TRACKING_RECORDED_MIX", "RecordedPairs", "within"]
 
 #: A heavier-tailed perturbation mixture for recorded pairs
 #: (``RecordedPairs(perturb_mix=...)``, ``vipose-train --recorded-perturb
@@ -77,6 +86,15 @@ __all__ = ["TRACKING_RECORDED_MIX", "RecordedPairs"]
 TRACKING_RECORDED_MIX: tuple[tuple[float, float], ...] = ((0.3, 0.2), (0.4, 1.0), (0.3, 3.0))
 
 log = logging.getLogger(__name__)
+
+
+def within(T: np.ndarray, T_ref: np.ndarray, max_rot: float, max_trans: float) -> bool:
+    """Whether pose ``T`` is finite and within ``max_rot`` (rad, geodesic angle) and
+    ``max_trans`` (m, translation distance) of ``T_ref`` (both 4x4, same frames)."""
+    if not (np.all(np.isfinite(T)) and np.all(np.isfinite(T_ref))):
+        return False
+    angle = rotation_angle(T[:3, :3].T @ T_ref[:3, :3])
+    return angle <= max_rot and float(np.linalg.norm(T[:3, 3] - T_ref[:3, 3])) <= max_trans
 
 
 @dataclass
@@ -93,6 +111,7 @@ class _Sequence:
         objects: object ids; model_index: their indices into RecordedPairs.models.
         T: per object (F, 4, 4) float64 ``T_co`` (NaN where no ground truth).
         vis: per object (F,) float64 visible fraction (0 or NaN where no ground truth).
+        rollout: per object (F, 4, 4) tracker estimates, or None.
     """
 
     name: str
@@ -107,6 +126,7 @@ class _Sequence:
     model_index: list[int]
     T: list[np.ndarray]
     vis: list[np.ndarray]
+    rollout: list[np.ndarray | None]
 
 
 def _as_sequences(sources: Sequence[RecordedSequence]) -> list[RecordedSequence]:
@@ -143,6 +163,12 @@ class RecordedPairs:
             are scaled by one draw (default: always 1).
         prior: start each pair at the gyro prior of the (perturbed) previous pose,
             as the tracker does with ``tracking.gyro_prior``.
+        rollouts: ``{"<sequence name>/<object>": (F, 4, 4)}`` tracker estimates per
+            frame (NaN where none), as ``vipose-eval --poses`` writes them.
+        rollout_prob: share of pairs that start from the rollout's estimate of
+            ``t - 1`` (where there is one within ``rollout_max``), unperturbed.
+        rollout_max: (rad, m): farther rollout estimates are not used (an object
+            far outside the crop teaches nothing).
         augment: apply :func:`~.pairs.augment` to ``I_t`` in :meth:`sample`.
         imu_rate_hz, max_gap_s: IMU window grid rate and the longest gap
             interpolated (see :func:`~.imu_window.imu_window`).
@@ -168,10 +194,17 @@ class RecordedPairs:
         frame_cache: int = 16,
         perturb_mix: Sequence[tuple[float, float]] = ((1.0, 1.0),),
         prior: bool = False,
+        rollouts: Mapping[str, np.ndarray] | None = None,
+        rollout_prob: float = 0.5,
+        rollout_max: tuple[float, float] = (float(np.deg2rad(45.0)), 0.06),
     ) -> None:
         given = _as_sequences(paths)  # before a renderer is made: a path is refused
         self._mix = PerturbationMix(perturb_mix)
         self.prior = bool(prior)
+        self._rollouts = dict(rollouts) if rollouts is not None else None
+        self.rollout_prob = float(rollout_prob)
+        self.rollout_max = (float(rollout_max[0]), float(rollout_max[1]))
+        self.rollout_pairs = 0  # pairs built from a rollout estimate (statistics)
         self.out_h, self.out_w = int(out_hw[0]), int(out_hw[1])
         self.K = int(K)
         self.perturb = float(perturb)
@@ -225,7 +258,22 @@ class RecordedPairs:
                          gyro=np.asarray(seq.imu_gyro, np.float64).reshape(-1, 3),
                          T_cam_imu=seq.T_cam_imu,
                          objects=objs, model_index=[self._model(seq.models[o], o) for o in objs],
-                         T=[seq.gt[o] for o in objs], vis=[seq.visible[o] for o in objs])
+                         T=[seq.gt[o] for o in objs], vis=[seq.visible[o] for o in objs],
+                         rollout=[self._rollout(seq, o) for o in objs])
+
+    def _rollout(self, seq: RecordedSequence, obj: str) -> np.ndarray | None:
+        if self._rollouts is None:
+            return None
+        arr = self._rollouts.get(f"{seq.name}/{obj}")
+        if arr is None:
+            log.warning("%s/%s: no rollout; its pairs use drawn perturbations only",
+                        seq.name, obj)
+            return None
+        arr = np.asarray(arr, np.float64)
+        if arr.shape != (seq.n_frames, 4, 4):
+            raise ValueError(f"rollout {seq.name}/{obj}: shape {arr.shape}, expected "
+                             f"({seq.n_frames}, 4, 4)")
+        return arr
 
     def _build_index(self) -> np.ndarray:
         """(P, 3) int64 rows (sequence, object, frame t), sequence / frame / object order."""
@@ -290,6 +338,12 @@ class RecordedPairs:
         # Causal: only samples stamped at or before the frame, as the live service
         # has them when the frame arrives (the recording also holds the next ones).
         n = int(np.searchsorted(seq.imu_stamps, stamp, side="right"))
+        roll = seq.rollout[oi]
+        if roll is not None and rng.random() < self.rollout_prob:
+            T_roll = roll[t - 1]
+            if within(T_roll, T_prev, *self.rollout_max):
+                T_prev, do_perturb = T_roll.copy(), False
+                self.rollout_pairs += 1
         if do_perturb:
             T_prev = apply_relative(T_prev, delta)
         if self.prior:

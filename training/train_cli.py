@@ -126,6 +126,15 @@ def recorded_options(perturb: str, prior: bool, min_visible: float | None) -> di
     return out
 
 
+def load_rollouts(paths: list[str]) -> dict[str, np.ndarray]:
+    """The estimates of ``vipose-eval --poses`` files, merged (later files win)."""
+    out: dict[str, np.ndarray] = {}
+    for p in paths:
+        with np.load(p) as z:
+            out.update({k: z[k] for k in z.files})
+    return out
+
+
 def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int, seed: int,
                     **options):
     if not recordings:
@@ -197,6 +206,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--min-visible", type=float, default=None,
                    help="recorded pairs need the object this visible in the previous frame "
                    "(default 0.1; 0: every frame where any of it shows, slivers included)")
+    p.add_argument("--rollouts", nargs="+", default=[], metavar="R.npz",
+                   help="the tracker's own estimates on the --recordings (vipose-eval REC "
+                   "--protocol tracking --poses R.npz): recorded pairs start from them "
+                   "(DAgger-style), the drift the tracker meets rather than a drawn one")
+    p.add_argument("--rollout-prob", type=float, default=0.5,
+                   help="share of recorded pairs started from a rollout estimate, where one "
+                   "is within 45 deg / 6 cm of the ground truth (default 0.5)")
+    p.add_argument("--stage1-recorded-fraction", type=float, default=None,
+                   help="share of each stage-1 batch from recorded pairs (default 1/8 with "
+                   "recordings, the paper's; 0 without)")
     p.add_argument("--stage2-visual-weight", type=float, default=0.0,
                    help="stage 2 also trains the visual head on the same pairs with this "
                    "loss weight, so that the visual head (camera-only frames) is not eroded "
@@ -270,6 +289,19 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     if missing:
         print(f"vipose-train: error: no such recording: {', '.join(missing)}", file=sys.stderr)
         return 2
+    for name, x in (("--rollout-prob", args.rollout_prob),
+                    ("--stage1-recorded-fraction", args.stage1_recorded_fraction)):
+        if x is not None and not 0.0 <= x <= 1.0:
+            print(f"vipose-train: error: {name} must be in [0, 1]", file=sys.stderr)
+            return 2
+    if args.rollouts and not recordings:
+        print("vipose-train: error: --rollouts needs the --recordings they were made on",
+              file=sys.stderr)
+        return 2
+    missing = [r for r in args.rollouts if not Path(r).is_file()]
+    if missing:
+        print(f"vipose-train: error: no such rollout file: {', '.join(missing)}", file=sys.stderr)
+        return 2
     device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available()
                           else ("cpu" if args.device == "auto" else args.device))
     threads = args.threads or max(1, (torch.get_num_threads() or 2) - args.workers)
@@ -303,10 +335,14 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     s1, s2 = tr.paper_stages((args.stage1_minutes, args.stage2_minutes))
     if not recordings:  # stage 1 without recorded pairs: synthetic pairs only
         s1 = dataclasses.replace(s1, synthetic_fraction=1.0)
+    elif args.stage1_recorded_fraction is not None:
+        s1 = dataclasses.replace(s1, synthetic_fraction=1.0 - args.stage1_recorded_fraction)
     try:
         pair_opts = sampler_options(args.perturb, args.occluder_prob)
         rec_opts = recorded_options(args.recorded_perturb, args.prior, args.min_visible)
-    except ValueError as e:
+        if args.rollouts:
+            rec_opts.update(rollouts=load_rollouts(args.rollouts), rollout_prob=args.rollout_prob)
+    except (ValueError, OSError) as e:
         print(f"vipose-train: error: {e}", file=sys.stderr)
         return 2
     scale = args.lr_scale

@@ -107,3 +107,31 @@ def test_eval_refuses_bad_inputs(tmp_path, rec):
     (tmp_path / "junk.pt").write_bytes(b"junk")
     assert eval_main([str(rec), "--model", str(tmp_path / "junk.pt"), "--quiet"]) == 2
     assert eval_main([str(rec), "--methods", "constant", "imu", "--quiet"]) == 0
+
+
+def test_eval_poses_feed_train_rollouts(trained, rec, tmp_path):
+    """vipose-eval --poses writes the tracker's estimates per recording/object;
+    vipose-train --rollouts starts recorded pairs from them."""
+    import numpy as np
+
+    out, _ = trained
+    poses = tmp_path / "r.npz"
+    js = tmp_path / "e.json"
+    assert eval_main([str(rec), "--model", str(out), "--methods", "vipose", "--protocol",
+                      "tracking", "--poses", str(poses), "--json", str(js), "--quiet"]) == 0
+    assert json.loads(js.read_text())["tracker"]["prior_gain"] == [0.25, 1.0]  # the service's
+    with np.load(poses) as z:
+        assert sorted(z.files) == ["tiny/sugar_box", "tiny/tomato_soup_can"]
+        arr = z["tiny/sugar_box"]
+    assert arr.shape[1:] == (4, 4) and np.isnan(arr[0]).all()  # frame 0 is the GT start
+    assert np.isfinite(arr[1:]).all()
+    w = tmp_path / "d.pt"
+    args = ["--out", str(w), "--init", str(out), "--objects", "sugar_box", "tomato_soup_can",
+            "--recordings", str(rec), "--rollouts", str(poses), "--rollout-prob", "1",
+            "--stage1-recorded-fraction", "0.5", "--prior", "--batch", "4",
+            "--epoch-samples", "8", "--stage1-epochs", "1", "--stage2-epochs", "0",
+            "--workers", "0", "--val-pairs", "4", "--val-every", "100", "--quiet"]
+    assert train_main(args) == 0
+    assert "--rollouts" in load_checkpoint(w)[1]["training_command"]
+    assert train_main(args[:-2] + ["--rollout-prob", "2"]) == 2
+    assert train_main([a if a != str(poses) else str(tmp_path / "none.npz") for a in args]) == 2

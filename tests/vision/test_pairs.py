@@ -13,7 +13,7 @@ from vipose.service.vision.camera import CropBox, crop_image, crop_intrinsics, p
 from vipose.service.vision.geometry import apply_relative, pose_distance, relative_label
 from vipose.service.vision.imu_window import gravity_aligned, imu_window
 from vipose.training.pairs import DEFAULT_INTRINSICS, PairSampler, augment
-from vipose.training.recorded_pairs import RecordedPairs
+from vipose.training.recorded_pairs import RecordedPairs, within
 
 pytestmark = pytest.mark.render
 
@@ -301,3 +301,45 @@ def test_recorded_pairs_perturbation_mixture(tiny_recording, renderer):
     # a mixture scaled 3x moves the previous pose about 3x as far
     ratio = np.median(offsets(((1.0, 3.0),))) / np.median(offsets(((1.0, 1.0),)))
     assert 2.0 < ratio < 4.0
+
+
+def test_within_bounds_rotation_and_translation():
+    T = np.eye(4)
+    S = np.eye(4)
+    S[:3, 3] = [0.03, 0.0, 0.04]  # 5 cm away
+    assert within(S, T, 0.1, 0.05) and not within(S, T, 0.1, 0.049)
+    c, s = np.cos(0.3), np.sin(0.3)  # 0.3 rad about z
+    S = np.eye(4)
+    S[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    assert within(S, T, 0.301, 0.0) and not within(S, T, 0.299, 0.0)
+    S[0, 3] = np.nan
+    assert not within(S, T, 10.0, 10.0)
+
+
+def test_recorded_pairs_start_from_rollouts_within_bounds(tiny_recording, renderer):
+    """With rollouts, a pair starts from the tracker's estimate of the previous
+    frame when it is close enough to the ground truth, and from the ground truth
+    (here unperturbed) when it is not; the label always ends at the ground truth."""
+    seqs = load_sequences([tiny_recording])
+    seq = seqs[0]
+    near, far = sorted(seq.gt)
+    shift = np.eye(4)
+    shift[0, 3] = 0.01
+    rollouts = {f"{seq.name}/{near}": seq.gt[near] @ shift,  # 1 cm off in the object frame
+                f"{seq.name}/{far}": seq.gt[far].copy()}
+    rollouts[f"{seq.name}/{far}"][:, 2, 3] += 0.2  # 20 cm off: beyond rollout_max
+    rp = RecordedPairs(seqs, out_hw=HW, perturb=0.0, renderer=renderer, rollouts=rollouts,
+                       rollout_prob=1.0)
+    names = {i: rp.object_names[i] for i in range(len(rp.object_names))}
+    stamps = list(seq.frame_stamps)
+    pairs = list(rp.iter_sequential())
+    assert pairs and rp.rollout_pairs == sum(names[p.model_index] == near for p in pairs) > 0
+    for p in pairs:
+        t = stamps.index(p.stamp_ns)
+        obj = names[p.model_index]
+        want = rollouts[f"{seq.name}/{near}"][t - 1] if obj == near else seq.gt[far][t - 1]
+        np.testing.assert_allclose(p.T_prev, want, atol=1e-9)
+        np.testing.assert_allclose(p.label, relative_label(p.T_prev, p.T_cur), atol=1e-6)
+    with pytest.raises(ValueError, match="shape"):
+        RecordedPairs(seqs, out_hw=HW, renderer=renderer,
+                      rollouts={f"{seq.name}/{near}": np.zeros((2, 4, 4))})
