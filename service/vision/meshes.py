@@ -21,11 +21,15 @@ What ``load_mesh`` accepts:
 
 Meshes without colour information (no non-uniform texture, no vertex or face
 colours) get a deterministic procedural colouring seeded by the content hash, so
-that the tracker's network always has some texture to match.
+that the tracker's network always has some texture to match, and a warning
+(:data:`UNCOLOURED_HINT`). ``colour=`` (sRGB, ``InitRequest.colour``) gives any
+mesh one uniform colour instead, replacing its own texture or colours: what an
+untextured CAD mesh of a one-colour object should get.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import logging
@@ -39,13 +43,17 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import pdist
 
 __all__ = [
+    "COLOURINGS",
     "SUPPORTED_FILE_TYPES",
+    "UNCOLOURED_HINT",
     "MeshError",
     "ObjectModel",
     "RenderArrays",
     "load_mesh",
     "model_from_trimesh",
+    "recoloured",
     "render_arrays",
+    "uniform_colour",
 ]
 
 log = logging.getLogger(__name__)
@@ -61,6 +69,14 @@ MM_WARNING_EXTENT_M = 5.0
 _COLOUR_SAMPLES_PER_VERTEX = 24
 # Bound on the hull vertices used for the exact diameter (pdist is O(n^2) memory).
 _MAX_HULL_POINTS = 3000
+
+#: How a model's render mesh is coloured (``ObjectModel.colouring``).
+COLOURINGS: tuple[str, ...] = ("texture", "vertex", "face", "uniform", "procedural")
+#: What to do about a mesh without colour; in the service log and the init reply.
+UNCOLOURED_HINT = (
+    "it is rendered with procedural colours, which a real object's image will not match: "
+    "give the object's colour (InitRequest.colour, vipose-pose init --colour R G B, sRGB "
+    "in [0, 1]) or send a mesh with its texture or vertex colours")
 
 
 class MeshError(ValueError):
@@ -90,6 +106,9 @@ class ObjectModel:
             convex hull's vertices), m. Falls back to the bbox diagonal when the
             hull cannot be built.
         points: (n_points, 3) fixed, seeded, area-uniform surface sample for ADD/ADD-S.
+        colouring: how ``render_mesh`` is coloured, one of :data:`COLOURINGS`:
+            the mesh's own texture, vertex or face colours, a ``uniform`` colour
+            asked for, or ``procedural`` (the mesh has no colour at all).
     """
 
     name: str
@@ -102,6 +121,7 @@ class ObjectModel:
     extent: np.ndarray
     diameter: float
     points: np.ndarray
+    colouring: str = "procedural"
 
     @property
     def n_faces(self) -> int:
@@ -119,6 +139,7 @@ def load_mesh(
     seed: int = 0,
     scale: float = 1.0,
     max_faces: int = 2_000_000,
+    colour: tuple[float, float, float] | None = None,
 ) -> ObjectModel:
     """Load, validate and prepare a mesh (see the module docstring for formats).
 
@@ -132,10 +153,13 @@ def load_mesh(
         scale: multiplies all coordinates (e.g. 0.001 for a file in millimetres).
             Units are never guessed: a largest extent above 5 m only logs a warning.
         max_faces: meshes with more faces are rejected (memory and load time).
+        colour: sRGB (r, g, b), each in [0, 1]: render the mesh in this one colour,
+            replacing its texture or colours (both meshes of the model get it);
+            None keeps the mesh's colours. It joins ``render_key``.
 
     Raises:
         MeshError: unreadable data, unsupported type, no faces, non-finite or
-            degenerate geometry, more than ``max_faces`` faces.
+            degenerate geometry, more than ``max_faces`` faces, a bad ``colour``.
     """
     data, file_type, path = _read_source(source, file_type)
     if name is None:
@@ -156,6 +180,7 @@ def load_mesh(
         n_points=n_points,
         seed=seed,
         key_extra=f"scale={scale!r}",
+        colour=colour,
     )
 
 
@@ -169,6 +194,7 @@ def model_from_trimesh(
     seed: int = 0,
     key_extra: str = "",
     warn_uncoloured: bool = True,
+    colour: tuple[float, float, float] | None = None,
 ) -> ObjectModel:
     """Build an :class:`ObjectModel` from an in-memory mesh (metres, object frame).
 
@@ -177,7 +203,8 @@ def model_from_trimesh(
     vouches that ``content_hash`` (any string; a sha256 hex by convention)
     identifies the mesh: renderers cache GPU buffers by it. ``key_extra`` joins
     the render cache key. ``warn_uncoloured=False`` is for clutter made on
-    purpose without colour (procedural colours are what it wants).
+    purpose without colour (procedural colours are what it wants). ``colour``
+    as in :func:`load_mesh`.
 
     Raises:
         MeshError: as :func:`load_mesh`.
@@ -195,6 +222,7 @@ def model_from_trimesh(
         seed=seed,
         key_extra=key_extra,
         warn_uncoloured=warn_uncoloured,
+        colour=colour,
     )
 
 
@@ -209,21 +237,27 @@ def _build_model(
     seed: int,
     key_extra: str,
     warn_uncoloured: bool = True,
+    colour: tuple[float, float, float] | None = None,
 ) -> ObjectModel:
     if face_budget < 4:
         raise MeshError(f"face_budget must be >= 4, got {face_budget}")
     if n_points < 1:
         raise MeshError(f"n_points must be >= 1, got {n_points}")
     colour_seed = int.from_bytes(hashlib.sha256(content_hash.encode()).digest()[:8], "big")
-    if _has_colour(mesh, image):
+    if colour is not None:
+        rgba = _uniform_rgba(colour)
+        key_extra = f"{key_extra}|colour={rgba.tolist()}"
+        mesh, render_mesh = _uniform_meshes(mesh, face_budget, rgba)
+        colouring = "uniform"
+    elif _has_colour(mesh, image):
         render_mesh = _render_mesh(mesh, image, face_budget, colour_seed)
+        colouring = "texture" if image is not None else str(mesh.visual.kind)
     else:
         if warn_uncoloured:
-            log.warning("mesh %s has no colour (no texture, vertex or face colours): it is "
-                        "rendered with procedural colours, which a real object's image will "
-                        "not match; give the mesh its texture or vertex colours to track it "
-                        "better", name)
+            log.warning("mesh %s has no colour (no texture, vertex or face colours): %s",
+                        name, UNCOLOURED_HINT)
         mesh, render_mesh = _procedural_meshes(mesh, face_budget, colour_seed)
+        colouring = "procedural"
     lo, hi = mesh.bounds
     corners = np.array(
         [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])],
@@ -244,7 +278,81 @@ def _build_model(
         extent=_frozen(hi - lo),
         diameter=_diameter(mesh),
         points=_frozen(np.asarray(points, dtype=np.float64)),
+        colouring=colouring,
     )
+
+
+def recoloured(
+    model: ObjectModel,
+    *,
+    colour: tuple[float, float, float] | None = None,
+    procedural_seed: int | None = None,
+) -> ObjectModel:
+    """The same object with another render appearance, for training: its render
+    mesh's geometry in one sRGB ``colour``, or with the procedural colouring of
+    ``procedural_seed`` (what another uncoloured object would get). Exactly one of
+    the two. Geometry, box and points are shared; ``render_key`` differs, so a
+    renderer uploads it once beside the original.
+
+    Raises:
+        MeshError: both or neither given, a bad ``colour``.
+    """
+    if (colour is None) == (procedural_seed is None):
+        raise MeshError("recoloured needs exactly one of colour and procedural_seed")
+    geometry = model.render_mesh
+    budget = max(4, len(geometry.faces))
+    if colour is not None:
+        rgba = _uniform_rgba(colour)
+        _, render = _uniform_meshes(geometry, budget, rgba)
+        tag, colouring = f"colour={rgba.tolist()}", "uniform"
+    else:
+        bounds = np.asarray(model.mesh.bounds)
+        if len(geometry.faces) < 1000:  # a coarse render mesh: procedural needs vertices
+            geometry = _subdivide(geometry, 4000)
+        render = trimesh.Trimesh(geometry.vertices, geometry.faces, process=False,
+                                 vertex_colors=_procedural_colours(geometry.vertices, bounds,
+                                                                   int(procedural_seed)))
+        tag, colouring = f"procedural={int(procedural_seed)}", "procedural"
+    key = hashlib.sha256(f"{model.render_key}|{tag}".encode()).hexdigest()
+    return dataclasses.replace(model, render_mesh=render, render_key=key, colouring=colouring)
+
+
+def uniform_colour(colour: object) -> tuple[float, float, float]:
+    """``colour`` checked as sRGB (r, g, b), each finite and in [0, 1].
+
+    Raises:
+        MeshError: not three numbers in [0, 1] (0-255 values need / 255).
+    """
+    try:
+        c = np.asarray(colour, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        c = np.empty(0)
+    if c.shape != (3,) or not np.all(np.isfinite(c)) or np.any((c < 0) | (c > 1)):
+        raise MeshError(f"colour must be sRGB (r, g, b), each in [0, 1] (8-bit values / 255), "
+                        f"got {colour!r}")
+    return float(c[0]), float(c[1]), float(c[2])
+
+
+def _uniform_rgba(colour: object) -> np.ndarray:
+    """(4,) uint8 RGBA of an sRGB colour in [0, 1], opaque (what vertex colours hold)."""
+    rgb = np.round(np.asarray(uniform_colour(colour)) * 255.0)
+    return np.concatenate([rgb, [255.0]]).astype(np.uint8)
+
+
+def _uniform_meshes(
+    mesh: trimesh.Trimesh, face_budget: int, rgba: np.ndarray
+) -> tuple[trimesh.Trimesh, trimesh.Trimesh]:
+    """Full and render mesh in one colour: the geometry (simplified to the budget
+    if need be) with every vertex ``rgba``; texture and own colours dropped."""
+    full = trimesh.Trimesh(mesh.vertices, mesh.faces,
+                           vertex_colors=np.tile(rgba, (len(mesh.vertices), 1)), process=False)
+    if len(mesh.faces) <= face_budget:
+        return full, full
+    geometry = _simplify(mesh, face_budget)
+    render = trimesh.Trimesh(geometry.vertices, geometry.faces,
+                             vertex_colors=np.tile(rgba, (len(geometry.vertices), 1)),
+                             process=False)
+    return full, render
 
 
 @dataclass(frozen=True)

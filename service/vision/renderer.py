@@ -430,6 +430,7 @@ class Renderer:
         *,
         light: Light | None = None,
         visibility: bool = False,
+        tints: Sequence[tuple[float, float, float] | None] | None = None,
     ) -> RenderResult:
         """Render the objects (model, ``T_co``) with shading: RGB, depth, masks.
 
@@ -440,8 +441,13 @@ class Renderer:
             light: lighting; default ``Light()`` (light from the camera + ambient).
             visibility: also render each object alone for ``full_masks`` and
                 ``visible_fraction`` (one extra flat pass per object).
+            tints: per object, an sRGB (r, g, b) in [0, 1] multiplying its colours
+                for this render only, or None. A white model (:func:`~.meshes.recoloured`)
+                so shows any uniform colour without another upload; it draws as a
+                model loaded with ``colour=`` does (within 8-bit rounding). Copies
+                of one model in a scene take one tint.
         """
-        return self._run(objects, K, width, height, light or Light(), True, visibility)
+        return self._run(objects, K, width, height, light or Light(), True, visibility, tints)
 
     def render_masks(
         self,
@@ -534,13 +540,16 @@ class Renderer:
         light: Light | None,
         shaded: bool,
         visibility: bool,
+        tints: Sequence[tuple[float, float, float] | None] | None = None,
     ) -> RenderResult:
         K, poses, width, height = _check_inputs(objects, K, width, height)
+        factors = _tint_factors(objects, tints)
         with self._current(width, height) as ctx:
             nodes = self._prepare_scene([m for m, _ in objects], K, poses, width, height)
             if light is not None:
                 self._set_light(light)
-            return self._passes(ctx.gl, nodes, shaded, visibility)
+            with _tinted(nodes, factors):
+                return self._passes(ctx.gl, nodes, shaded, visibility)
 
     @contextlib.contextmanager
     def _current(self, width: int, height: int) -> Iterator[_Context]:
@@ -712,8 +721,14 @@ class Renderer:
 def _pyrender_mesh(model: ObjectModel) -> pyrender.Mesh:
     """GPU-side mesh of the model's render mesh: opaque, matte, sharp creases kept."""
     arrays = render_arrays(model.render_mesh)
-    colours = None
-    if arrays.colours is not None:
+    colours, factor = None, arrays.colour_factor
+    if model.colouring == "uniform" and arrays.colours is not None:
+        # One colour: drawn as the material's factor, which is what a tint scales,
+        # so a tinted white model and one loaded with colour= shade alike (vertex
+        # colours would also tint the specular highlight, the factor does not).
+        c = arrays.colours[0] / 255.0
+        factor = factor * np.append(_srgb_to_linear(c[:3]), c[3])
+    elif arrays.colours is not None:
         # pyrender decodes texels from sRGB but multiplies vertex colours in as if
         # linear; decode them here so that both kinds of colour look alike.
         colours = np.ones((len(arrays.colours), 4), dtype=np.float32)
@@ -722,7 +737,7 @@ def _pyrender_mesh(model: ObjectModel) -> pyrender.Mesh:
         # pyrender marks trimesh materials BLEND (transparent), which turns on
         # blending and back-to-front sorting for nothing: these objects are opaque.
         alphaMode="OPAQUE",
-        baseColorFactor=arrays.colour_factor,
+        baseColorFactor=factor,
         baseColorTexture=arrays.texture,
         metallicFactor=0.0,
         roughnessFactor=0.9,
@@ -735,6 +750,51 @@ def _pyrender_mesh(model: ObjectModel) -> pyrender.Mesh:
         material=material,
     )
     return pyrender.Mesh(primitives=[primitive])
+
+
+def _tint_factors(
+    objects: Sequence[tuple[ObjectModel, np.ndarray]],
+    tints: Sequence[tuple[float, float, float] | None] | None,
+) -> list[np.ndarray | None]:
+    """Per object, the linear RGBA factor of its tint (None: untinted); RenderError
+    for a bad tint or two tints on copies of one model."""
+    if tints is None:
+        return [None] * len(objects)
+    if len(tints) != len(objects):
+        raise RenderError(f"tints: expected {len(objects)} entries, got {len(tints)}")
+    out: list[np.ndarray | None] = []
+    seen: dict[str, tuple[float, ...] | None] = {}
+    for (model, _), tint in zip(objects, tints, strict=True):
+        key = None if tint is None else tuple(float(c) for c in tint)
+        if seen.setdefault(model.render_key, key) != key:
+            raise RenderError(f"tints: copies of {model.name!r} in one scene need one tint")
+        if key is None:
+            out.append(None)
+            continue
+        c = np.asarray(key, np.float64)
+        if c.shape != (3,) or not np.all((c >= 0) & (c <= 1)):
+            raise RenderError(f"tints: expected sRGB (r, g, b) in [0, 1], got {tint!r}")
+        out.append(np.append(_srgb_to_linear(c), 1.0))
+    return out
+
+
+@contextlib.contextmanager
+def _tinted(nodes: list[pyrender.Node], factors: list[np.ndarray | None]) -> Iterator[None]:
+    """Multiply the nodes' material colour factors for one render, then restore them
+    (pyrender sends the factor as a uniform every draw: no re-upload)."""
+    saved = []
+    for node, factor in zip(nodes, factors, strict=True):
+        if factor is None or any(node.mesh is m for m, _ in saved):
+            continue
+        saved.append((node.mesh, [p.material.baseColorFactor for p in node.mesh.primitives]))
+        for p in node.mesh.primitives:
+            p.material.baseColorFactor = p.material.baseColorFactor * factor
+    try:
+        yield
+    finally:
+        for mesh, old in saved:
+            for p, f in zip(mesh.primitives, old, strict=True):
+                p.material.baseColorFactor = f
 
 
 def _fraction(visible: int, unoccluded: int) -> float:

@@ -18,6 +18,7 @@ from vipose.service.vision.meshes import (
     ObjectModel,
     load_mesh,
     model_from_trimesh,
+    recoloured,
     render_arrays,
 )
 
@@ -150,6 +151,8 @@ def test_stl_gets_deterministic_procedural_colours(tmp_path: Path, caplog) -> No
     with caplog.at_level("WARNING", logger="vipose.service.vision.meshes"):
         one = load_mesh(tmp_path / "plain.stl")
     assert "has no colour" in caplog.text  # the user is told, with the fix
+    assert "InitRequest.colour" in caplog.text and "--colour" in caplog.text
+    assert one.colouring == "procedural"
     caplog.clear()
     with caplog.at_level("WARNING", logger="vipose.service.vision.meshes"):
         load_mesh(_coloured_sphere(3).export(file_type="ply"), file_type="ply")
@@ -349,3 +352,72 @@ def test_obj_with_a_latin1_comment_loads():
            b"f 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n")
     model = load_mesh(obj, file_type="obj")
     assert model.n_faces >= 4
+
+
+# ---------------------------------------------------------------------------- uniform colour
+
+
+def test_colour_gives_a_uniform_render_mesh_and_its_own_key(caplog) -> None:
+    stl = trimesh.creation.box((0.1, 0.08, 0.05)).export(file_type="stl")
+    plain = load_mesh(stl, file_type="stl")
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="vipose.service.vision.meshes"):
+        orange = load_mesh(stl, file_type="stl", colour=(1.0, 0.5, 0.0))
+    assert "has no colour" not in caplog.text  # a colour was given: nothing to warn about
+    assert orange.colouring == "uniform" and plain.colouring == "procedural"
+    for mesh in (orange.mesh, orange.render_mesh):
+        np.testing.assert_array_equal(np.unique(mesh.visual.vertex_colors, axis=0),
+                                      [[255, 128, 0, 255]])  # round(0.5 * 255) = 128
+    # Same bytes, another colour: another render key (renderers cache by it), same hash.
+    green = load_mesh(stl, file_type="stl", colour=(0.0, 1.0, 0.0))
+    assert len({plain.render_key, orange.render_key, green.render_key}) == 3
+    assert orange.content_hash == plain.content_hash
+    assert load_mesh(stl, file_type="stl", colour=(1.0, 0.5, 0.0)).render_key == orange.render_key
+    np.testing.assert_allclose(orange.extent, plain.extent)
+
+
+def test_colour_overrides_a_texture() -> None:
+    glb = _textured_sphere(3).export(file_type="glb")
+    assert load_mesh(glb, file_type="glb").colouring == "texture"
+    grey = load_mesh(glb, file_type="glb", colour=(0.5, 0.5, 0.5))
+    assert grey.colouring == "uniform" and grey.render_mesh.visual.kind == "vertex"
+    assert np.unique(grey.render_mesh.visual.vertex_colors, axis=0).tolist() == [
+        [128, 128, 128, 255]]
+    assert load_mesh(_coloured_sphere(3).export(file_type="ply"),
+                     file_type="ply").colouring == "vertex"
+
+
+def test_colour_with_a_mesh_over_the_budget() -> None:
+    sphere = trimesh.creation.icosphere(5, radius=0.05)  # 20480 faces
+    model = load_mesh(sphere.export(file_type="stl"), file_type="stl", face_budget=1000,
+                      colour=(0.2, 0.4, 0.6))
+    assert model.n_faces <= 1000 and len(model.mesh.faces) == len(sphere.faces)
+    assert np.unique(model.render_mesh.visual.vertex_colors, axis=0).tolist() == [
+        [51, 102, 153, 255]]
+
+
+@pytest.mark.parametrize("colour", [(1.2, 0, 0), (255, 128, 0), (-0.1, 0, 0), (0.5, 0.5),
+                                    (np.nan, 0, 0), "red"])
+def test_bad_colours_are_refused(colour: object) -> None:
+    stl = trimesh.creation.box((0.1, 0.08, 0.05)).export(file_type="stl")
+    with pytest.raises(MeshError, match=r"sRGB \(r, g, b\), each in \[0, 1\]"):
+        load_mesh(stl, file_type="stl", colour=colour)
+
+
+def test_recoloured_keeps_geometry_and_changes_the_key() -> None:
+    model = load_mesh(_textured_sphere(3).export(file_type="glb"), file_type="glb")
+    white = recoloured(model, colour=(1.0, 1.0, 1.0))
+    other = recoloured(model, procedural_seed=7)
+    assert len({model.render_key, white.render_key, other.render_key}) == 3
+    assert white.colouring == "uniform" and other.colouring == "procedural"
+    assert white.points is model.points and white.mesh is model.mesh
+    assert np.unique(white.render_mesh.visual.vertex_colors, axis=0).tolist() == [
+        [255, 255, 255, 255]]
+    colours = other.render_mesh.visual.vertex_colors[:, :3].astype(float)
+    assert colours.std(axis=0).min() > 10  # a pattern
+    again = recoloured(model, procedural_seed=7)
+    assert again.render_key == other.render_key
+    np.testing.assert_array_equal(again.render_mesh.visual.vertex_colors,
+                                  other.render_mesh.visual.vertex_colors)
+    with pytest.raises(MeshError, match="exactly one"):
+        recoloured(model)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from vipose.service.vision.meshes import ObjectModel, model_from_trimesh
+from vipose.service.vision.meshes import ObjectModel, load_mesh, model_from_trimesh, recoloured
 from vipose.service.vision.renderer import Light, Renderer, RenderError
 
 pytestmark = pytest.mark.render
@@ -157,6 +157,43 @@ def test_light_changes_shading(renderer: Renderer, box: ObjectModel) -> None:
     assert dim.astype(int).sum() < base.sum() - 60
     assert side.astype(int).sum() < base.sum() - 60  # grazing light on the front face
     assert tinted[240, 320, 0] > tinted[240, 320, 1] + 40
+
+
+@pytest.mark.parametrize("colour", [(0.8, 0.4, 0.2), (0.2, 0.6, 0.9)])
+def test_uniform_colour_cube_shows_its_colour(renderer: Renderer, colour: tuple) -> None:
+    # A cube loaded with colour=, face-on under the default (reference) light: the
+    # face shows that sRGB colour within shading (the light is set so a face-on
+    # surface renders close to its albedo), every face pixel the same.
+    stl = trimesh.creation.box((0.08, 0.08, 0.08)).export(file_type="stl")
+    cube = load_mesh(stl, file_type="stl", colour=colour)
+    result = renderer.render([(cube, _pose((0.0, 0.0, 0.5)))], K, W, H)
+    face = result.rgb[200:280, 280:360].reshape(-1, 3).astype(float)  # inside the front face
+    assert face.std(axis=0).max() < 1.0  # one colour
+    np.testing.assert_allclose(face.mean(axis=0), np.asarray(colour) * 255, atol=15)
+
+
+def test_tint_draws_a_white_model_as_a_coloured_one(renderer: Renderer) -> None:
+    stl = trimesh.creation.icosphere(3, radius=0.05).export(file_type="stl")
+    colour = (0.8, 0.4, 0.2)
+    baked = load_mesh(stl, file_type="stl", colour=colour)
+    white = recoloured(load_mesh(stl, file_type="stl"), colour=(1.0, 1.0, 1.0))
+    T = _pose((0.01, 0.0, 0.4), (0.3, 0.2, 0.0))
+    uploads = renderer.uploads
+    tinted = renderer.render([(white, T)], K, W, H, tints=[colour]).rgb
+    want = renderer.render([(baked, T)], K, W, H).rgb
+    assert np.abs(tinted.astype(int) - want.astype(int)).max() <= 1  # same shading, 8-bit colour
+    # The tint lasts one render; another tint needs no upload.
+    plain = renderer.render([(white, T)], K, W, H).rgb
+    assert plain[240, 320].min() > 200
+    renderer.render([(white, T)], K, W, H, tints=[(0.1, 0.9, 0.1)])
+    assert renderer.uploads == uploads + 2  # white and baked, once each
+    with pytest.raises(RenderError, match="one tint"):
+        renderer.render([(white, T), (white, _pose((0.1, 0, 0.5)))], K, W, H,
+                        tints=[colour, None])
+    with pytest.raises(RenderError, match=r"in \[0, 1\]"):
+        renderer.render([(white, T)], K, W, H, tints=[(2.0, 0, 0)])
+    with pytest.raises(RenderError, match="expected 1 entries"):
+        renderer.render([(white, T)], K, W, H, tints=[])
 
 
 # ---------------------------------------------------------------------------- masks
