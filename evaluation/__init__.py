@@ -1,4 +1,4 @@
 """Evaluating trackers on recordings (``vipose-eval``): metrics, the evaluator, plots.
 
-On top of the vision core and the recordings package (vipose.replay); the
-service never imports it."""
+On top of the vision core and of data generation (vipose.datagen: synthetic
+scenes, recordings loaded as sequences); the service never imports it."""
