@@ -18,6 +18,8 @@ float32 and in bfloat16 (autocast), per preset: the top ops by self time.
 
 ``--predictor`` times the tracker's own forward (numpy in, traced) in float32
 and bfloat16, with channels-last and contiguous weights, interleaved.
+``--runtimes`` times it in float32 under each installed ``models.runtime``
+(torch, onnxruntime), visual and fused heads, interleaved.
 
 Compute: the fused batch-1 forward's floating-point operations (counted by
 ``torch.utils.flop_counter``, 2 per multiply-add) and the rate the BN-folded
@@ -26,7 +28,7 @@ bfloat16) on the same device and threads: how far the network is from the
 machine's roofline.
 
 Usage: ``vipose-bench-network [--json OUT] [--threads 2] [--batch 1 5] [--profile]
-[--predictor]``
+[--predictor] [--runtimes]``
 (or ``python -m vipose.bench.network``).
 """
 
@@ -302,6 +304,46 @@ def bench_predictor(name: str, device: torch.device, batches: Sequence[int], rep
     return out
 
 
+def bench_runtimes(name: str, batches: Sequence[int], reps: int, warmup: int
+                   ) -> dict[str, dict[str, float]]:
+    """The tracker's forward (numpy crops in, BN folded, float32) under each runtime
+    of ``models.runtime`` that is installed (torch traced, onnxruntime), visual and
+    fused head, interleaved rep by rep. Median ms per forward, per batch size (the
+    fused rows share one IMU window, as a rig's objects do)."""
+    import numpy as np
+
+    from vipose.service.vision.refiner import NetworkPredictor
+    from vipose.service.vision.runtime import RUNTIMES
+
+    cfg = _PRESETS[name]()
+    torch.manual_seed(0)
+    model = fold_batchnorm(VIPoseNet(cfg).eval())
+    preds = {}
+    for head, use_imu in (("visual", False), ("fused", True)):
+        for rt in RUNTIMES:
+            p = NetworkPredictor(model, use_imu=use_imu, runtime=rt)
+            p.prepare()
+            if p.runtime == rt:  # not a fallback
+                preds[f"{head}/{rt}"] = p
+    out: dict[str, dict[str, float]] = {}
+    for b in batches:
+        rng = np.random.default_rng(b)
+        img = rng.integers(0, 256, (b, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
+        ren = rng.integers(0, 256, (b, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
+        imu = rng.standard_normal((1, 6, cfg.imu_len)).astype(np.float32)
+        for p in preds.values():
+            for _ in range(warmup):
+                p(img, ren, imu)
+        times: dict[str, list[float]] = {k: [] for k in preds}
+        for _ in range(reps):
+            for k, p in preds.items():
+                t0 = time.perf_counter()
+                p(img, ren, imu)
+                times[k].append((time.perf_counter() - t0) * 1e3)
+        out[f"b{b}"] = {k: round(statistics.median(v), 3) for k, v in times.items()}
+    return out
+
+
 def _print_profile(name: str, precision: str, rows: list[dict[str, Any]]) -> None:
     print(f"\n== profile: {name}, {precision}, fused forward, batch 1 (self time per forward)")
     for r in rows:
@@ -355,6 +397,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--predictor", action="store_true",
                     help="also time the tracker's traced forward: float32 / bfloat16 x "
                     "contiguous / channels-last weights, interleaved, with ratios")
+    ap.add_argument("--runtimes", action="store_true",
+                    help="also time the tracker's float32 forward under each installed "
+                    "models.runtime (torch, onnxruntime), both heads, interleaved, with ratios")
     ap.add_argument("--profile", action="store_true",
                     help="also profile a fused batch-1 forward per preset, float32 and "
                     "bfloat16 (top ops by self time: what limits the next step)")
@@ -417,6 +462,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                     base = row["float32/contiguous"]
                     print(f"predictor {bk}: " + ", ".join(
                         f"{k} {v:.2f} ms ({v / base:.2f}x)" for k, v in row.items()))
+            if args.runtimes and dev.type == "cpu":
+                r["runtimes"] = bench_runtimes(name, args.batch, args.reps, args.warmup)
+                for bk, row in r["runtimes"].items():
+                    print(f"runtimes {bk}: " + ", ".join(
+                        f"{k} {v:.2f} ms ({v / row[k.split('/')[0] + '/torch']:.2f}x)"
+                        for k, v in row.items()))
             if args.profile:
                 r["profile"] = {}
                 for precision in ("float32", "bfloat16"):

@@ -37,6 +37,7 @@ import numpy as np
 
 from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.precision import PRECISIONS
+from vipose.service.vision.runtime import RUNTIMES
 
 __all__ = ["main", "run_once"]
 
@@ -146,7 +147,8 @@ def _drive(recording: str, ep: str, speed: float, out: str) -> None:
 
 def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads: int = 1,
              trace: bool = True, frame_queue: int | None = None,
-             state_dir: Path | None = None, precision: str | None = None) -> dict[str, Any]:
+             state_dir: Path | None = None, precision: str | None = None,
+             runtime: str | None = None) -> dict[str, Any]:
     """One replay of ``recording`` into a fresh in-process service; the figures.
 
     The service runs in this process (its counters and CPU use are read
@@ -167,7 +169,8 @@ def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads:
     cfg = ServiceConfig(instance="bench", persist=state_dir is not None,
                         state_dir=str(state_dir) if state_dir else None, stats_interval_s=0,
                         models=ModelsConfig(default=str(model), trace=trace,
-                                            precision=precision or ModelsConfig().precision),
+                                            precision=precision or ModelsConfig().precision,
+                                            runtime=runtime or ModelsConfig().runtime),
                         threads=ThreadsConfig(torch=torch_threads), tracking=tracking)
     svc = Service(cfg, listen=[ep])
     svc.start()
@@ -196,6 +199,7 @@ def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads:
         "recording": str(recording),
         "trace": trace,
         "precision": cfg.models.precision,
+        "runtime": cfg.models.runtime,
         "torch_threads": torch_threads,
         "frame_queue": tracking.frame_queue,
         "objects": load["objects"],
@@ -275,6 +279,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                         "count off then on, with the ratio")
     p.add_argument("--precision", choices=PRECISIONS, default=None,
                    help="models.precision (default: the config's)")
+    p.add_argument("--runtime", choices=RUNTIMES, default=None,
+                   help="models.runtime (default: the config's)")
     p.add_argument("--frame-queue", type=int, default=None, metavar="N",
                    help="tracking.frame_queue: frames waiting per rig (default: the config's)")
     p.add_argument("--cache", default=str(Path(tempfile.gettempdir()) / "vipose-bench"),
@@ -303,7 +309,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for trace in {"on": (True,), "off": (False,), "both": (False, True)}[args.trace]:
             res = run_once(rec, model, speed=args.speed, torch_threads=args.threads,
                            trace=trace, frame_queue=args.frame_queue,
-                           precision=args.precision)
+                           precision=args.precision, runtime=args.runtime)
             res["model"] = str(model)
             results.append(res)
             pair.append(res)

@@ -20,6 +20,10 @@ One run measures, per preset (``--preset lite|paper|both``):
   replay in its own process: frames in / processed / dropped and frame-to-pose
   p50 / p95 / p99.
 
+Every row names its inference runtime (``--runtime``: the service's
+``models.runtime``; ``both``: torch and onnxruntime alternating per object count,
+with the ratio), and the header the CPU kernels torch uses and the load average.
+
 The lite preset uses the shipped weights; the paper preset has no trained
 weights, so it runs a random-init network (the same compute). Objects that the
 tracker loses are re-initialised from ground truth so that every frame costs N
@@ -44,6 +48,7 @@ import numpy as np
 from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.camera import JPEG_REDUCTIONS
 from vipose.service.vision.precision import PRECISIONS
+from vipose.service.vision.runtime import RUNTIMES, onnxruntime_version
 
 __all__ = ["main", "offline_run"]
 
@@ -140,7 +145,7 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
     }
 
 
-def _predictor(preset: str, device: str, precision: str):
+def _predictor(preset: str, device: str, precision: str, runtime: str | None = None):
     """(NetworkPredictor, model description) for a preset."""
     import torch
 
@@ -157,13 +162,14 @@ def _predictor(preset: str, device: str, precision: str):
         cfg = network.paper_config() if preset == "paper" else network.lite_config()
         model = network.VIPoseNet(cfg).eval()
         what = "random init (no trained weights of this preset; same compute)"
-    pred = NetworkPredictor(network.fold_batchnorm(model), device=device, precision=precision)
+    pred = NetworkPredictor(network.fold_batchnorm(model), device=device, precision=precision,
+                            runtime=runtime)
     pred.prepare()
     return pred, what
 
 
-def _e2e(preset: str, cache: Path, seconds: float, threads: int, precision: str
-         ) -> dict[str, Any]:
+def _e2e(preset: str, cache: Path, seconds: float, threads: int, precision: str,
+         runtime: str | None = None) -> dict[str, Any]:
     import torch
 
     from vipose.service.node.config import ModelsConfig
@@ -180,7 +186,7 @@ def _e2e(preset: str, cache: Path, seconds: float, threads: int, precision: str
             cfg = network.paper_config() if preset == "paper" else network.lite_config()
             network.save_checkpoint(model, network.VIPoseNet(cfg), {"stage": "bench-random"})
     rec = bench._recording(cache, 1, seconds, 640, 480)
-    r = bench.run_once(rec, model, torch_threads=threads, precision=precision)
+    r = bench.run_once(rec, model, torch_threads=threads, precision=precision, runtime=runtime)
     return {k: r[k] for k in ("frames_sent", "frames_in", "frames_processed", "frames_dropped",
                               "dropped_by_reason", "frame_to_pose_ms", "cpu_cores")}
 
@@ -223,17 +229,22 @@ def undistort_ms(seq: Any, frames: int = 20) -> dict[str, float]:
 
 
 def _table(res: dict[str, Any]) -> str:
-    lines = [f"vipose-bench: {res['env']['cpu_count']} CPUs, torch {res['env']['torch']} "
-             f"({res['env']['threads']} threads), device {res['env']['device']}"]
+    env = res["env"]
+    lines = [f"vipose-bench: {env['cpu_count']} CPUs ({env['cpu_capability']}), torch "
+             f"{env['torch']} ({env['threads']} threads), onnxruntime {env['onnxruntime']}, "
+             f"device {env['device']}; load average {env['loadavg_start']} at the start, "
+             f"{env.get('loadavg_end')} at the end"]
     for preset, r in res["presets"].items():
-        lines.append(f"\n[{preset}] model: {r['model']}, {r['precision']}")
-        head = "objects | " + " | ".join(f"{s:>7}" for s in _STAGES) + \
+        lines.append(f"\n[{preset}] model: {r['model']}, {r['precision']}, runtime "
+                     f"{r['runtime']}")
+        head = "objects |     runtime | " + " | ".join(f"{s:>7}" for s in _STAGES) + \
             " |  step ms |  fps | obj-fps | track obj-fps"
         lines.append(head)
         lines.append("-" * len(head))
         for o in r["offline"]:
             st = o["stages_ms"]
-            lines.append(f"{o['objects']:>7} | " + " | ".join(f"{st[s]:7.2f}" for s in _STAGES)
+            lines.append(f"{o['objects']:>7} | {r['runtime']:>11} | "
+                         + " | ".join(f"{st[s]:7.2f}" for s in _STAGES)
                          + f" | {o['step_ms']:8.2f} | {o['fps']:4.0f} | {o['object_fps']:7.0f}"
                          f" | {o['track_object_fps']:7.0f}")
         lines.append("  (stages: decode/imu/step per frame; render, crop: all objects; network: "
@@ -256,7 +267,7 @@ def _table(res: dict[str, Any]) -> str:
     if u:
         lines.append(f"undistort, one {res['frame_size']} frame (a lens with distortion): "
                      + ", ".join(f"{'full' if r == '1' else '1/' + r} {u[r]:.2f} ms" for r in u))
-    for a, b in _precision_pairs(res["presets"]):
+    for a, b in _variant_pairs(res["presets"]):
         ra, rb = res["presets"][a]["offline"], res["presets"][b]["offline"]
         lines.append(f"\n{b} / {a} step time: " + ", ".join(
             f"{x['objects']} obj {y['step_ms'] / x['step_ms']:.2f}x (network "
@@ -309,10 +320,18 @@ def targets(presets: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
-def _precision_pairs(presets: dict[str, Any]) -> list[tuple[str, str]]:
-    """(float32 key, bfloat16 key) of each preset measured both ways."""
-    return [(k, k.replace("float32", "bfloat16")) for k in presets
-            if k.endswith("/float32") and k.replace("float32", "bfloat16") in presets]
+def _variant_pairs(presets: dict[str, Any]) -> list[tuple[str, str]]:
+    """(first key, second key) of the runs of one preset that differ in precision
+    alone (float32, bfloat16) or in runtime alone (torch, onnxruntime)."""
+    out = []
+    for k in presets:
+        parts = k.split("/")
+        for a, b in (("float32", "bfloat16"), ("torch", "onnxruntime")):
+            if a in parts:
+                other = "/".join(b if x == a else x for x in parts)
+                if other in presets:
+                    out.append((k, other))
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -332,6 +351,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--precision", choices=(*PRECISIONS, "both"),
                    default=None, help="network precision (default: the service's "
                    "models.precision); both: float32 then bfloat16, with the ratio")
+    p.add_argument("--runtime", choices=(*RUNTIMES, "both"), default=None,
+                   help="inference runtime (default: the service's models.runtime); both: "
+                   "torch and onnxruntime, alternating per object count, with the ratio")
     p.add_argument("--no-service", action="store_true", help="skip the end-to-end run")
     p.add_argument("--e2e-seconds", type=float, default=8.0,
                    help="length of the end-to-end replay, s")
@@ -373,6 +395,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     res: dict[str, Any] = {
         "env": {"torch": torch.__version__, "threads": torch.get_num_threads(),
                 "cpu_count": os.cpu_count(), "device": device,
+                "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+                "onnxruntime": onnxruntime_version(),
+                "loadavg_start": [round(x, 2) for x in os.getloadavg()],
                 "machine": platform.machine(), "python": platform.python_version()},
         "presets": {},
     }
@@ -381,27 +406,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     presets = ("lite", "paper") if args.preset == "both" else (args.preset,)
     precisions = ("float32", "bfloat16") if args.precision == "both" else (
         args.precision or ModelsConfig().precision,)
-    runs = [(pr, pc) for pr in presets for pc in precisions]
+    runtimes = RUNTIMES if args.runtime == "both" else (args.runtime or ModelsConfig().runtime,)
     try:
-        for preset, precision in runs:
-            pred, what = _predictor(preset, device, precision)
+        for preset in presets:
+            # the variants of a preset alternate per object count (a loaded machine
+            # drifts between runs; what is compared should run side by side)
+            preds = {}
+            for precision in precisions:
+                for runtime in runtimes:
+                    key = "/".join([preset] + [precision] * (len(precisions) > 1)
+                                   + [runtime] * (len(runtimes) > 1))
+                    pred, what = _predictor(preset, device, precision, runtime)
+                    preds[key] = pred, precision, runtime
+                    res["presets"][key] = {"model": what, "precision": pred.precision,
+                                           "runtime": pred.runtime, "offline": []}
             settle(f"bench {preset}")
-            key = preset if len(precisions) == 1 else f"{preset}/{precision}"
-            r: dict[str, Any] = {"model": what, "precision": pred.precision, "offline": []}
             for n in args.objects:
-                print(f"[{key}] {n} object(s), {args.frames} frames ...", file=sys.stderr,
-                      flush=True)
-                r["offline"].append(offline_run(seq, pred, n, args.frames, pub_session,
-                                                args.iterations))
-            if not args.no_service:
-                print(f"[{key}] end to end through the service ...", file=sys.stderr,
-                      flush=True)
-                r["e2e"] = _e2e(preset, cache, args.e2e_seconds, args.threads, precision)
-            res["presets"][key] = r
+                for key, (pred, _, _) in preds.items():
+                    print(f"[{key}] {n} object(s), {args.frames} frames ...", file=sys.stderr,
+                          flush=True)
+                    res["presets"][key]["offline"].append(
+                        offline_run(seq, pred, n, args.frames, pub_session, args.iterations))
+            for key, (_, precision, runtime) in preds.items():
+                if not args.no_service:
+                    print(f"[{key}] end to end through the service ...", file=sys.stderr,
+                          flush=True)
+                    res["presets"][key]["e2e"] = _e2e(preset, cache, args.e2e_seconds,
+                                                      args.threads, precision, runtime)
     finally:
         sub.undeclare()
         sub_session.close()
         pub_session.close()
+    res["env"]["loadavg_end"] = [round(x, 2) for x in os.getloadavg()]
     res["poses_received_by_subscriber"] = received[0]
     res["frame_size"] = f"{seq.intr.width}x{seq.intr.height}"
     res["jpeg_decode_ms"] = jpeg_decode_ms(seq)

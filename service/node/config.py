@@ -38,6 +38,7 @@ from vipose.service.vision.imu_propagation import (
     DEFAULT_PRIOR_TRANSLATION_GAIN,
 )
 from vipose.service.vision.precision import PRECISIONS
+from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
 
 __all__ = [
     "DEFAULT_CONFIG_TOML",
@@ -126,6 +127,9 @@ class ModelsConfig:
             correlation in bf16, under autocast) or ``auto`` (bf16 where native: CPUs with
             AMX, CUDA; else float32). docs/performance.md, "Precision", has its
             speed and accuracy.
+        runtime: ``torch`` (the traced forward) or ``onnxruntime`` (ONNX Runtime's
+            CPU EP, float32; the ``[onnx]`` extra; torch, with a log line, where it
+            cannot run). docs/performance.md, "Runtime", has the measurements.
     """
 
     default: str | None = None
@@ -134,11 +138,15 @@ class ModelsConfig:
     fold_batchnorm: bool = True
     trace: bool = True
     precision: str = "float32"
+    runtime: str = DEFAULT_RUNTIME
 
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise ConfigError(f"models.precision: expected one of {PRECISIONS}, "
                               f"got {self.precision!r}")
+        if self.runtime not in RUNTIMES:
+            raise ConfigError(f"models.runtime: expected one of {RUNTIMES}, "
+                              f"got {self.runtime!r}")
 
     @property
     def default_path(self) -> str:
@@ -766,6 +774,7 @@ use_imu = false            # inertial branch (fused head); false: visual head fr
 fold_batchnorm = true      # fold BatchNorm for inference (same outputs, faster)
 trace = true               # TorchScript trace of the network (same outputs; GIL-proof)
 precision = "float32"      # float32, bfloat16 (autocast) or auto (bf16 where native)
+runtime = "torch"          # torch or onnxruntime (CPU, float32; pip install 'vipose[onnx]')
 
 [models.named]             # ids an InitRequest.model may name -> checkpoint path
 # lite = "/opt/vipose/lite.pt"

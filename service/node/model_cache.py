@@ -101,14 +101,15 @@ class ModelCache:
         if self.config.fold_batchnorm:
             model = fold_batchnorm(model)
         predictor = NetworkPredictor(model, use_imu=self.config.use_imu,
-                                     trace=self.config.trace, precision=self.config.precision)
+                                     trace=self.config.trace, precision=self.config.precision,
+                                     runtime=self.config.runtime)
         t0 = time.perf_counter()
         predictor.prepare()  # here, not on the first frame (it takes ~1 s)
         hw = meta.get("input_hw") or [model.cfg.in_h, model.cfg.in_w]
         net = LoadedNet(str(p), predictor, (int(hw[0]), int(hw[1])), meta)
-        log.info("model loaded: %s (preset %s, input %dx%d, imu %s, traced %s, %s, %.0f ms)",
+        log.info("model loaded: %s (preset %s, input %dx%d, imu %s, %s, traced %s, %s, %.0f ms)",
                  p, net.preset, net.net_hw[1], net.net_hw[0],
-                 "on" if self.config.use_imu else "off",
+                 "on" if self.config.use_imu else "off", predictor.runtime,
                  "yes" if predictor.traced else "no", predictor.precision,
                  1e3 * (time.perf_counter() - t0))
         return net

@@ -10,6 +10,7 @@ import torch
 
 from .network import VIPoseNet
 from .precision import resolve_precision
+from .runtime import DEFAULT_RUNTIME, OnnxHead, resolve_runtime
 
 __all__ = ["NetworkPredictor"]
 
@@ -59,11 +60,16 @@ class NetworkPredictor:
     ``precision="bfloat16"`` runs the visual branch (convolutions, correlation)
     in bfloat16 under autocast (``"auto"``: where that is native, see
     :func:`.precision.fast_bfloat16`); the weights stay float32.
+
+    ``runtime="onnxruntime"`` runs each head as an ONNX Runtime session
+    (:class:`.runtime.OnnxHead`, exported on :meth:`prepare` or the first call
+    and checked once against the eager forward like the trace); torch where it
+    cannot (:func:`.runtime.resolve_runtime`). None: :data:`.runtime.DEFAULT_RUNTIME`.
     """
 
     def __init__(self, model: VIPoseNet, use_imu: bool = True,
                  device: str | torch.device = "cpu", trace: bool = True,
-                 precision: str = "float32") -> None:
+                 precision: str = "float32", runtime: str | None = None) -> None:
         # channels-last weights: the camera crops arrive as NHWC arrays (permuted
         # to NCHW views with channels-last strides), and oneDNN's convolutions run
         # channels-last without reordering every layer's input (docs/performance.md).
@@ -75,11 +81,15 @@ class NetworkPredictor:
         self._run = (_Autocast(self.model, self.device.type).eval()
                      if self.precision == "bfloat16" else self.model)
         self._traced: dict[bool, torch.jit.ScriptModule | None] = {}
+        self.runtime = resolve_runtime(runtime or DEFAULT_RUNTIME, self.precision, self.device)
+        self._onnx: dict[bool, OnnxHead] = {}
 
     @property
     def traced(self) -> bool:
-        """Whether the head in use runs traced (False before :meth:`prepare` or the
-        first call, or when tracing failed)."""
+        """Whether the head in use runs as one graph, traced or as an ONNX Runtime
+        session (False before :meth:`prepare` or the first call, or when that failed)."""
+        if self.runtime == "onnxruntime":
+            return self.use_imu in self._onnx
         return self._traced.get(self.use_imu) is not None
 
     @property
@@ -94,8 +104,10 @@ class NetworkPredictor:
         return self.model.cfg.in_h, self.model.cfg.in_w
 
     def prepare(self) -> None:
-        """Build the trace of the head this predictor uses now (it is otherwise
-        built on the first call, which then takes ~1 s)."""
+        """Build the trace (or the ONNX Runtime session) of the head this predictor
+        uses now (it is otherwise built on the first call, which then takes ~1 s)."""
+        if self.runtime == "onnxruntime" and self._onnx_head(self.use_imu) is not None:
+            return
         if self.trace and self.use_imu not in self._traced:
             self._traced[self.use_imu] = self._make_trace(self.use_imu)
 
@@ -127,6 +139,33 @@ class NetworkPredictor:
             return None
         return traced
 
+    def _onnx_head(self, with_imu: bool) -> OnnxHead | None:
+        """The ONNX Runtime session of one head, made and checked on first use; on
+        any failure the predictor goes back to torch (logged once)."""
+        head = self._onnx.get(with_imu)
+        if head is not None:
+            return head
+        try:
+            head = OnnxHead(self.model, with_imu, threads=torch.get_num_threads())
+            cfg = self.model.cfg
+            rng = np.random.default_rng(0)
+            img = rng.integers(0, 256, (3, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
+            ren = rng.integers(0, 256, (3, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
+            imu = rng.standard_normal((3, 6, cfg.imu_len)).astype(np.float32)
+            for n in (1, 3):
+                m = imu[:n] if with_imu else None
+                eager = self._torch_call(img[:n], ren[:n], m, eager=True)
+                err = np.abs(head(img[:n], ren[:n], m) - eager).max()
+                if not err <= _TRACE_TOL:
+                    raise RuntimeError(f"ONNX Runtime output differs by {err:.3g} at batch {n}")
+        except Exception as e:  # an optimisation: never fatal
+            log.warning("models.runtime = onnxruntime: export or check failed (%s); "
+                        "using torch", e)
+            self.runtime = "torch"
+            return None
+        self._onnx[with_imu] = head
+        return head
+
     def _forward(self, a: torch.Tensor, b: torch.Tensor, m: torch.Tensor | None
                  ) -> torch.Tensor:
         if not self.trace:
@@ -149,19 +188,28 @@ class NetworkPredictor:
             # the traced graph has no shape checks of its own: check here
             raise ValueError(f"images must be (B, {cfg.in_h}, {cfg.in_w}, 3), "
                              f"got {img_t.shape} and {img_r.shape}")
-        m = None
         if self.use_imu and imu is not None:
             shape = tuple(np.shape(imu))
             if len(shape) != 3 or shape[0] not in (1, img_t.shape[0]) \
                     or shape[1:] != (6, cfg.imu_len):
                 raise ValueError(f"imu must be (B, 6, {cfg.imu_len}) with B={img_t.shape[0]}, "
                                  f"or (1, 6, {cfg.imu_len}) shared, got {shape}")
+        m = imu if self.use_imu and imu is not None else None
+        if self.runtime == "onnxruntime":
+            head = self._onnx_head(m is not None)
+            if head is not None:
+                return head(img_t, img_r, m).astype(np.float64)
+        return self._torch_call(img_t, img_r, m)
+
+    def _torch_call(self, img_t: np.ndarray, img_r: np.ndarray, imu: np.ndarray | None,
+                    eager: bool = False) -> np.ndarray:
+        m = None
         with torch.inference_mode():
             a = torch.from_numpy(np.ascontiguousarray(img_t)).to(self.device)
             b = torch.from_numpy(np.ascontiguousarray(img_r)).to(self.device)
             a = a.permute(0, 3, 1, 2).float()
             b = b.permute(0, 3, 1, 2).float()
-            if self.use_imu and imu is not None:
+            if imu is not None:
                 m = torch.from_numpy(np.asarray(imu, np.float32)).to(self.device)
-            out = self._forward(a, b, m)
+            out = self.model(a, b, m) if eager else self._forward(a, b, m)
         return out.double().cpu().numpy()
