@@ -163,8 +163,9 @@ class RecordedPairs:
             are scaled by one draw (default: always 1).
         prior: start each pair at the gyro prior of the (perturbed) previous pose,
             as the tracker does with ``tracking.gyro_prior``.
-        rollouts: ``{"<sequence name>/<object>": (F, 4, 4)}`` tracker estimates per
-            frame (NaN where none), as ``vipose-eval --poses`` writes them.
+        rollouts: ``{"<sequence name>/<object>": (F', 4, 4)}`` tracker estimates per
+            frame (NaN where none) of the first F' <= F frames, as
+            ``vipose-eval --poses`` writes them.
         rollout_prob: share of pairs that start from the rollout's estimate of
             ``t - 1`` (where there is one within ``rollout_max``), unperturbed.
         rollout_max: (rad, m): farther rollout estimates are not used (an object
@@ -270,10 +271,11 @@ class RecordedPairs:
                         seq.name, obj)
             return None
         arr = np.asarray(arr, np.float64)
-        if arr.shape != (seq.n_frames, 4, 4):
+        if arr.ndim != 3 or arr.shape[1:] != (4, 4) or len(arr) > seq.n_frames:
             raise ValueError(f"rollout {seq.name}/{obj}: shape {arr.shape}, expected "
-                             f"({seq.n_frames}, 4, 4)")
-        return arr
+                             f"(up to {seq.n_frames}, 4, 4)")
+        # a rollout of the first frames only (vipose-eval --max-frames): NaN after it
+        return np.concatenate([arr, np.full((seq.n_frames - len(arr), 4, 4), np.nan)])
 
     def _build_index(self) -> np.ndarray:
         """(P, 3) int64 rows (sequence, object, frame t), sequence / frame / object order."""

@@ -342,4 +342,4 @@ def test_recorded_pairs_start_from_rollouts_within_bounds(tiny_recording, render
         np.testing.assert_allclose(p.label, relative_label(p.T_prev, p.T_cur), atol=1e-6)
     with pytest.raises(ValueError, match="shape"):
         RecordedPairs(seqs, out_hw=HW, renderer=renderer,
-                      rollouts={f"{seq.name}/{near}": np.zeros((2, 4, 4))})
+                      rollouts={f"{seq.name}/{near}": np.zeros((999, 4, 4))})  # too long
