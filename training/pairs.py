@@ -29,6 +29,17 @@ blur), which is applied to the real image ``I_t`` only, never to ``I^R``.
 ``I^R`` is rendered with :data:`REFERENCE_LIGHT`; the tracker must render its
 ``I^R_{t-1}`` the same way (that image is synthetic at test time too).
 
+Appearance that does not match (``appearance_prob``): for that share of pairs
+``I^R`` shows the object as a mesh without its true colours would render (a
+uniform random colour, as an init with ``--colour`` or a CAD mesh gives, or the
+procedural colouring of another seed, as an uncoloured mesh gets), under the
+reference light with its intensity jittered, while ``I_t`` keeps the object's
+own look: the network learns to align shape and contours. Those draws come from
+a stream of their own, so poses, labels and ``I_t`` are those of
+``appearance_prob=0`` with the same seed. Each model gets two extra render
+meshes (white, tinted per render by :meth:`~.renderer.Renderer.render`'s
+``tints``, and one procedural recolouring), uploaded once.
+
 Cost: a few ms of rendering per pair on llvmpipe, most of it ``I_t``'s passes
 (shaded, label and, when a distractor may be in front, unoccluded silhouettes);
 pairs per second are in docs/performance.md, "Training data".
@@ -61,12 +72,13 @@ from vipose.service.vision.geometry import (
     quat_to_matrix,
     sample_relative,
 )
-from vipose.service.vision.meshes import ObjectModel, model_from_trimesh
+from vipose.service.vision.meshes import ObjectModel, model_from_trimesh, recoloured
 from vipose.service.vision.renderer import Light, Renderer
 
 __all__ = [
     "DEFAULT_INTRINSICS",
     "REFERENCE_LIGHT",
+    "APPEARANCES",
     "TRACKING_PERTURB_MIX",
     "PerturbationMix",
     "Pair",
@@ -83,6 +95,14 @@ DEFAULT_INTRINSICS = Intrinsics(640, 480, 610.0, 610.0, 319.5, 239.5)
 TRACKING_PERTURB_MIX: tuple[tuple[float, float], ...] = ((0.35, 0.2), (0.45, 1.0), (0.2, 2.0))
 #: Light of every rendered ``I^R``: from the camera, plus ambient (the renderer's default).
 REFERENCE_LIGHT = Light()
+#: ``Pair.appearance``: ``I^R`` in the mesh's own colours, a uniform colour, or
+#: another seed's procedural colours (``PairSampler(appearance_prob=...)``).
+APPEARANCES: tuple[str, ...] = ("mesh", "uniform", "procedural")
+#: Range of each sRGB channel of a random uniform colour (none black: a black
+#: object on the black render background would show no shape).
+_UNIFORM_RANGE = (0.08, 1.0)
+#: Range of the factor on the reference light's intensity and ambient.
+_LIGHT_JITTER = (0.6, 1.4)
 
 
 @dataclass
@@ -104,6 +124,7 @@ class Pair:
         imu: (6, K) float32 gravity-aligned IMU window ending at frame t's stamp
             (:mod:`.imu_window`); None for synthetic pairs (they have no IMU).
         stamp_ns: frame t's stamp (recorded pairs), else None.
+        appearance: how ``img_r`` colours the object, one of :data:`APPEARANCES`.
     """
 
     img_t: np.ndarray
@@ -116,6 +137,7 @@ class Pair:
     box: CropBox
     imu: np.ndarray | None = None
     stamp_ns: int | None = None
+    appearance: str = "mesh"
 
 
 def stack_pairs(pairs: Sequence[Pair]) -> dict[str, np.ndarray]:
@@ -296,6 +318,10 @@ class PairSampler:
             (default: the paper's, scale 1 always). A mixture with small scales
             teaches the precision a tracker needs frame to frame (its offsets are
             mostly far below the paper's 10 deg / 2 cm); large ones, recovery.
+        appearance_prob: share of pairs whose ``I^R`` shows the object in another
+            appearance (module docstring): half a uniform random colour, half
+            another seed's procedural colours, the light's intensity and ambient
+            each scaled by U(0.6, 1.4). 0 (default): always the mesh's own.
     """
 
     def __init__(
@@ -317,9 +343,16 @@ class PairSampler:
         rot_sigma: float = float(np.deg2rad(10.0)),
         trans_sigma: float = 0.02,
         perturb_mix: Sequence[tuple[float, float]] = ((1.0, 1.0),),
+        appearance_prob: float = 0.0,
     ) -> None:
         if not models:
             raise ValueError("PairSampler needs at least one model")
+        if not 0.0 <= appearance_prob <= 1.0:
+            raise ValueError(f"appearance_prob must be in [0, 1], got {appearance_prob!r}")
+        self.appearance_prob = float(appearance_prob)
+        # Its own stream: the poses, labels and I_t do not depend on appearance_prob.
+        self._appearance_rng = np.random.default_rng([seed, 2])
+        self._variants: dict[tuple[int, str], ObjectModel] = {}
         self._mix = PerturbationMix(perturb_mix)
         self.models = list(models)
         self.out_h, self.out_w = int(out_hw[0]), int(out_hw[1])
@@ -342,8 +375,10 @@ class PairSampler:
         self._own_renderer = renderer is None
         # Every model and distractor stays uploaded: with hundreds of objects a
         # smaller mesh cache would upload a mesh for nearly every pair (~10x slower).
+        # Appearance variants are two more meshes per model.
+        variants = 2 * len(self.models) if self.appearance_prob > 0 else 0
         self.renderer = renderer if renderer is not None else Renderer(
-            mesh_cache_size=max(64, len(self._clutter) + 8))
+            mesh_cache_size=max(64, len(self._clutter) + variants + 8))
         self._infos = [_info(m) for m in self.models]
         self._clutter_infos = [_info(m) for m in self._clutter]
         self._clutter_index = {id(m): i for i, m in enumerate(self._clutter)}
@@ -370,13 +405,13 @@ class PairSampler:
             raise ValueError(f"no pose of {model.name!r} at distance {self.distance} m "
                              "keeps it in front of the camera")
         K_r = crop_intrinsics(self.intr, box, self.out_w, self.out_h).K
-        img_r = self.renderer.render([(model, T_prev)], K_r, self.out_w, self.out_h,
-                                     light=REFERENCE_LIGHT).rgb
+        img_r, appearance = self._reference(mi, T_prev, K_r)
         img_t, vis = self._real_image(rng, model, info, T_cur, box)
         if self.augment:
             img_t = augment(img_t, rng)
         return Pair(img_t=img_t, img_r=img_r, label=delta.astype(np.float32), T_cur=T_cur,
-                    T_prev=T_prev, model_index=mi, visible_fraction=vis, box=box)
+                    T_prev=T_prev, model_index=mi, visible_fraction=vis, box=box,
+                    appearance=appearance)
 
     def sample_batch(self, n: int) -> dict[str, np.ndarray]:
         """``n`` pairs stacked (see :func:`stack_pairs`; no ``imu`` key)."""
@@ -394,6 +429,38 @@ class PairSampler:
         self.close()
 
     # ------------------------------------------------------------------ parts
+
+    def _reference(self, mi: int, T_prev: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, str]:
+        """``I^R`` of model ``mi`` at ``T_prev`` and its appearance (module docstring)."""
+        model, light, tint, appearance = self.models[mi], REFERENCE_LIGHT, None, "mesh"
+        if self.appearance_prob > 0:
+            a = self._appearance_rng  # the same five draws whatever the branch
+            other, uniform = a.random() < self.appearance_prob, a.random() < 0.5
+            colour = tuple(float(c) for c in a.uniform(*_UNIFORM_RANGE, 3))
+            k_light, k_ambient = a.uniform(*_LIGHT_JITTER, 2)
+            if other:
+                appearance = "uniform" if uniform else "procedural"
+                model = self._variant(mi, appearance)
+                tint = colour if uniform else None
+                light = Light(intensity=REFERENCE_LIGHT.intensity * float(k_light),
+                              direction=REFERENCE_LIGHT.direction, colour=REFERENCE_LIGHT.colour,
+                              ambient=REFERENCE_LIGHT.ambient * float(k_ambient))
+        img = self.renderer.render([(model, T_prev)], K, self.out_w, self.out_h, light=light,
+                                   tints=None if tint is None else [tint]).rgb
+        return img, appearance
+
+    def _variant(self, mi: int, appearance: str) -> ObjectModel:
+        """Model ``mi`` in white (tinted per render) or in another seed's procedural
+        colours (seeded by the sampler's seed and ``mi``); made on first use."""
+        key = (mi, appearance)
+        if key not in self._variants:
+            model = self.models[mi]
+            if appearance == "uniform":
+                self._variants[key] = recoloured(model, colour=(1.0, 1.0, 1.0))
+            else:
+                seed = int(np.random.default_rng([self.seed, 3, mi]).integers(2**62))
+                self._variants[key] = recoloured(model, procedural_seed=seed)
+        return self._variants[key]
 
     def _info_of(self, model: ObjectModel) -> _ModelInfo:
         return self._clutter_infos[self._clutter_index[id(model)]]

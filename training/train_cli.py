@@ -94,10 +94,11 @@ def _pair_sampler(objects: list[str], out_hw: tuple[int, int], seed: int, **opti
     return PairSampler(_models(objects), out_hw=out_hw, seed=seed, **options)
 
 
-def sampler_options(perturb: str, occluder_prob: float | None) -> dict:
+def sampler_options(perturb: str, occluder_prob: float | None,
+                    appearance_prob: float = 0.0) -> dict:
     """PairSampler keyword arguments of ``--perturb`` (``paper``: N(0, 10 deg^2) /
-    N(0, (2 cm)^2) per axis; ``tracking``: :data:`~.pairs.TRACKING_PERTURB_MIX`)
-    and ``--occluder-prob`` (None: the sampler's default)."""
+    N(0, (2 cm)^2) per axis; ``tracking``: :data:`~.pairs.TRACKING_PERTURB_MIX`),
+    ``--occluder-prob`` (None: the sampler's default) and ``--appearance-prob``."""
     from vipose.training.pairs import TRACKING_PERTURB_MIX
 
     out: dict = {}
@@ -107,6 +108,10 @@ def sampler_options(perturb: str, occluder_prob: float | None) -> dict:
         raise ValueError(f"unknown perturbation {perturb!r}")
     if occluder_prob is not None:
         out["occluder_prob"] = float(occluder_prob)
+    if not 0.0 <= appearance_prob <= 1.0:
+        raise ValueError(f"--appearance-prob must be in [0, 1], got {appearance_prob:g}")
+    if appearance_prob > 0:
+        out["appearance_prob"] = float(appearance_prob)
     return out
 
 
@@ -196,6 +201,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "frame, and large ones to recover from")
     p.add_argument("--occluder-prob", type=float, default=None,
                    help="probability of an occluding shape in a synthetic pair (default 0.3)")
+    p.add_argument("--appearance-prob", metavar="P", type=float, default=0.0,
+                   help="share of synthetic pairs whose reference render shows the object in "
+                   "another appearance than the image: a uniform random colour (what "
+                   "--colour or a CAD mesh gives) or another object's procedural colours, "
+                   "light intensity jittered; teaches shape over colour (default 0)")
     p.add_argument("--recorded-perturb", choices=("default", "tracking"), default="default",
                    help="recorded pairs' perturbation of the previous pose: default = 2 deg / "
                    "5 mm sigmas on half the pairs; tracking = 0.2x, 1x or 3x those on 80 %% "
@@ -338,7 +348,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
     elif args.stage1_recorded_fraction is not None:
         s1 = dataclasses.replace(s1, synthetic_fraction=1.0 - args.stage1_recorded_fraction)
     try:
-        pair_opts = sampler_options(args.perturb, args.occluder_prob)
+        pair_opts = sampler_options(args.perturb, args.occluder_prob, args.appearance_prob)
         rec_opts = recorded_options(args.recorded_perturb, args.prior, args.min_visible)
         if args.rollouts:
             rec_opts.update(rollouts=load_rollouts(args.rollouts), rollout_prob=args.rollout_prob)
