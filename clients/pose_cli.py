@@ -38,7 +38,9 @@ y down, z forward): position in metres, orientation as a quaternion
 [qx, qy, qz, qw], also shown as roll / pitch / yaw in degrees (R = Rz(yaw)
 Ry(pitch) Rx(roll)). Stamps are integer nanoseconds on the rig's sensor clock.
 Positions and meshes are in metres: a mesh in millimetres (most CAD exports)
-needs --mesh-scale 0.001.
+needs --mesh-scale 0.001. An untextured mesh (most CAD) of a one-colour object
+tracks better with --colour R G B (sRGB, each in [0, 1]) than with the
+procedural colours the service gives a mesh without any.
 --json prints machine-readable output (watch: one JSON object per line).
 """
 
@@ -50,6 +52,7 @@ examples:
   vipose-pose watch drone1 mug --count 10
   vipose-pose init drone1 mug --mesh mug.glb --pose 0 0 0.5 0 0 0 1
   vipose-pose init drone1 mug --mesh mug_mm.stl --mesh-scale 0.001 --pose 0 0 0.5 0 0 0 1
+  vipose-pose init drone1 part --mesh part.stl --colour 0.8 0.1 0.1 --pose 0 0 0.5 0 0 0 1
   vipose-pose init drone1 box --catalogue cracker_box --pose 0.1 0 0.6 0 0 0 1 --model lite
   vipose-pose reset drone1 mug --pose 0 0.02 0.48 0 0 0 1
   vipose-pose remove drone1 mug
@@ -119,6 +122,17 @@ def _id(what: str) -> Any:
     return conv
 
 
+def _unit(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(
+            f"expected a number in [0, 1] (sRGB; 8-bit values / 255), got {text!r}")
+    return value
+
+
 def _stamp(text: str) -> int:
     if not text.isascii() or not text.isdigit() or int(text) >= 2**63:
         raise argparse.ArgumentTypeError(f"expected integer nanoseconds >= 0, got {text!r}")
@@ -178,6 +192,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mesh units -> metres (0.001 for a mesh in mm; default 1)")
     i.add_argument("--model", metavar="M", type=_id("model"), default=None,
                    help="tracking network id (default: the service's)")
+    i.add_argument("--colour", "--color", nargs=3, type=_unit, default=None,
+                   metavar=("R", "G", "B"),
+                   help="the object's uniform colour, sRGB each in [0, 1] (8-bit values / 255): "
+                   "rendered instead of the mesh's texture or colours (default: the mesh's)")
     pose_arg(i)
     r = command("reset", "re-initialise a tracked object's pose")
     pose_arg(r)
@@ -300,7 +318,9 @@ def _command(args: argparse.Namespace, client: Any) -> int:
     if args.command == "init":
         reply = client.init(args.rig, args.object, args.mesh, catalogue=args.catalogue,
                             pose=pose, stamp_ns=args.stamp, model=args.model,
-                            mesh_scale=args.mesh_scale)
+                            mesh_scale=args.mesh_scale, colour=args.colour)
+        if reply.details.get("warning") and args.json != JSON_STDOUT:
+            print(f"{PROG}: warning: {reply.details['warning']}", file=sys.stderr)
     else:
         reply = client.reset(args.rig, args.object, pose, stamp_ns=args.stamp)
     details = "".join(f" {k}={v}" for k, v in reply.details.items())

@@ -457,6 +457,7 @@ class PoseClient:
         stamp_ns: int | None = None,
         model: str | None = None,
         mesh_scale: float = 1.0,
+        colour: Any = None,
         timeout: float | None = None,
     ) -> Reply:
         """Start tracking ``obj`` on ``rig`` from an initial pose.
@@ -473,10 +474,14 @@ class PoseClient:
                 frame it processes).
             model: tracking network id, None for the service's default.
             mesh_scale: mesh units -> metres (0.001 for millimetres).
+            colour: the object's uniform colour, sRGB (r, g, b) each in [0, 1]
+                (8-bit values / 255): the service renders the mesh in it, instead
+                of its texture or colours; None keeps the mesh's.
             timeout: seconds to wait (default ``init_timeout``).
 
         Returns:
-            The service's Reply (ok; ``details`` may say e.g. mesh_faces).
+            The service's Reply (ok; ``details`` may say e.g. mesh_faces, and
+            ``colouring``; ``warning`` when the mesh has no colour at all).
 
         Raises:
             ServiceError: refused (code "refused", message = Reply.error) or
@@ -500,7 +505,7 @@ class PoseClient:
         req = InitRequest(
             object=validate_id(obj, "object"), stamp_ns=0 if stamp_ns is None else stamp_ns,
             position=p, orientation=q, mesh_bytes=mesh_bytes, mesh_format=mesh_format,
-            catalogue=catalogue, mesh_scale=mesh_scale, model=model,
+            catalogue=catalogue, mesh_scale=mesh_scale, model=model, colour=colour,
         )
         key = init_key(rig, obj, prefix=self.prefix)
         out = self._query(key, key, Reply, codec.encode(req),

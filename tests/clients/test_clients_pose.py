@@ -16,7 +16,7 @@ import pytest
 from tests.support.clients import REPO, T0, FakeService, free_port, peers, run_cli, wait_for
 from vipose.clients.pose_cli import pose_line, rpy_degrees
 from vipose.clients.pose_client import NoServiceError, PoseClient, ServiceError
-from vipose.protocol import ObjectPose
+from vipose.protocol import ObjectPose, ProtocolError
 from vipose.protocol.poses import matrix_from_pose
 
 pytestmark = [pytest.mark.zenoh, pytest.mark.timeout(60)]
@@ -35,6 +35,7 @@ def test_get_list_init_reset(fake_service, tmp_path):
     kind, key, req = svc.requests[-1]
     assert (kind, key) == ("init", "vipose/drone1/objects/mug/init")
     assert req.mesh_format == "glb" and req.stamp_ns == T0 and req.model == "lite"
+    assert req.colour is None
     # a 4x4 pose and a catalogue mesh; stamp None sends 0
     T = matrix_from_pose([0, 0, 0.8], [0, 0, 0, 1])
     assert client.init("drone1", "box", catalogue="cracker_box", pose=T).ok
@@ -68,6 +69,19 @@ def test_get_list_init_reset(fake_service, tmp_path):
         client.remove("drone1", "box")
     assert err.value.code == "not_found"
     client.close()
+
+
+def test_init_with_a_colour(fake_service):
+    svc, b, _ = fake_service
+    with PoseClient(b, timeout=3.0) as client:
+        T = matrix_from_pose([0, 0, 0.5], [0, 0, 0, 1])
+        assert client.init("drone1", "cup", catalogue="cracker_box", pose=T,
+                           colour=(0.2, 0.4, 0.6)).ok
+        np.testing.assert_array_equal(svc.requests[-1][2].colour, [0.2, 0.4, 0.6])
+        n = len(svc.requests)
+        with pytest.raises(ProtocolError, match="InitRequest.colour"):  # 0-255 is refused
+            client.init("drone1", "cup", catalogue="cracker_box", pose=T, colour=(255, 0, 0))
+        assert len(svc.requests) == n
 
 
 def test_service_errors(fake_service):
@@ -217,6 +231,24 @@ def test_pose_cli_human_json_and_exit_codes(fake_service, tmp_path):
     r = run_cli("pose_cli", "init", "drone1", "mug", "--mesh", str(tmp_path / "a.xyz"),
                 "--pose", *"0001000", *con)
     assert r.returncode == 2 and "unknown mesh format" in r.stderr
+
+    # --colour: sRGB in [0, 1] on the wire; an uncoloured mesh's warning on stderr
+    stl = tmp_path / "part.stl"
+    stl.write_bytes(b"solid part\nendsolid part\n")
+    r = run_cli("pose_cli", "init", "drone1", "part", "--mesh", str(stl), "--pose", *"0001000",
+                *con)
+    assert r.returncode == 0 and "vipose-pose: warning: mesh mug has no colour" in r.stderr
+    assert svc.requests[-1][2].colour is None
+    r = run_cli("pose_cli", "init", "drone1", "part", "--mesh", str(stl), "--colour", "1",
+                "0.5", "0", "--pose", *"0001000", *con)
+    assert r.returncode == 0 and "warning" not in r.stderr, r.stderr
+    np.testing.assert_array_equal(svc.requests[-1][2].colour, [1.0, 0.5, 0.0])
+    n = len(svc.requests)
+    for bad in (["255", "128", "0"], ["0.5", "nan", "0"], ["red", "0", "0"]):
+        r = run_cli("pose_cli", "init", "drone1", "part", "--mesh", str(stl), "--colour", *bad,
+                    "--pose", *"0001000", *con)
+        assert r.returncode == 2 and "--colour" in r.stderr and "[0, 1]" in r.stderr, r.stderr
+    assert len(svc.requests) == n  # refused before anything was sent
 
     # watch: publish from a thread while the CLI watches
     stop = threading.Event()

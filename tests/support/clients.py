@@ -107,7 +107,9 @@ class FakeService:
     """Answers the service's queryables like the real one would (protocol messages).
 
     Behaviour: ``init`` registers an object (catalogue ``"nope"`` is refused with
-    Reply(ok=False)); ``reset`` needs a registered object (else Reply(ok=False));
+    Reply(ok=False); an STL without ``colour`` gets a ``warning`` detail, as an
+    uncoloured mesh does from the service); ``reset`` needs a registered object
+    (else Reply(ok=False));
     ``remove`` forgets one (unknown: ``reply_err`` not_found, as the service);
     ``pose`` answers the stored pose (``?at=`` moves the stamp to ``at``), an
     unknown object gets ``reply_err`` ErrorReply(not_found); ``objects`` lists
@@ -180,7 +182,10 @@ class FakeService:
                 self.set_pose(k.rig, k.obj, req.stamp_ns, req.position, req.orientation,
                               status="tracking", confidence=1.0)
                 size = len(req.mesh_bytes) if req.mesh_bytes is not None else 0
-                reply = Reply(ok=True, details={"mesh_bytes": size, "model": req.model or "lite"})
+                details = {"mesh_bytes": size, "model": req.model or "lite"}
+                if req.mesh_format == "stl" and req.colour is None:  # as the service does
+                    details["warning"] = "mesh mug has no colour: give InitRequest.colour"
+                reply = Reply(ok=True, details=details)
             query.reply(query.key_expr, codec.encode(reply))
 
     def _reset(self, query: zenoh.Query) -> None:
