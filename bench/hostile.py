@@ -3,14 +3,19 @@
 A service runs in this process (its counters and memory read directly); a
 child process runs a legitimate rig (``legit``: 25 Hz JPEG frames, 200 Hz IMU,
 one object) and an attacker session, over Zenoh on loopback, which sends
-phases of hostile cases (:data:`PHASES`): random bytes and mutated messages on every sensor key,
-the legitimate rig's included; bomb frames, camera infos and meshes; frames
-stamped ahead on the legitimate key; a churn of bogus rig ids; implausible IMU;
-bad queries on concrete and wildcard keys; a burst of inits.
+phases of hostile cases (:data:`PHASES`): first ``calm`` (no attack: the
+baseline pose rate on the same host), then random bytes and mutated messages on
+every sensor key, the legitimate rig's included; bomb frames, camera infos and
+meshes; frames stamped ahead on the legitimate key; a churn of bogus rig ids,
+during which a second real rig (``newcomer``) starts and asks for an init;
+implausible IMU; bad queries on concrete and wildcard keys; a burst of inits; a
+flood of valid frames, IMU, camera infos and inits on one other rig's keys
+(``flooder``, per-key rate limits).
 
 Reported per phase: cases sent by kind, query answers (error reply by code,
 refused reply, ok, silence), resident memory (``VmRSS``) at its end, the
-legitimate rig's poses per second during it, and at the end whether the
+legitimate rig's poses per second during it (the newcomer's too, and how long
+its init took to be accepted), and at the end whether the
 service's ``ServiceStats`` still decodes with the project's codec. Targets
 (``--min-pose-hz``, ``--max-rss-mb``): the legitimate rig keeps its rate through
 every phase, memory stays inside the budget, no ``internal`` reply. The suite
@@ -25,6 +30,7 @@ import sys
 import tempfile
 import threading
 import time
+import traceback
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -38,8 +44,9 @@ from vipose.protocol.cli_args import add_json_option, write_json
 
 __all__ = ["PHASES", "HostileResult", "main", "mutate", "run_hostile"]
 
-PHASES = ("random", "mutated", "bombs", "ahead", "churn", "imu", "queries", "inits")
-LEGIT, OBJ = "legit", "sugar_box"
+PHASES = ("calm", "random", "mutated", "bombs", "ahead", "churn", "imu", "queries", "inits",
+          "flood")
+LEGIT, OBJ, NEWCOMER, FLOODER = "legit", "sugar_box", "newcomer", "flooder"
 W, H, FPS = 160, 120, 25.0
 
 
@@ -65,13 +72,14 @@ class HostileResult:
     stats_decodes: bool = False
     stats_counters: int = 0
     internal_replies: int = 0
+    state_bytes: int = 0
 
     def figures(self) -> dict[str, Any]:
         """Everything as plain JSON values."""
         return {"phases": self.phases, "answers": dict(self.answers), "cases": dict(self.cases),
                 "total_cases": sum(self.cases.values()), "stats_decodes": self.stats_decodes,
                 "stats_counters": self.stats_counters,
-                "internal_replies": self.internal_replies}
+                "internal_replies": self.internal_replies, "state_bytes": self.state_bytes}
 
 
 class _LegitRig:
@@ -200,6 +208,20 @@ def _cases(phase: str, n: int, rng: np.random.Generator, rig: _LegitRig) -> Iter
                    rig.frame(now() + int(rng.integers(1, 5)) * 10**9), False)
         elif phase == "churn":
             yield ("bogus rig id churn", camera_info_key(f"churn{i}"), rig.info, False)
+        elif phase == "flood":
+            k = i % 8
+            if k == 0:
+                yield ("flood: init on one rig", init_key(FLOODER, f"f{i}"),
+                       codec.encode(init), True)
+            elif k == 1:
+                yield ("flood: camera info on one rig", camera_info_key(FLOODER), rig.info,
+                       False)
+            elif k < 5:
+                yield ("flood: frames on one rig", camera_image_key(FLOODER),
+                       rig.frame(now()), False)
+            else:
+                yield ("flood: IMU on one rig", imu_key(FLOODER),
+                       rig.imu(np.array([now()], np.int64)), False)
         elif phase == "imu":
             doc = dict(imu_doc)
             bad = np.array([[0.0, 1e30, 0.0]]) if i % 2 else np.array([[1e6, 0.0, 0.0]])
@@ -231,15 +253,20 @@ def _cases(phase: str, n: int, rng: np.random.Generator, rig: _LegitRig) -> Iter
 
 
 def _answer(session: Any, selector: str, payload: bytes) -> str:
-    """One query's outcome: ``error:<code>``, ``refused``, ``ok`` or ``silence``."""
+    """One query's outcome: ``error:<code>``, ``refused``, ``ok``, ``silence`` or
+    ``timeout`` (Zenoh's own error reply: a queryable did not finish in 5 s)."""
     from vipose.protocol import codec
+    from vipose.protocol.errors import ProtocolError
     from vipose.protocol.messages import ErrorReply, Reply
 
     kw = {"payload": payload} if payload else {}
     outcome = "silence"
     for rep in session.get(selector, timeout=5.0, **kw):
         if rep.ok is None:
-            outcome = "error:" + codec.decode(rep.err.payload.to_bytes(), ErrorReply).code
+            try:
+                outcome = "error:" + codec.decode(rep.err.payload.to_bytes(), ErrorReply).code
+            except ProtocolError:
+                outcome = "timeout"
         else:
             msg = codec.decode(rep.ok.payload.to_bytes())
             outcome = "refused" if isinstance(msg, Reply) and not msg.ok else \
@@ -264,37 +291,84 @@ def _session(endpoint: str) -> Any:
     return session
 
 
-def _attack(endpoint: str, phases: Sequence[str], cases_per_phase: int, seed: int,
-            legit: str, conn: Any, rate_hz: float = 0.0) -> None:
-    """The child process: the legitimate rig and the attacker, reporting each phase's
-    start and end to the parent through ``conn`` (a multiprocessing pipe end)."""
+def _init(session: Any, rig: str, timeout_s: float) -> float | None:
+    """Ask for ``OBJ``'s init on ``rig`` until accepted: seconds it took, None if it
+    was refused for ``timeout_s`` (an init is refused while the rig is not heard)."""
     from vipose.protocol import codec
     from vipose.protocol.keys import init_key
     from vipose.protocol.messages import InitRequest
 
+    t0 = time.monotonic()
+    while True:
+        req = InitRequest(object=OBJ, stamp_ns=time.monotonic_ns(),
+                          position=np.array([0.0, 0.0, 0.5]),
+                          orientation=np.array([0.0, 0.0, 0.0, 1.0]), catalogue=OBJ)
+        if _answer(session, init_key(rig, OBJ), codec.encode(req)) == "ok":
+            return time.monotonic() - t0
+        if time.monotonic() - t0 > timeout_s:
+            return None
+        time.sleep(0.2)
+
+
+class _Newcomer(threading.Thread):
+    """A second legitimate rig started during the churn, asking for its init (on a
+    session of its own) until accepted; ``init_s``: how long that took."""
+
+    def __init__(self, endpoint: str, timeout_s: float) -> None:
+        super().__init__(daemon=True, name="newcomer")
+        self.endpoint, self.timeout_s = endpoint, timeout_s
+        self.init_s: float | None = None
+        self.done = threading.Event()
+        self.stop_rig = threading.Event()
+
+    def run(self) -> None:
+        session = _session(self.endpoint)
+        rig = _LegitRig(session, NEWCOMER)
+        rig.start()
+        try:
+            self.init_s = _init(session, NEWCOMER, self.timeout_s)
+            self.done.set()
+            self.stop_rig.wait(self.timeout_s + 60)
+        finally:
+            self.done.set()
+            rig.stop()
+            session.close()
+
+
+def _attack(endpoint: str, phases: Sequence[str], cases_per_phase: int, seed: int,
+            legit: str, conn: Any, rate_hz: float = 0.0, calm_s: float = 5.0) -> None:
+    """The child process: the legitimate rig and the attacker, reporting each phase's
+    start and end to the parent through ``conn`` (a multiprocessing pipe end)."""
+    from vipose.protocol.keys import camera_info_key
+
+    phase = "start"
     try:
         session = _session(endpoint)
         rig = _LegitRig(session, legit)
         rig.start()
-        req = InitRequest(object=OBJ, stamp_ns=time.monotonic_ns(),
-                          position=np.array([0.0, 0.0, 0.5]),
-                          orientation=np.array([0.0, 0.0, 0.0, 1.0]), catalogue=OBJ)
-        deadline = time.monotonic() + 15
-        while _answer(session, init_key(legit, OBJ), codec.encode(req)) != "ok":
-            if time.monotonic() > deadline:  # refused while the rig is not heard yet
-                raise RuntimeError("the legitimate rig's init was refused for 15 s")
-            time.sleep(0.2)
+        if _init(session, legit, 15.0) is None:
+            raise RuntimeError("the legitimate rig's init was refused for 15 s")
         time.sleep(1.0)
         rng = np.random.default_rng(seed)
+        newcomer = None
         for phase in phases:
             conn.send(("start", phase))
             kinds: Counter = Counter()
             answers: Counter = Counter()
+            extra: dict[str, Any] = {}
             t_phase = time.monotonic()
+            if phase == "calm":
+                time.sleep(calm_s)
+            if phase == "flood":
+                session.put(camera_info_key(FLOODER), rig.info)  # a live rig to flood
+                time.sleep(0.2)
             for i, (kind, key, payload, query) in enumerate(
                     _cases(phase, cases_per_phase, rng, rig)):
                 if rate_hz > 0:  # paced: case i not before i / rate_hz into the phase
                     time.sleep(max(0.0, t_phase + i / rate_hz - time.monotonic()))
+                if phase == "churn" and newcomer is None and i >= cases_per_phase // 4:
+                    newcomer = _Newcomer(endpoint, timeout_s=30.0)
+                    newcomer.start()
                 kinds[kind] += 1
                 if query:
                     answers[_answer(session, key, payload)] += 1
@@ -302,27 +376,40 @@ def _attack(endpoint: str, phases: Sequence[str], cases_per_phase: int, seed: in
                     session.put(key, payload)
                     if phase == "bombs":
                         time.sleep(0.01)  # a bomb per 10 ms at most: a flood is "random"
+            if newcomer is not None and phase == "churn":
+                # tracked for 2 s, then stopped: the later phases measure one rig again
+                extra["newcomer_init_during_churn"] = newcomer.init_s is not None
+                newcomer.done.wait(35.0)
+                extra["newcomer_init_s"] = (None if newcomer.init_s is None
+                                            else round(newcomer.init_s, 2))
+                time.sleep(2.0)
+                newcomer.stop_rig.set()
+                newcomer.join(5)
             time.sleep(0.5)  # the last cases handled
-            conn.send(("end", phase, dict(kinds), dict(answers)))
+            conn.send(("end", phase, dict(kinds), dict(answers), extra))
         rig.stop()
         session.close()
         conn.send(("done",))
     except Exception as e:  # reported, not raised: the parent says what failed
-        conn.send(("error", f"{type(e).__name__}: {e}"))
+        where = traceback.extract_tb(e.__traceback__)[-3:]
+        conn.send(("error", f"{type(e).__name__}: {e} (in phase {phase!r}, at "
+                   + "; ".join(f"{f.name}:{f.lineno}" for f in where) + ")"))
 
 
 def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
                 phases: Sequence[str] = PHASES, seed: int = 0, legit: str = LEGIT,
                 rss_mb: Callable[[], float] | None = None,
                 progress: Callable[[str], None] | None = None,
-                timeout_s: float = 3600.0, rate_hz: float = 0.0) -> HostileResult:
+                timeout_s: float = 3600.0, rate_hz: float = 0.0,
+                calm_s: float = 5.0) -> HostileResult:
     """Run the phases against ``svc`` (a started
     :class:`~vipose.service.node.service.Service` in this process, listening on
     ``endpoint``) and report (see the module docstring). The legitimate rig and the
     attacker run in a child process, so that their Python work does not compete
     with the service for this process's GIL; the legitimate rig's poses, the
     memory and the stats are measured here. ``rate_hz`` > 0 paces the cases
-    (per second); 0 sends them as fast as the attacker can."""
+    (per second); 0 sends them as fast as the attacker can. ``calm_s``: the
+    length of the ``calm`` phase (no attack), seconds."""
     import multiprocessing
 
     from vipose.protocol import codec
@@ -334,16 +421,18 @@ def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
     res = HostileResult()
     session = _session(endpoint)
     poses: list[float] = []
-    sub = session.declare_subscriber(f"vipose/{legit}/objects/*/pose",
-                                     lambda _s: poses.append(time.monotonic()))
+    new_poses: list[float] = []
+    subs = [session.declare_subscriber(f"vipose/{r}/objects/*/pose",
+                                       lambda _s, got=got: got.append(time.monotonic()))
+            for r, got in ((legit, poses), (NEWCOMER, new_poses))]
     ctx = multiprocessing.get_context("spawn")
     here, there = ctx.Pipe()
     child = ctx.Process(target=_attack, args=(endpoint, list(phases), cases_per_phase, seed,
-                                              legit, there, rate_hz), daemon=True)
+                                              legit, there, rate_hz, calm_s), daemon=True)
     child.start()
     deadline = time.monotonic() + timeout_s
     try:
-        t0, n0 = time.monotonic(), 0
+        t0, n0, m0 = time.monotonic(), 0, 0
         while True:
             if not here.poll(max(0.0, deadline - time.monotonic())):
                 raise RuntimeError(f"the hostile run did not finish within {timeout_s:g} s")
@@ -353,29 +442,42 @@ def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
             if msg[0] == "done":
                 break
             if msg[0] == "start":
-                t0, n0 = time.monotonic(), len(poses)
+                t0, n0, m0 = time.monotonic(), len(poses), len(new_poses)
                 continue
-            _, phase, kinds, answers = msg
-            dt = time.monotonic() - t0
+            _, phase, kinds, answers, extra = msg
+            now = time.monotonic()
+            dt = now - t0
             rate = (len(poses) - n0) / dt if dt > 0 else 0.0
             res.phases[phase] = {"cases": kinds, "answers": answers, "seconds": round(dt, 2),
-                                 "legit_pose_hz": round(rate, 1), "rss_mb": round(rss_mb(), 1)}
+                                 "legit_pose_hz": round(rate, 1), "rss_mb": round(rss_mb(), 1),
+                                 **extra}
+            got = new_poses[m0:]
+            if got:  # the newcomer's poses in this phase, and their rate
+                res.phases[phase]["newcomer_poses"] = len(got)
+                res.phases[phase]["newcomer_pose_hz"] = round(
+                    (len(got) - 1) / (got[-1] - got[0]), 1) if got[-1] > got[0] else 0.0
             res.cases.update(kinds)
             res.answers.update(answers)
             res.internal_replies += answers.get("error:internal", 0)
             if progress:
+                newcomer = {k: v for k, v in res.phases[phase].items() if "newcomer" in k}
                 progress(f"{phase}: {sum(kinds.values())} cases in {dt:.1f} s, legit "
-                         f"{rate:.1f} poses/s, RSS {rss_mb():.0f} MB, answers {answers}")
+                         f"{rate:.1f} poses/s, RSS {rss_mb():.0f} MB, answers {answers}"
+                         + (f", {newcomer}" if newcomer else ""))
         for rep in session.get(stats_key(svc.instance), timeout=5.0):
             if rep.ok is not None:
                 stats = codec.decode(rep.ok.payload.to_bytes(), ServiceStats)
                 res.stats_decodes = True
                 res.stats_counters = len(stats.counters)
+        if svc.store is not None:
+            res.state_bytes = sum(f.stat().st_size for f in Path(svc.store.directory).rglob("*")
+                                  if f.is_file())
     finally:
         child.join(5)
         if child.is_alive():
             child.terminate()
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
         session.close()
     return res
 
@@ -385,7 +487,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vipose-soak --hostile", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cases-per-phase", type=int, default=2500,
-                   help="hostile cases per phase (default 2500: 20,000 in all)")
+                   help="hostile cases per attack phase (default 2500: 22,500 in all)")
     p.add_argument("--phases", default=",".join(PHASES), help="comma-separated subset")
     p.add_argument("--min-pose-hz", type=float, default=20.0,
                    help="legitimate rig's pose rate target in every phase (default 20)")
@@ -395,37 +497,47 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--rate", type=float, default=0.0,
                    help="cases per second (default 0: as fast as the attacker can)")
+    p.add_argument("--calm-s", type=float, default=5.0,
+                   help="seconds of the calm phase (no attack: the baseline rate)")
     add_json_option(p, "every figure")
     args = p.parse_args(argv)
     phases = [x for x in args.phases.split(",") if x]
     if args.cases_per_phase < 1 or not set(phases) <= set(PHASES):
         p.error(f"--cases-per-phase >= 1; --phases from {','.join(PHASES)}")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
-    from vipose.service.node.config import LimitsConfig, ModelsConfig, ServiceConfig
+    from vipose.service.node.config import ModelsConfig, ServiceConfig
     from vipose.service.node.service import Service
 
     from .service import _free_port
 
     with tempfile.TemporaryDirectory(prefix="vipose-hostile-") as tmp:
+        # the shipped limits (rig_release_s 30 s: churned slots turn over by eviction)
         cfg = ServiceConfig(instance="hostile", state_dir=str(Path(tmp) / "state"),
-                            models=ModelsConfig(default=args.model),
-                            limits=LimitsConfig(rig_release_s=2.0))
+                            models=ModelsConfig(default=args.model))
         ep = f"tcp/127.0.0.1:{_free_port()}"
         with Service(cfg, listen=[ep]) as svc:
             res = run_hostile(svc, ep, cases_per_phase=args.cases_per_phase,
                               phases=phases, seed=args.seed, rate_hz=args.rate,
+                              calm_s=args.calm_s,
                               progress=lambda line: print(line, flush=True))
     fig = res.figures()
-    worst = min(ph["legit_pose_hz"] for ph in res.phases.values())
+    worst = min(ph["legit_pose_hz"] for name, ph in res.phases.items() if name != "calm")
     peak = max(ph["rss_mb"] for ph in res.phases.values())
     targets = {"legit pose rate in every phase >= min": worst >= args.min_pose_hz,
                "resident memory <= budget": peak <= args.max_rss_mb,
+               "state directory <= limits.max_state_bytes":
+                   res.state_bytes <= cfg.limits.max_state_bytes,
                "no internal reply": res.internal_replies == 0,
                "ServiceStats decodes": res.stats_decodes}
+    if "churn" in res.phases:
+        targets["newcomer's init accepted during the churn"] = bool(
+            res.phases["churn"].get("newcomer_init_during_churn"))
     for what, ok in targets.items():
         print(f"{'PASS' if ok else 'FAIL'}  {what}", flush=True)
-    print(f"{fig['total_cases']} cases; worst legit rate {worst:.1f} poses/s; peak RSS "
-          f"{peak:.0f} MB; stats {res.stats_counters} counters", flush=True)
+    calm = res.phases.get("calm", {}).get("legit_pose_hz")
+    print(f"{fig['total_cases']} cases; worst legit rate {worst:.1f} poses/s (calm phase, no "
+          f"attack: {calm}); peak RSS {peak:.0f} MB; state {res.state_bytes} bytes; stats "
+          f"{res.stats_counters} counters", flush=True)
     write_json({**fig, "targets": targets, "min_pose_hz": args.min_pose_hz,
                 "max_rss_mb": args.max_rss_mb}, args.json, indent=1)
     return 0 if all(targets.values()) else 1

@@ -190,6 +190,15 @@ class LimitsConfig:
             pose: anyone reaching the service can take the object over); false: only
             a lost or stale object is re-initialised, a tracking one must be removed
             first (or reset).
+        rig_frames_per_s, rig_imu_batches_per_s, rig_camera_infos_per_s: messages a
+            second on one rig's image / IMU / camera info key; more are dropped and
+            counted before decoding (a burst of one second's worth passes). 0: no limit.
+        rig_control_queries_per_s, rig_read_queries_per_s: init / reset / remove and
+            pose / objects queries a second on one rig's keys; more get ``reply_err``
+            unavailable. 0: no limit.
+        unknown_rig_messages_per_s: messages a second, per kind, of every rig id
+            that holds no slot together (and queries naming no live rig: wildcards,
+            stats); a churn of bogus ids is throttled as one. 0: no limit.
     """
 
     max_payload_bytes: int = 64 * 1024 * 1024
@@ -211,6 +220,12 @@ class LimitsConfig:
     max_distance_m: float = 100.0
     max_mesh_extent_m: float = 10.0
     reinit_tracking: bool = True
+    rig_frames_per_s: float = 200.0
+    rig_imu_batches_per_s: float = 1000.0
+    rig_camera_infos_per_s: float = 100.0
+    rig_control_queries_per_s: float = 20.0
+    rig_read_queries_per_s: float = 1000.0
+    unknown_rig_messages_per_s: float = 200.0
 
 
 @dataclass(frozen=True)
@@ -557,6 +572,10 @@ def _validate(cfg: ServiceConfig) -> None:
                               "max_mesh_cache_bytes", "max_state_bytes", "rig_release_s",
                               "max_gyro_rad_s", "max_accel_m_s2", "max_distance_m",
                               "max_mesh_extent_m"))
+    _positive("limits", lim, ("rig_frames_per_s", "rig_imu_batches_per_s",
+                              "rig_camera_infos_per_s", "rig_control_queries_per_s",
+                              "rig_read_queries_per_s", "unknown_rig_messages_per_s"),
+              allow_zero=True)
     if lim.max_mesh_bytes > lim.max_payload_bytes:
         raise ConfigError(f"limits.max_mesh_bytes ({lim.max_mesh_bytes}) exceeds "
                           f"limits.max_payload_bytes ({lim.max_payload_bytes}): an init "
@@ -799,6 +818,12 @@ max_accel_m_s2 = 160.0         # (16 g)
 max_distance_m = 100.0         # plausible object distance (init / reset / tracked poses)
 max_mesh_extent_m = 10.0       # plausible mesh bounding-box side
 reinit_tracking = true         # an init may replace a tracking object (false: remove it first)
+rig_frames_per_s = 200.0       # per rig, per key; more: dropped, counted (0: no limit)
+rig_imu_batches_per_s = 1000.0
+rig_camera_infos_per_s = 100.0
+rig_control_queries_per_s = 20.0   # init / reset / remove; more: reply_err unavailable
+rig_read_queries_per_s = 1000.0    # pose / objects
+unknown_rig_messages_per_s = 200.0  # per kind, every rig id without a slot together
 
 [tracking]
 imu_window = 200           # K samples per IMU window (the paper's 1 s at 200 Hz)

@@ -268,7 +268,7 @@ class QueryHandlers:
                           f"({type(e).__name__}: {e})") from None
 
     def _register(self, rig: str, obj: str, req: InitRequest) -> dict[str, object]:
-        if self.registry.get(rig) is None and self.registry.full():
+        if not self.registry.has_room(rig):
             lim = self.config.limits
             raise Refused(
                 f"rig {rig!r} refused: this instance holds limits.max_rigs={lim.max_rigs} rigs "
@@ -304,6 +304,9 @@ class QueryHandlers:
                           f"{self.config.limits.max_rigs} rigs already")
         limit = self.config.limits.max_objects_per_rig
         with state.lock:
+            if state.released:  # its slot went to another id while the mesh loaded
+                raise Refused(f"rig {rig!r}: its slot was given to another rig meanwhile; "
+                              "retry")
             old = state.objects.get(obj)
             if old is None and len(state.objects) >= limit:
                 raise Refused(f"rig {rig!r} has limits.max_objects_per_rig={limit} objects "

@@ -6,10 +6,20 @@ counts as *known* (an init for it is accepted) once it has been heard from, was
 restored, or is listed explicitly in ``rigs``: an init for a mistyped rig id is
 refused instead of silently waiting forever.
 
-Slots free again: a rig with no object registered, no worker running and no
-message for ``limits.rig_release_s`` is released (:meth:`Registry.release_idle`,
-from the housekeeping thread): its state, per-rig counters and fps meter go, so a
-churn of thousands of bogus rig ids leaves room for a real rig afterwards.
+Slots free again: a rig with no object registered and no message for
+``limits.rig_release_s`` is released (:meth:`Registry.release_idle`, from the
+housekeeping thread): its state, per-rig counters and fps meter go, so a churn
+of thousands of bogus rig ids leaves room for a real rig afterwards.
+
+And during a churn: when every slot is held, a new id takes the slot of the rig
+without objects (and not listed in ``rigs``) that *stands* lowest: one silent
+for more than :data:`QUIET_S` first (the longest silent first), else the one heard
+for the shortest time (its first to its last message, gaps under ``QUIET_S``),
+provided that is no longer than the newcomer's own. Ids without a slot are
+remembered (a bounded table) with when they were first heard, so a real rig,
+which keeps sending, soon stands above every id of a churn (each heard once or
+in one burst) and keeps its slot; a peer that keeps sending on as many ids as
+there are slots still holds them (give real rigs ``rigs = [...]`` or tokens).
 """
 
 from __future__ import annotations
@@ -18,6 +28,7 @@ import itertools
 import logging
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 
 import numpy as np
@@ -35,6 +46,18 @@ __all__ = ["Registry"]
 log = logging.getLogger(__name__)
 _rl = RateLimitedLog(log)
 
+#: Seconds without a message after which a rig (or a remembered id) counts as gone.
+QUIET_S = 2.0
+#: Ids without a slot remembered per slot (``limits.max_rigs``).
+SEEN_PER_SLOT = 64
+
+
+def _standing(state: RigState, now: float) -> float:
+    """How long ``state``'s id has been heard without a pause of ``QUIET_S``, seconds;
+    minus its silence when it is quiet (call under its lock)."""
+    quiet = now - state.last_heard
+    return -quiet if quiet > QUIET_S else state.last_heard - state.first_heard
+
 
 class Registry:
     """Rig states by id. Thread-safe (its own lock for the rig table; each rig's
@@ -44,6 +67,7 @@ class Registry:
         self.config = config
         self.stats = stats
         self._rigs: dict[str, RigState] = {}
+        self._seen: OrderedDict[str, tuple[float, float]] = OrderedDict()  # first, last
         self._lock = threading.Lock()
         self._generations = itertools.count(1)
 
@@ -56,24 +80,86 @@ class Registry:
         with self._lock:
             return self._rigs.get(rig)
 
+    def has_room(self, rig: str, now: float | None = None) -> bool:
+        """Whether a message of ``rig`` may be decoded: the rig is live, a slot is
+        free, or a rig stands low enough to give ``rig`` its slot (module docstring)."""
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            if rig in self._rigs:
+                return True
+            first = self._remember(rig, now)
+            if len(self._rigs) < self.config.limits.max_rigs:
+                return True
+            return self._victim(now - first, now) is not None
+
     def get_or_create(self, rig: str) -> RigState | None:
-        """The rig's state, created if new; None when ``limits.max_rigs`` is reached."""
+        """The rig's state, created if new (taking a low-standing rig's slot when every
+        slot is held); None when ``limits.max_rigs`` is reached and none gives way."""
+        now = time.monotonic()
+        evicted = None
         with self._lock:
             state = self._rigs.get(rig)
             if state is not None:
                 return state
-            limit = self.config.limits.max_rigs
-            if len(self._rigs) >= limit:
-                full = True
-            else:
+            first = self._remember(rig, now)
+            if len(self._rigs) >= self.config.limits.max_rigs:
+                evicted = self._victim(now - first, now)
+                if evicted is None:
+                    full = True
+                else:
+                    self._evict(evicted)
+            if len(self._rigs) < self.config.limits.max_rigs:
                 full = False
+                self._seen.pop(rig, None)
                 state = self._rigs[rig] = RigState(rig, self.config.tracking)
+                state.first_heard, state.last_heard = first, now
                 self.stats.track_rig(rig)
+        if evicted is not None:
+            self.stats.forget_rig(evicted.rig)
+            self.stats.inc("rigs_evicted")
+            _rl.log(logging.INFO, "evicted", "rig %s: given the slot of rig %s (no objects, "
+                    "heard for %.1f s only): every limits.max_rigs=%d slot is held",
+                    rig, evicted.rig, max(0.0, evicted.last_heard - evicted.first_heard),
+                    self.config.limits.max_rigs)
         if full:
             self.refuse(rig)
             return None
         _rl.log(logging.INFO, "new-rig", "rig %s: new rig", rig)
         return state
+
+    def _remember(self, rig: str, now: float) -> float:
+        """When ``rig`` (without a slot) was first heard, its pauses under ``QUIET_S``
+        bridged; remembers it (bounded; call under the lock)."""
+        first, last = self._seen.pop(rig, (now, now))
+        if now - last > QUIET_S:
+            first = now
+        self._seen[rig] = (first, now)
+        while len(self._seen) > SEEN_PER_SLOT * self.config.limits.max_rigs:
+            self._seen.popitem(last=False)
+        return first
+
+    def _victim(self, standing: float, now: float) -> RigState | None:
+        """The rig that gives its slot to a newcomer standing ``standing`` seconds, if
+        any (call under the lock; see the module docstring)."""
+        best, best_key = None, None
+        for rig, state in self._rigs.items():
+            if rig in self.config.rigs:
+                continue
+            with state.lock:
+                if state.objects:
+                    continue
+                key = (_standing(state, now), state.last_heard)
+            if best_key is None or key < best_key:
+                best, best_key = state, key
+        return best if best_key is not None and best_key[0] <= standing else None
+
+    def _evict(self, state: RigState) -> None:
+        """Drop ``state`` from the table, remembering its id (call under the lock)."""
+        with state.lock:
+            state.released = True
+            self._seen[state.rig] = (state.first_heard, state.last_heard)
+        del self._rigs[state.rig]
+        state.slot.close()  # its worker, if any, ends
 
     def refuse(self, rig: str) -> None:
         """Count (``rigs_refused``) and log (rate-limited) a message of a rig that got
@@ -91,20 +177,19 @@ class Registry:
             return len(self._rigs) >= self.config.limits.max_rigs
 
     def release_idle(self, idle_s: float, now: float | None = None) -> list[str]:
-        """Release rigs with no object, no live worker and no message for ``idle_s``
-        seconds (see the module docstring); returns their ids."""
+        """Release rigs with no object and no message for ``idle_s`` seconds (see the
+        module docstring); returns their ids."""
         now = time.monotonic() if now is None else now
         released = []
         with self._lock:
             for rig, state in list(self._rigs.items()):
                 with state.lock:
-                    worker = state.worker
-                    idle = (not state.objects and (worker is None or not worker.is_alive())
-                            and now - state.last_heard >= idle_s)
+                    idle = not state.objects and now - state.last_heard >= idle_s
                     if idle:
                         state.released = True
                 if idle:
                     del self._rigs[rig]
+                    state.slot.close()  # its worker, if any, ends
                     released.append(rig)
         for rig in released:
             self.stats.forget_rig(rig)

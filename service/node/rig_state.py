@@ -38,6 +38,7 @@ from .budgets import LeadGuard, sensor_clock_ns
 from .catalogue import LoadedMesh
 from .config import TrackingConfig
 from .model_cache import LoadedNet
+from .rates import TokenBucket
 
 __all__ = ["Frame", "FrameSlot", "GyroRing", "ObjectEntry", "RigImuBuffer", "RigState"]
 
@@ -285,6 +286,8 @@ class RigState:
         self.imu_heard: float | None = None  # time.monotonic() of the last IMU batch taken
         self.heard = False  # any message (image, info, IMU) received from this rig
         self.last_heard = time.monotonic()  # when the last message was (or it was made)
+        self.first_heard = self.last_heard  # since when its id has been heard (eviction)
+        self.buckets: dict[str, TokenBucket] = {}  # per-key rate limits (.rates)
         # frames stamped off the clock, checked by the callback
         self.lead = LeadGuard(cfg.max_frame_lead_s, behind_s=cfg.clock_reset_s)
         # IMU batches: further ahead than the buffer holds, or a clock reset back

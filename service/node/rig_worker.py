@@ -124,7 +124,7 @@ class RigWorker(threading.Thread):
         idle_s = self.config.tracking.rig_idle_s
         born = time.monotonic()
         try:
-            while not self.stopping.is_set():
+            while not self.stopping.is_set() and not self.rig.released:
                 warmed = self.rig.slot.take_poke()
                 if warmed is not None:
                     try:

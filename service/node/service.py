@@ -58,6 +58,7 @@ from .heap import settle
 from .logs import RateLimitedLog
 from .model_cache import ModelCache, ModelError
 from .queries import QueryHandlers
+from .rates import Throttle
 from .registry import Registry
 from .replies import error_payload
 from .rig_state import Frame, RigState
@@ -169,6 +170,7 @@ class Service:
         self.store = StateStore(path) if path is not None else None
         self._limits = Limits(max_payload_bytes=lim.max_payload_bytes)
         self.rig_auth = RigAuth(config)
+        self.throttle = Throttle(lim)
         self._stopping = threading.Event()
         self._started = False
         self._stopped = False
@@ -447,11 +449,31 @@ class Service:
         return state
 
     def _no_slot(self, rig: str | None) -> bool:
-        """A message of a rig that is not live while every slot is held: dropped
-        before it is decoded (a flood of bogus ids costs a key parse each)."""
-        if rig is None or self.registry.get(rig) is not None or not self.registry.full():
+        """A message of a rig that is not live while every slot is held by rigs that
+        stand above it (:mod:`.registry`): dropped before it is decoded (a flood of
+        bogus ids costs a key parse each)."""
+        if rig is None or self.registry.has_room(rig):
             return False
         self.registry.refuse(rig)
+        return True
+
+    def _throttled(self, kind: str, rig: str | None, key: object) -> bool:
+        """Whether a message of ``kind`` on ``rig``'s key is over its rate (:mod:`.rates`):
+        then counted (``frames_dropped_throttled``, ``<kind>_dropped_throttled``, per rig
+        for a live rig) and logged, rate-limited, before anything is decoded."""
+        state = self.registry.get(rig) if rig is not None else None
+        if self.throttle.allow(kind, state.buckets if state is not None else None):
+            return False
+        live = rig if state is not None else None
+        if kind == "frames":
+            self.stats.inc("frames_in", rig=live)
+            drop_frame(self.stats, live, "throttled")
+        else:
+            self.stats.inc("imu_batches_in" if kind == "imu" else "camera_info_in", rig=live)
+            self.stats.inc(f"{kind}_dropped_throttled", rig=live)
+        _rl.warning(self._log_key(f"throttle-{kind}", rig), "%s: dropped: over %s (a "
+                    "flood, or a publisher faster than the limit: raise it)",
+                    _short_key(key), self.throttle.describe(kind, state is not None))
         return True
 
     def _log_key(self, kind: str, rig: str | None) -> str:
@@ -490,6 +512,8 @@ class Service:
             t = time.perf_counter()
             rig = self._rig_of(sample)
             if not self._authentic("frames", rig, sample.key_expr, sample.attachment):
+                return
+            if self._throttled("frames", rig, sample.key_expr):
                 return
             if self._no_slot(rig):
                 self.stats.inc("frames_in")
@@ -581,6 +605,8 @@ class Service:
             rig = self._rig_of(sample)
             if not self._authentic("imu", rig, sample.key_expr, sample.attachment):
                 return
+            if self._throttled("imu", rig, sample.key_expr):
+                return
             if self._no_slot(rig):  # (its samples are not counted: it was not decoded)
                 self.stats.inc("imu_batches_in")
                 self.stats.inc("imu_dropped_rig_limit")
@@ -657,6 +683,8 @@ class Service:
             rig = None
         if not self._authentic("camera_info", rig, key, attachment):
             return
+        if self._throttled("camera_info", rig, key):
+            return
         if self._no_slot(rig):
             self.stats.inc("camera_info_in")
             self.stats.inc("camera_info_dropped_rig_limit")
@@ -682,17 +710,25 @@ class Service:
             state.heard = True
             state.last_heard = time.monotonic()
             changed = state.set_camera_info(msg, intr)
+            first = state.info_seq == 1
         if changed:
-            log.info("rig %s: camera %dx%d fx=%.1f fy=%.1f cx=%.1f cy=%.1f%s", rig, intr.width,
-                     intr.height, intr.fx, intr.fy, intr.cx, intr.cy,
-                     "" if msg.T_cam_imu is not None
-                     else " (no T_cam_imu: camera and IMU taken as aligned)")
+            # A rig's first intrinsics share one log key (a churn of new ids logs once
+            # per interval, as "new rig" does); a live rig's later changes have their own.
+            _rl.log(logging.INFO, "camera-first" if first else f"camera-{rig}",
+                    "rig %s: camera %dx%d fx=%.1f fy=%.1f cx=%.1f cy=%.1f%s", rig, intr.width,
+                    intr.height, intr.fx, intr.fy, intr.cx, intr.cy,
+                    "" if msg.T_cam_imu is not None
+                    else " (no T_cam_imu: camera and IMU taken as aligned)")
 
     def _query_cb(self, kind: str):
         q = self._control if kind in _CONTROL else self._read
 
+        group = "control" if kind in _CONTROL else "read"
+
         def on_query(query: zenoh.Query) -> None:
             try:
+                if self._query_throttled(group, query):
+                    return
                 q.put_nowait((kind, query))
             except queue.Full:
                 # Dropping the query finalises it: the asker sees no reply at once.
@@ -704,6 +740,28 @@ class Service:
                 log.exception("query callback failed")
 
         return on_query
+
+    def _query_throttled(self, group: str, query: zenoh.Query) -> bool:
+        """Whether a query is over its rig's (or the shared) rate, :mod:`.rates`: then
+        counted (``queries_throttled``) and answered ``reply_err`` unavailable here,
+        without a queue slot (a wildcard init / reset / remove: no answer, as ever)."""
+        key = str(query.key_expr)
+        try:
+            rig = parse_key(key, prefix=self.prefix).rig
+        except ProtocolError:
+            rig = None
+        state = self.registry.get(rig) if rig is not None else None
+        if self.throttle.allow(group, state.buckets if state is not None else None):
+            return False
+        self.stats.inc("queries_throttled", rig=rig if state is not None else None)
+        what = self.throttle.describe(group, state is not None)
+        _rl.warning(self._log_key(f"throttle-{group}", rig), "%s query %s refused: over %s",
+                    group, _short_key(key), what)
+        if group == "read" or ("*" not in key and "$" not in key):
+            with query:
+                query.reply_err(error_payload("unavailable", f"rate limited: over {what}; "
+                                              "retry later"))
+        return True
 
     # ------------------------------------------------------------------ threads
 

@@ -86,8 +86,12 @@ pytestmark = [pytest.mark.zenoh, pytest.mark.render, pytest.mark.timeout(90)]
 FUZZ = settings(max_examples=int(os.environ.get("VIPOSE_BAD_INPUT_EXAMPLES", "60")),
                 deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+# (no rate limits: the fuzz sends bursts far beyond them; tests/service/test_service_rates.py
+# and test_service_hostile.py test those)
 LIMITS = LimitsConfig(max_payload_bytes=400_000, max_mesh_bytes=200_000, max_mesh_faces=2_000,
-                      max_rigs=8)
+                      max_rigs=8, rig_frames_per_s=0, rig_imu_batches_per_s=0,
+                      rig_camera_infos_per_s=0, rig_control_queries_per_s=0,
+                      rig_read_queries_per_s=0, unknown_rig_messages_per_s=0)
 HEALTHY, OBJ = "healthy", "sugar_box"
 HAND, CAN = "hand", "can"
 JUNK = "junk"  # a rig that only ever gets garbage

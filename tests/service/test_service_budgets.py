@@ -293,6 +293,8 @@ def test_idle_rigs_without_objects_are_released():
     stats = Stats("t")
     reg = Registry(cfg, stats)
     a, b = reg.get_or_create("a"), reg.get_or_create("b")
+    a.first_heard -= 5.0  # heard for 5 s: a newcomer does not take their slots
+    b.first_heard -= 5.0
     assert reg.full() and reg.get_or_create("c") is None
     assert stats.counter("rigs_refused") == 1
     stats.inc("frames_in", rig="a")

@@ -11,6 +11,7 @@ went on being tracked. Bounded in count and time.
 from __future__ import annotations
 
 import contextlib
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -81,9 +82,12 @@ class Env:
 
 
 @contextlib.contextmanager
-def legit_env(tmp: Path, still_model: Path) -> Iterator[Env]:
-    """A service with rig ``legit`` tracking ``OBJ``."""
-    cfg = service_config(tmp, still_model, limits=LimitsConfig(max_rigs=8, rig_release_s=1.0))
+def legit_env(tmp: Path, still_model: Path, limits: LimitsConfig | None = None
+              ) -> Iterator[Env]:
+    """A service with rig ``legit`` tracking ``OBJ`` (``limits``: default max_rigs 8,
+    rig_release_s 1 s)."""
+    cfg = service_config(tmp, still_model,
+                         limits=limits or LimitsConfig(max_rigs=8, rig_release_s=1.0))
     with running(cfg) as (svc, ep), client(ep) as s, \
             FakeRig(s, LEGIT, fps=20, encoding="jpeg") as rig:
         poses = Collector()
@@ -342,9 +346,10 @@ def test_reinit_of_a_tracking_object_only_when_allowed(tmp_path, still_model):
 
 
 def test_bounded_hostile_run(tmp_path, still_model):
-    """Every phase of vipose-soak --hostile, 40 cases each (320 in all), while
+    """Every phase of vipose-soak --hostile, 40 cases each (360 in all), while
     rig 'legit2' (25 Hz) and 'legit' track: no internal reply, the stats decode,
-    both rigs got poses in every phase, and the attacks were counted. On a service
+    both rigs got poses in every phase, the newcomer started during the churn, and
+    the attacks were counted. On a service
     of its own (its rigs and attackers would otherwise stay in the shared one's
     bookkeeping, e.g. the bogus-rig churn test's)."""
     with legit_env(tmp_path, still_model) as env:
@@ -352,13 +357,124 @@ def test_bounded_hostile_run(tmp_path, still_model):
                                               "frames_dropped_too_large", "camera_info_errors")}
         n = env.processed()
         res = run_hostile(env.svc, env.svc_endpoint, cases_per_phase=40, legit="legit2",
-                          timeout_s=100)
+                          timeout_s=100, calm_s=1.0)
         assert res.internal_replies == 0 and "error:internal" not in res.answers
         assert res.stats_decodes and res.stats_counters < 2000
-        assert set(res.phases) == set(PHASES) and sum(res.cases.values()) == 40 * len(PHASES)
+        assert set(res.phases) == set(PHASES)
+        assert sum(res.cases.values()) == 40 * (len(PHASES) - 1)  # (calm: none)
         for phase, fig in res.phases.items():
             assert fig["legit_pose_hz"] > 0, (phase, fig)
+        assert res.phases["churn"]["newcomer_init_s"] is not None  # the newcomer started
+        assert res.phases["churn"]["newcomer_poses"] > 0
+        assert 0 < res.state_bytes < env.svc.config.limits.max_state_bytes
         for name, value in before.items():
             assert env.counter(name) > value, name
         assert env.processed() > n
+        still_tracked(env)
+
+
+class Churn(threading.Thread):
+    """Bogus rig ids, each a valid CameraInfo, a valid frame and an IMU batch, from
+    a session of its own at up to ``rate`` ids a second: ``n`` ids or ``seconds``,
+    whichever ends first (``ids`` counts the ids sent so far)."""
+
+    def __init__(self, endpoint: str, n: int, rate: float, seconds: float,
+                 image: bytes) -> None:
+        super().__init__(daemon=True, name="churn")
+        self.endpoint, self.n, self.rate, self.seconds = endpoint, n, rate, seconds
+        self.info = codec.encode(camera_info(1))
+        self.image = image
+        self.ids = 0
+        self.stop_now = threading.Event()
+
+    def run(self) -> None:
+        with client(self.endpoint) as s:
+            t0 = time.monotonic()
+            for i in range(self.n):
+                if self.stop_now.is_set() or time.monotonic() - t0 > self.seconds:
+                    break
+                rig, now = f"churn{i}", time.monotonic_ns()
+                s.put(camera_info_key(rig), self.info)
+                s.put(camera_image_key(rig), frame(now, self.image))
+                s.put(imu_key(rig), codec.encode(ImuBatch(
+                    frame_id="imu", stamp_ns=np.array([now], np.int64),
+                    accel=np.array([[0.0, -9.81, 0.0]]), gyro=np.zeros((1, 3)),
+                    orientation=np.array([[0.0, 0.0, 0.0, 1.0]]))))
+                self.ids = i + 1
+                time.sleep(max(0.0, t0 + self.ids / self.rate - time.monotonic()))
+
+
+def test_a_new_rig_starts_during_a_churn_of_bogus_rig_ids(tmp_path, still_model, caplog):
+    """While bogus rig ids churn (each a valid CameraInfo, frame and IMU batch; up to
+    4,000 ids at 300 a second, every slot of max_rigs = 8 taken within a second;
+    rig_release_s the default 30 s, so no slot frees by idleness), a new real rig
+    starts: it takes a churned id's slot, its init is accepted and it gets poses
+    before the churn ends; the legit rig keeps tracking, the log gets no line per
+    bogus id and the stats stay decodable."""
+    with legit_env(tmp_path, still_model, LimitsConfig(max_rigs=8)) as env, \
+            caplog.at_level("INFO", logger="vipose"):
+        churn = Churn(env.svc_endpoint, n=4000, rate=300.0, seconds=40.0,
+                      image=env.rig.image)
+        churn.start()
+        try:
+            wait_for(lambda: env.counter("rigs_refused") > 0, 10, "every slot taken")
+            with FakeRig(env.s, "newcomer", fps=20, encoding="jpeg") as rig:
+                wait_for(lambda: env.svc.registry.known("newcomer"), 15, "newcomer heard")
+                deadline = time.monotonic() + 15
+                while True:
+                    [(ok, rep)] = get(env.s, init_key("newcomer", OBJ),
+                                      init_request(OBJ, rig.now()))
+                    if ok and rep.ok or time.monotonic() > deadline:
+                        break
+                    time.sleep(0.2)
+                assert ok and rep.ok, rep
+                wait_for(lambda: env.counter("frames_processed--newcomer") >= 20, 20,
+                         "newcomer tracked")
+                assert churn.is_alive() and churn.ids < churn.n, churn.ids  # still churning
+                wait_for(lambda: len(env.poses.messages()) > 0, 5, "legit poses")
+                still_tracked(env)
+        finally:
+            churn.stop_now.set()
+            churn.join(10)
+        assert churn.ids > 300
+        assert env.counter("rigs_evicted") > 0 and env.counter("rigs_released") == 0
+        lines = [r for r in caplog.records if "churn" in r.getMessage()]
+        assert len(lines) < 50, (len(lines), [r.getMessage() for r in lines[:5]])
+        [(ok, stats)] = get(env.s, stats_key("svc"))
+        assert ok and isinstance(stats, ServiceStats)
+
+
+def test_a_flood_on_one_rigs_keys_is_throttled_without_starving_others(tmp_path, still_model):
+    """Valid frames, IMU batches, camera infos and inits as fast as one peer sends them
+    on rig ``flooder``'s keys (2,000 of each at most, 3 s at most), with low per-rig
+    rates: the excess is dropped and counted per rig (throttled inits answered
+    unavailable), the legit rig's messages are never throttled and it keeps
+    tracking."""
+    limits = LimitsConfig(max_rigs=8, rig_frames_per_s=40, rig_imu_batches_per_s=100,
+                          rig_camera_infos_per_s=10, rig_control_queries_per_s=5)
+    with legit_env(tmp_path, still_model, limits) as env, client(env.svc_endpoint) as s:
+        s.put(camera_info_key("flooder"), codec.encode(camera_info(1)))
+        wait_for(lambda: env.svc.registry.known("flooder"), 5, "the flooder heard")
+        n = env.processed()
+        img = frame(env.rig.now(), env.rig.image)
+        imu = codec.encode(env.rig._imu_batch(np.array([env.rig.now()])))
+        info = codec.encode(camera_info(1))
+        answers = []
+        t_end = time.monotonic() + 3.0
+        for i in range(2000):
+            if time.monotonic() > t_end:
+                break
+            s.put(camera_image_key("flooder"), img)
+            s.put(imu_key("flooder"), imu)
+            s.put(camera_info_key("flooder"), info)
+            if i % 20 == 0:
+                answers += get(s, init_key("flooder", f"o{i}"), init_request(OBJ, 1))
+        for kind in ("frames_dropped_throttled", "imu_dropped_throttled",
+                     "camera_info_dropped_throttled", "queries_throttled"):
+            wait_for(lambda k=kind: env.counter(f"{k}--flooder") > 0, 10, kind)
+            assert env.counter(f"{kind}--{LEGIT}") == 0, kind
+        unavailable = [m for ok, m in answers if not ok and m.code == "unavailable"]
+        assert unavailable and "rig_control_queries_per_s" in unavailable[0].message
+        assert all(ok or m.code == "unavailable" for ok, m in answers), answers
+        wait_for(lambda: env.processed() >= n + 20, 20, "legit frames through the flood")
         still_tracked(env)

@@ -146,6 +146,11 @@ def test_malformed_and_missing_inputs_are_counted_drops(tmp_path, still_model):
         assert len(svc.registry.get("hand").imu) == 5
 
         # a fourth rig is over limits.max_rigs=3 (rig0, nocam, hand): dropped, counted
+        # (nocam and hand made to stand above it: else the lower one gives its slot)
+        for rig in ("nocam", "hand"):
+            state = svc.registry.get(rig)
+            with state.lock:
+                state.first_heard, state.last_heard = time.monotonic() - 5, time.monotonic()
         s.put(camera_image_key("extra"), _frame(t))
         wait_for(lambda: svc.stats.counter("frames_dropped_rig_limit") == 1, 5,
                  "the rig-limit drop")  # (a rig refused a slot has no per-rig counters)
