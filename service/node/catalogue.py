@@ -39,7 +39,7 @@ import numpy as np
 
 from vipose.objects.builtin import BUILTIN_OBJECTS, builtin_glb
 from vipose.protocol.keys import is_valid_id
-from vipose.service.vision.meshes import MeshError, ObjectModel, load_mesh
+from vipose.service.vision.meshes import MeshError, ObjectModel, load_mesh, uniform_colour
 
 from .budgets import mesh_counts, mesh_problem
 from .units import MESH_SCALE_FIX
@@ -67,6 +67,8 @@ class LoadedMesh:
         scale: factor applied to turn file units into metres.
         catalogue: the catalogue name it was looked up by, or None for inline bytes.
         data: the file bytes (kept so that an inline mesh can be persisted).
+        colour: the uniform sRGB colour it is rendered in (``InitRequest.colour``),
+            or None for the mesh's own colours.
     """
 
     model: ObjectModel
@@ -75,6 +77,7 @@ class LoadedMesh:
     scale: float
     catalogue: str | None
     data: bytes
+    colour: tuple[float, float, float] | None = None
 
 
 def model_bytes(model: ObjectModel) -> int:
@@ -167,8 +170,10 @@ class MeshCatalogue:
                 return checked, suffix
         return None
 
-    def lookup(self, name: str, scale: float = 1.0) -> LoadedMesh:
-        """The mesh named ``name`` (catalogue directory first, then built-ins).
+    def lookup(self, name: str, scale: float = 1.0,
+               colour: tuple[float, float, float] | None = None) -> LoadedMesh:
+        """The mesh named ``name`` (catalogue directory first, then built-ins), in
+        its own colours or the uniform sRGB ``colour``.
 
         Raises :class:`CatalogueError` (unknown name, unsafe or oversized file) or
         :class:`~vipose.service.vision.meshes.MeshError` (the file does not load).
@@ -190,9 +195,10 @@ class MeshCatalogue:
             if len(data) > self.max_bytes:
                 raise CatalogueError(f"catalogue mesh {path} is above "
                                      f"limits.max_mesh_bytes={self.max_bytes}")
-            return self.load_bytes(data, suffix, scale, name=name, catalogue=name)
+            return self.load_bytes(data, suffix, scale, name=name, catalogue=name, colour=colour)
         if name in BUILTIN_OBJECTS:
-            return self.load_bytes(builtin_glb(name), "glb", scale, name=name, catalogue=name)
+            return self.load_bytes(builtin_glb(name), "glb", scale, name=name, catalogue=name,
+                                   colour=colour)
         where = f" or in {self.directory}" if self.directory is not None else ""
         raise CatalogueError(
             f"no mesh named {name!r} in the catalogue{where}; known: {', '.join(self.names())}. "
@@ -201,8 +207,11 @@ class MeshCatalogue:
     # ------------------------------------------------------------------ loading
 
     def load_bytes(self, data: bytes, file_type: str, scale: float = 1.0, *,
-                   name: str | None = None, catalogue: str | None = None) -> LoadedMesh:
-        """Load (or fetch from the cache) a mesh file's bytes.
+                   name: str | None = None, catalogue: str | None = None,
+                   colour: tuple[float, float, float] | None = None) -> LoadedMesh:
+        """Load (or fetch from the cache) a mesh file's bytes; ``colour``: a uniform
+        sRGB colour to render it in (it keys the cache: one mesh, two colours, two
+        models), None for the mesh's own.
 
         Raises :class:`CatalogueError` for oversized data or a mesh over a limit
         (checked before parsing where the file states it) and
@@ -214,19 +223,20 @@ class MeshCatalogue:
                 "send a simplified mesh (the service renders at most "
                 f"{self.face_budget} faces anyway) or raise the limit")
         sha = hashlib.sha256(data).hexdigest()
-        key = (sha, file_type, float(scale), self.face_budget)
+        colour = None if colour is None else uniform_colour(colour)
+        key = (sha, file_type, float(scale), self.face_budget, colour)
         with self._lock:
             hit = self._cache.get(key)
             if hit is not None:
                 self._cache.move_to_end(key)
                 self.hits += 1
         if hit is not None:
-            return LoadedMesh(hit[0], sha, file_type, float(scale), catalogue, data)
+            return LoadedMesh(hit[0], sha, file_type, float(scale), catalogue, data, colour)
         self._check_counts(data, file_type)
         # Parsing and simplifying take milliseconds to seconds: not under the lock
         # (a rare concurrent load of the same mesh just loads it twice).
         model = load_mesh(data, file_type=file_type, name=name, scale=float(scale),
-                          face_budget=self.face_budget, max_faces=self.max_faces)
+                          face_budget=self.face_budget, max_faces=self.max_faces, colour=colour)
         self._check_model(model)
         size = model_bytes(model)
         with self._lock:
@@ -237,7 +247,7 @@ class MeshCatalogue:
             while len(self._cache) > 1 and (len(self._cache) > self.cache_size
                                             or self._cache_bytes > self.max_cache_bytes):
                 self._cache_bytes -= self._cache.popitem(last=False)[1][1]
-        return LoadedMesh(model, sha, file_type, float(scale), catalogue, data)
+        return LoadedMesh(model, sha, file_type, float(scale), catalogue, data, colour)
 
     def _check_counts(self, data: bytes, file_type: str) -> None:
         """Refuse, before parsing, a mesh whose file states more than the limits."""

@@ -65,6 +65,7 @@ from vipose.protocol.messages import (
     ServiceStats,
 )
 from vipose.service.vision.imu_propagation import integrate_gyro, propagate_pose
+from vipose.service.vision.meshes import UNCOLOURED_HINT
 
 from .auth import ControlAuth
 from .budgets import pose_problem
@@ -253,11 +254,12 @@ class QueryHandlers:
             raise Refused(hint)
 
     def _load_mesh(self, req: InitRequest) -> LoadedMesh:
+        colour = None if req.colour is None else tuple(req.colour.tolist())
         try:
             if req.mesh_bytes is not None:
                 return self.catalogue.load_bytes(req.mesh_bytes, str(req.mesh_format),
-                                                 req.mesh_scale, name=req.object)
-            return self.catalogue.lookup(str(req.catalogue), req.mesh_scale)
+                                                 req.mesh_scale, name=req.object, colour=colour)
+            return self.catalogue.lookup(str(req.catalogue), req.mesh_scale, colour)
         except CatalogueError as e:
             raise Refused(str(e)) from None
         except MeshError as e:
@@ -325,6 +327,9 @@ class QueryHandlers:
                         "replying anyway (the first frames may be dropped)", rig, obj,
                         _WARM_UP_WAIT_S)
         self.stats.inc("inits_ok", rig=rig)
+        colouring = mesh.model.colouring
+        if colouring == "procedural":  # the remote user is told, not only the log
+            self.stats.inc("inits_uncoloured", rig=rig)
         log.info("init %s/%s: %s (%d render faces, sha256 %s...), model %s%s", rig, obj,
                  f"catalogue {mesh.catalogue}" if mesh.catalogue else f"{mesh.file_type} bytes",
                  mesh.model.n_faces, mesh.sha256[:12], net.preset,
@@ -332,9 +337,13 @@ class QueryHandlers:
         self.publish_event(ObjectEvent(rig=rig, object=obj, stamp_ns=int(req.stamp_ns),
                                        event="initialised",
                                        reason="re-initialised by init" if old else ""))
-        return {"replaced": old is not None, "mesh_faces": mesh.model.n_faces,
-                "mesh_sha256": mesh.sha256, "model": net.preset, "mesh_persisted": persisted,
-                "catalogue": mesh.catalogue}
+        details = {"replaced": old is not None, "mesh_faces": mesh.model.n_faces,
+                   "mesh_sha256": mesh.sha256, "model": net.preset, "mesh_persisted": persisted,
+                   "catalogue": mesh.catalogue, "colouring": colouring}
+        if colouring == "procedural":
+            details["warning"] = ("the mesh has no colour (no texture, vertex or face "
+                                  f"colours): {UNCOLOURED_HINT}")
+        return details
 
     def _check_reinit(self, rig: str, obj: str) -> None:
         """With ``limits.reinit_tracking`` false, refuse an init that would replace an

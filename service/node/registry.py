@@ -283,6 +283,8 @@ def _record(e: ObjectEntry) -> ObjectRecord:
     m = e.mesh
     mesh = ({"catalogue": m.catalogue, "scale": m.scale} if m.catalogue is not None
             else {"sha256": m.sha256, "file_type": m.file_type, "scale": m.scale})
+    if m.colour is not None:
+        mesh["colour"] = list(m.colour)
     return ObjectRecord(rig=e.rig, object=e.obj, mesh=mesh, model=e.model_id,
                         T_co=np.asarray(e.T_co, dtype=np.float64).tolist(),
                         stamp_ns=int(e.stamp_ns), status=e.state,
@@ -293,11 +295,13 @@ def _load_record_mesh(rec: ObjectRecord, catalogue: MeshCatalogue,
                       store: StateStore) -> LoadedMesh:
     m = rec.mesh
     scale = float(m.get("scale", 1.0))
+    colour = None if m.get("colour") is None else tuple(float(c) for c in m["colour"])
     try:
         if "catalogue" in m:
-            return catalogue.lookup(str(m["catalogue"]), scale)
+            return catalogue.lookup(str(m["catalogue"]), scale, colour)
         data = store.read_mesh(str(m["sha256"]), str(m["file_type"]))
-        return catalogue.load_bytes(data, str(m["file_type"]), scale, name=rec.object)
+        return catalogue.load_bytes(data, str(m["file_type"]), scale, name=rec.object,
+                                    colour=colour)
     except ValueError:
         raise
     except Exception as e:  # a mesh that loaded once should load again; say so if not

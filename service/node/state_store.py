@@ -60,7 +60,8 @@ class ObjectRecord:
     Attributes:
         rig, object: ids.
         mesh: ``{"sha256", "file_type", "scale"}`` for an inline mesh (file under
-            ``meshes/``) or ``{"catalogue", "scale"}`` for a catalogue name.
+            ``meshes/``) or ``{"catalogue", "scale"}`` for a catalogue name; plus
+            ``"colour"`` ([r, g, b] sRGB in [0, 1]) when the init gave one.
         model: the init request's model id, or None for the default network.
         T_co: last pose, 4x4 nested lists, object -> camera, metres.
         stamp_ns: sensor time of that pose, integer ns.
@@ -115,6 +116,12 @@ class ObjectRecord:
         scale = m.get("scale", 1.0)
         if isinstance(scale, bool) or not isinstance(scale, (int, float)):
             raise ValueError(f"mesh: scale: expected a number, got {scale!r}")
+        colour = m.get("colour")
+        if colour is not None and not (
+                isinstance(colour, list) and len(colour) == 3 and all(
+                    isinstance(c, (int, float)) and not isinstance(c, bool) and 0 <= c <= 1
+                    for c in colour)):
+            raise ValueError(f"mesh: colour: expected [r, g, b] in [0, 1], got {colour!r}")
         return rec
 
 
