@@ -204,6 +204,16 @@ class Registry:
         with self._lock:
             return list(self._rigs.values())
 
+    def tracked(self, rig: str) -> bool:
+        """Live with objects registered, or configured by name."""
+        if rig in self.config.rigs:
+            return True
+        state = self.get(rig)
+        if state is None:
+            return False
+        with state.lock:
+            return bool(state.objects)
+
     def known(self, rig: str) -> bool:
         """Heard from, restored, or configured by name (see the module docstring)."""
         if rig in self.config.rigs:

@@ -232,7 +232,7 @@ class RigWorker(threading.Thread):
             T_cam_imu = self.rig.T_cam_imu
         if info is None or intr is None:
             drop_frame(self.stats, rig_id, "no_camera_info")
-            _rl.warning(f"noinfo-{rig_id}",
+            _rl.warning(f"noinfo-{rig_id if snaps else '?'}",
                         "rig %s: frame dropped: no CameraInfo received yet. Publish the rig's "
                         "intrinsics on %s (CameraInfo: width, height, K, D, T_cam_imu) before "
                         "or with its frames", rig_id,
@@ -240,7 +240,7 @@ class RigWorker(threading.Thread):
             return
         if (msg.width, msg.height) != (intr.width, intr.height):
             drop_frame(self.stats, rig_id, "bad_image")
-            _rl.warning(f"size-{rig_id}",
+            _rl.warning(f"size-{rig_id if snaps else '?'}",
                         "rig %s: frame dropped: it is %dx%d but the CameraInfo says %dx%d; "
                         "publish CameraInfo for the resolution the camera sends", rig_id,
                         msg.width, msg.height, intr.width, intr.height)
@@ -249,7 +249,7 @@ class RigWorker(threading.Thread):
         if last_stamp is not None and stamp <= last_stamp:
             if last_stamp - stamp <= self.config.tracking.clock_reset_s * 1e9:
                 drop_frame(self.stats, rig_id, "out_of_order")
-                _rl.warning(f"order-{rig_id}",
+                _rl.warning(f"order-{rig_id if snaps else '?'}",
                             "rig %s: frame %d dropped: not newer than the last processed "
                             "frame %d (out of order or duplicated)", rig_id, stamp, last_stamp)
                 return

@@ -477,9 +477,11 @@ class Service:
         return True
 
     def _log_key(self, kind: str, rig: str | None) -> str:
-        """A rate-limited log's key: per rig for a live rig, one for every other id
-        (a churn of bogus ids logs once per interval, not once per id)."""
-        return f"{kind}-{rig}" if rig is not None and self.registry.get(rig) else f"{kind}-?"
+        """A rate-limited log's key: per rig for a rig with objects (or listed in
+        ``rigs``), one for every other id (a churn of bogus ids, which turns over the
+        live slots too, logs once per interval, not once per id)."""
+        return f"{kind}-{rig}" if rig is not None and self.registry.tracked(rig) \
+            else f"{kind}-?"
 
     def _authentic(self, kind: str, rig: str | None, key: object,
                    attachment: zenoh.ZBytes | None) -> bool:
