@@ -309,7 +309,9 @@ def bench_runtimes(name: str, batches: Sequence[int], reps: int, warmup: int
     """The tracker's forward (numpy crops in, BN folded, float32) under each runtime
     of ``models.runtime`` that is installed (torch traced, onnxruntime), visual and
     fused head, interleaved rep by rep. Median ms per forward, per batch size (the
-    fused rows share one IMU window, as a rig's objects do)."""
+    fused rows share one IMU window, as a rig's objects do), wall time and, as
+    ``cpu/...``, the calling thread's CPU time (1 thread: both runtimes compute on
+    it), which a machine shared with other jobs inflates less than the wall time."""
     import numpy as np
 
     from vipose.service.vision.refiner import NetworkPredictor
@@ -335,12 +337,15 @@ def bench_runtimes(name: str, batches: Sequence[int], reps: int, warmup: int
             for _ in range(warmup):
                 p(img, ren, imu)
         times: dict[str, list[float]] = {k: [] for k in preds}
+        cpu: dict[str, list[float]] = {k: [] for k in preds}
         for _ in range(reps):
             for k, p in preds.items():
-                t0 = time.perf_counter()
+                c0, t0 = time.thread_time(), time.perf_counter()
                 p(img, ren, imu)
                 times[k].append((time.perf_counter() - t0) * 1e3)
+                cpu[k].append((time.thread_time() - c0) * 1e3)
         out[f"b{b}"] = {k: round(statistics.median(v), 3) for k, v in times.items()}
+        out[f"b{b}"].update({f"cpu/{k}": round(statistics.median(v), 3) for k, v in cpu.items()})
     return out
 
 
@@ -466,7 +471,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 r["runtimes"] = bench_runtimes(name, args.batch, args.reps, args.warmup)
                 for bk, row in r["runtimes"].items():
                     print(f"runtimes {bk}: " + ", ".join(
-                        f"{k} {v:.2f} ms ({v / row[k.split('/')[0] + '/torch']:.2f}x)"
+                        f"{k} {v:.2f} ms ({v / row[k.rsplit('/', 1)[0] + '/torch']:.2f}x)"
                         for k, v in row.items()))
             if args.profile:
                 r["profile"] = {}

@@ -42,9 +42,10 @@ ENV PIP_NO_CACHE_DIR=1 \
 # Own layer: it is the largest and changes least.
 RUN pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu
 
-# The project, non-editable, with the service and the recordings (replay, synth).
+# The project, non-editable, with the service, its ONNX Runtime (onnx) and the
+# recordings (replay, synth).
 COPY . /src
-RUN pip install "/src[service,replay]" && rm -rf /src
+RUN pip install "/src[service,onnx,replay]" && rm -rf /src
 
 # Non-root: the service needs no privileges (it only dials out to Zenoh and
 # writes its state directory).

@@ -23,6 +23,7 @@ from vipose.service.vision.imu_propagation import (
     DEFAULT_PRIOR_TRANSLATION_GAIN,
 )
 from vipose.service.vision.precision import PRECISIONS
+from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
 
 log = logging.getLogger("vipose.eval")
 
@@ -71,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--precision", choices=PRECISIONS, default="float32",
                    help="network precision, as the service's models.precision (default "
                    "float32, the service's default); auto = bfloat16 where native (AMX)")
+    p.add_argument("--runtime", choices=RUNTIMES, default=DEFAULT_RUNTIME,
+                   help=f"inference runtime, as the service's models.runtime (default "
+                   f"{DEFAULT_RUNTIME}, the service's default)")
     p.add_argument("--full-decode", action="store_true",
                    help="decode every JPEG frame at full size (default: at 1/2 or 1/4 where "
                    "every crop allows, as the service's tracking.reduced_decode does)")
@@ -163,9 +167,10 @@ def main(argv: list[str] | None = None) -> int:
                 print("vipose-eval: error: --visual-model has another input size",
                       file=sys.stderr)
                 return 2
-        predictors = {"fused": NetworkPredictor(model, use_imu=True, precision=args.precision),
+        predictors = {"fused": NetworkPredictor(model, use_imu=True, precision=args.precision,
+                                                runtime=args.runtime),
                       "visual": NetworkPredictor(visual, use_imu=False,
-                                                 precision=args.precision)}
+                                                 precision=args.precision, runtime=args.runtime)}
     protocols = list(PROTOCOLS) if args.protocol == "both" else [args.protocol]
     for s in seqs:
         if len(s.imu_stamps) == 0:
@@ -193,6 +198,7 @@ def main(argv: list[str] | None = None) -> int:
            "model_meta": {k: model_meta.get(k) for k in ("preset", "object_mesh_hash",
                                                          "training_command", "stage")},
            "precision": predictors["fused"].precision if predictors else None,
+           "runtime": predictors["fused"].runtime if predictors else None,
            "reduced_decode": config.reduced_decode,
            "tracker": {"iterations": config.iterations, "recover_s": config.recover_s,
                        "prior_gain": list(args.prior_gain),

@@ -5,15 +5,15 @@
 #   3. torch==2.13.0 *before* the project, the CPU build: where pip's own indexes
 #      offer only PyPI's (the CUDA build, several GB of nvidia-* wheels), from
 #      PyTorch's CPU index instead
-#   4. the project, editable, with its extras (default: service,replay,view,dev)
+#   4. the project, editable, with its extras (default: service,onnx,replay,view,dev)
 # Re-running is quick: each step is skipped when already done.
-# Environment: VIPOSE_EXTRAS (comma list, default service,replay,view,dev),
+# Environment: VIPOSE_EXTRAS (comma list, default service,onnx,replay,view,dev),
 # VIPOSE_VENV (path), PYTHON (interpreter).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 venv="${VIPOSE_VENV:-$root/.venv}"
-extras="${VIPOSE_EXTRAS:-service,replay,view,dev}"
+extras="${VIPOSE_EXTRAS:-service,onnx,replay,view,dev}"
 python="${PYTHON:-python3}"
 log() { printf '[setup] %s\n' "$*" >&2; }
 

@@ -793,7 +793,7 @@ use_imu = false            # inertial branch (fused head); false: visual head fr
 fold_batchnorm = true      # fold BatchNorm for inference (same outputs, faster)
 trace = true               # TorchScript trace of the network (same outputs; GIL-proof)
 precision = "float32"      # float32, bfloat16 (autocast) or auto (bf16 where native)
-runtime = "torch"          # torch or onnxruntime (CPU, float32; pip install 'vipose[onnx]')
+runtime = "onnxruntime"    # or torch; onnxruntime: CPU, float32, the [onnx] extra (else torch)
 
 [models.named]             # ids an InitRequest.model may name -> checkpoint path
 # lite = "/opt/vipose/lite.pt"

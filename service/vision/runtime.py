@@ -22,8 +22,10 @@ log = logging.getLogger(__name__)
 #: float32 (the optional ``[onnx]`` extra).
 RUNTIMES = ("torch", "onnxruntime")
 
-#: The service's ``models.runtime`` and the evaluator's default.
-DEFAULT_RUNTIME = "torch"
+#: The service's ``models.runtime`` and the evaluator's default: ONNX Runtime, the
+#: faster on the measured CPU at every batch size, with the same evaluator figures
+#: (docs/performance.md, "Runtime"); torch where it is not installed.
+DEFAULT_RUNTIME = "onnxruntime"
 
 _warned: set[str] = set()
 

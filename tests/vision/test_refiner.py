@@ -6,24 +6,21 @@ import numpy as np
 import pytest
 import torch
 
+from tests.support.network import crops as _inputs
+from tests.support.network import small_model
 from vipose.service.vision import network
 from vipose.service.vision.precision import fast_bfloat16, resolve_precision
-from vipose.service.vision.refiner import NetworkPredictor
+from vipose.service.vision.refiner import NetworkPredictor as _Predictor
+
+
+def NetworkPredictor(*args, **kwargs) -> _Predictor:  # noqa: N802 (the torch path's tests)
+    """The predictor on the torch runtime (tests/vision/test_runtime.py: onnxruntime)."""
+    return _Predictor(*args, runtime="torch", **kwargs)
 
 
 @pytest.fixture(scope="module")
 def model() -> network.VIPoseNet:
-    torch.manual_seed(0)
-    cfg = network.lite_config(in_h=48, in_w=64, imu_len=50)
-    return network.fold_batchnorm(network.VIPoseNet(cfg).eval())
-
-
-def _inputs(cfg: network.NetConfig, b: int, seed: int):
-    rng = np.random.default_rng(seed)
-    img = rng.integers(0, 256, (b, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
-    ren = rng.integers(0, 256, (b, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
-    imu = rng.standard_normal((b, 6, cfg.imu_len)).astype(np.float32)
-    return img, ren, imu
+    return small_model()
 
 
 @pytest.mark.parametrize("use_imu", [True, False])

@@ -6,25 +6,16 @@ import logging
 
 import numpy as np
 import pytest
-import torch
 
+from tests.support.network import crops as _inputs
+from tests.support.network import small_model
 from vipose.service.vision import network, runtime
 from vipose.service.vision.refiner import NetworkPredictor
 
 
 @pytest.fixture(scope="module")
 def model() -> network.VIPoseNet:
-    torch.manual_seed(0)
-    cfg = network.lite_config(in_h=48, in_w=64, imu_len=50)
-    return network.fold_batchnorm(network.VIPoseNet(cfg).eval())
-
-
-def _inputs(cfg: network.NetConfig, b: int, seed: int):
-    rng = np.random.default_rng(seed)
-    img = rng.integers(0, 256, (b, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
-    ren = rng.integers(0, 256, (b, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
-    imu = rng.standard_normal((b, 6, cfg.imu_len)).astype(np.float32)
-    return img, ren, imu
+    return small_model()
 
 
 @pytest.mark.parametrize("use_imu", [False, True])
@@ -78,9 +69,11 @@ def test_resolve_runtime():
         runtime.resolve_runtime("tensorrt")
 
 
-def test_the_config_checks_the_runtime():
+def test_the_config_and_the_evaluator_share_the_default():
+    from vipose.evaluation.eval_cli import build_parser
     from vipose.service.node.config import ConfigError, ModelsConfig
 
     assert ModelsConfig().runtime == runtime.DEFAULT_RUNTIME
+    assert build_parser().parse_args(["x.mcap"]).runtime == runtime.DEFAULT_RUNTIME
     with pytest.raises(ConfigError, match="models.runtime"):
         ModelsConfig(runtime="tensorrt")
