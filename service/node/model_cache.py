@@ -107,9 +107,10 @@ class ModelCache:
         predictor.prepare()  # here, not on the first frame (it takes ~1 s)
         hw = meta.get("input_hw") or [model.cfg.in_h, model.cfg.in_w]
         net = LoadedNet(str(p), predictor, (int(hw[0]), int(hw[1])), meta)
-        log.info("model loaded: %s (preset %s, input %dx%d, imu %s, %s, traced %s, %s, %.0f ms)",
+        how = {"onnxruntime": "onnxruntime", "torch": "torch traced"}[predictor.runtime] \
+            if predictor.traced else "torch eager"
+        log.info("model loaded: %s (preset %s, input %dx%d, imu %s, %s, %s, %.0f ms)",
                  p, net.preset, net.net_hw[1], net.net_hw[0],
-                 "on" if self.config.use_imu else "off", predictor.runtime,
-                 "yes" if predictor.traced else "no", predictor.precision,
+                 "on" if self.config.use_imu else "off", how, predictor.precision,
                  1e3 * (time.perf_counter() - t0))
         return net

@@ -36,9 +36,16 @@ def _warn_once(msg: str) -> None:
         log.warning(msg)
 
 
+def _importable(name: str) -> bool:
+    try:
+        return importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):  # e.g. a module set to None in sys.modules
+        return False
+
+
 def onnxruntime_version() -> str | None:
     """The installed onnxruntime's version, or None when it is not installed."""
-    if importlib.util.find_spec("onnxruntime") is None:
+    if not _importable("onnxruntime"):
         return None
     import onnxruntime
 
@@ -59,7 +66,7 @@ def resolve_runtime(runtime: str, precision: str = "float32", device: Any = "cpu
         why = f"it is used on the CPU only (device {device})"
     elif precision != "float32":
         why = f"it runs float32 only (precision {precision})"
-    elif onnxruntime_version() is None or importlib.util.find_spec("onnx") is None:
+    elif onnxruntime_version() is None or not _importable("onnx"):
         # onnx: torch's exporter needs it
         why = "onnxruntime or onnx is not installed (pip install 'vipose[onnx]')"
     if why:
