@@ -445,10 +445,10 @@ def test_a_new_rig_starts_during_a_churn_of_bogus_rig_ids(tmp_path, still_model,
 
 
 def test_a_flood_on_one_rigs_keys_is_throttled_without_starving_others(tmp_path, still_model):
-    """Valid frames, IMU batches, camera infos and inits as fast as one peer sends them
-    on rig ``flooder``'s keys (2,000 of each at most, 3 s at most), with low per-rig
-    rates: the excess is dropped and counted per rig (throttled inits answered
-    unavailable), the legit rig's messages are never throttled and it keeps
+    """Bursts of valid frames, IMU batches and camera infos (ten times each per-rig
+    rate) and 50 inits (5 s at most) on rig ``flooder``'s keys: the excess is
+    dropped and counted per rig (throttled inits answered unavailable), the legit
+    rig's messages (under the same per-rig rates) are never throttled and it keeps
     tracking."""
     limits = LimitsConfig(max_rigs=8, rig_frames_per_s=40, rig_imu_batches_per_s=100,
                           rig_camera_infos_per_s=10, rig_control_queries_per_s=5)
@@ -459,22 +459,26 @@ def test_a_flood_on_one_rigs_keys_is_throttled_without_starving_others(tmp_path,
         img = frame(env.rig.now(), env.rig.image)
         imu = codec.encode(env.rig._imu_batch(np.array([env.rig.now()])))
         info = codec.encode(camera_info(1))
+        # bursts of 10x each bucket's one-second worth: over it however slow the host
+        for key, payload, n in ((camera_image_key("flooder"), img, 400),
+                                (imu_key("flooder"), imu, 1000),
+                                (camera_info_key("flooder"), info, 100)):
+            for _ in range(n):
+                s.put(key, payload)
         answers = []
-        t_end = time.monotonic() + 3.0
-        for i in range(2000):
+        t_end = time.monotonic() + 5.0
+        for i in range(50):
             if time.monotonic() > t_end:
                 break
-            s.put(camera_image_key("flooder"), img)
-            s.put(imu_key("flooder"), imu)
-            s.put(camera_info_key("flooder"), info)
-            if i % 20 == 0:
-                answers += get(s, init_key("flooder", f"o{i}"), init_request(OBJ, 1))
+            # (naming another object than its key: a cheap bad_request when let through)
+            answers += get(s, init_key("flooder", f"o{i}"), init_request(OBJ, 1))
         for kind in ("frames_dropped_throttled", "imu_dropped_throttled",
                      "camera_info_dropped_throttled", "queries_throttled"):
             wait_for(lambda k=kind: env.counter(f"{k}--flooder") > 0, 10, kind)
             assert env.counter(f"{kind}--{LEGIT}") == 0, kind
         unavailable = [m for ok, m in answers if not ok and m.code == "unavailable"]
         assert unavailable and "rig_control_queries_per_s" in unavailable[0].message
-        assert all(ok or m.code == "unavailable" for ok, m in answers), answers
+        codes = [m.code for ok, m in answers if not ok]
+        assert len(codes) == len(answers) and set(codes) == {"bad_request", "unavailable"}
         wait_for(lambda: env.processed() >= n + 20, 20, "legit frames through the flood")
         still_tracked(env)
