@@ -417,6 +417,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                     key = "/".join([preset] + [precision] * (len(precisions) > 1)
                                    + [runtime] * (len(runtimes) > 1))
                     pred, what = _predictor(preset, device, precision, runtime)
+                    if pred.runtime != runtime and len(runtimes) > 1:
+                        print(f"[{key}] skipped: runs on {pred.runtime}", file=sys.stderr)
+                        continue
                     preds[key] = pred, precision, runtime
                     res["presets"][key] = {"model": what, "precision": pred.precision,
                                            "runtime": pred.runtime, "offline": []}
