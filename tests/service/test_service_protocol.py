@@ -2,9 +2,9 @@
 
 The client side of this test uses zenoh, msgpack and struct only (no vipose
 code): it publishes a rig (camera info, IMU batches, rgb8 frames), inits an
-object with an inline OBJ mesh (leaving the defaulted fields out and adding one
-the service does not know), receives its poses, asks ``?at=``, lists, removes,
-and provokes error replies. Every payload the service sends (published or
+object with an inline OBJ mesh in a uniform colour (leaving the defaulted fields
+out and adding one the service does not know), receives its poses, asks
+``?at=``, lists, removes, and provokes error replies. Every payload the service sends (published or
 replied) is validated against the schemas ``vipose-protocol schemas`` writes.
 """
 
@@ -164,16 +164,20 @@ def test_a_client_from_the_docs_alone(tmp_path, still_model):
                 return [b for k, b in seen if b.get("type") == name and k.endswith(key_end)]
 
         wait_for(lambda: svc.registry.known(RIG), 10, "the rig heard")
-        # init with an inline mesh: mesh_scale and model left out (defaults), and a
-        # field this service does not know (a newer client's)
+        # init with an inline mesh in a uniform sRGB colour (8-bit (255, 128, 0) / 255):
+        # mesh_scale and model left out (defaults), and a field this service does not
+        # know (a newer client's)
         stamp = time.monotonic_ns()
         init = pack("InitRequest", object=OBJ, stamp_ns=stamp,
                     position=array("<f8", [3], f8(0.0, 0.0, 0.5)),
                     orientation=array("<f8", [4], f8(0.0, 0.0, 0.0, 1.0)),
-                    mesh_bytes=CUBE_OBJ, mesh_format="obj", colour="red")
+                    mesh_bytes=CUBE_OBJ, mesh_format="obj",
+                    colour=array("<f8", [3], f8(1.0, 128 / 255, 0.0)),
+                    surface_finish="matte")
         [(ok, reply)] = ask(s, f"vipose/{RIG}/objects/{OBJ}/init", init)
         assert ok and reply["type"] == "Reply" and reply["ok"] is True, reply
         assert reply["details"]["mesh_faces"] > 0
+        assert reply["details"]["colouring"] == "uniform", reply["details"]
         wait_for(lambda: sum(p["status"] == "tracking"
                              for p in of_type("ObjectPose", f"/{OBJ}/pose")) >= 5,
                  20, "tracked poses of the cube")
