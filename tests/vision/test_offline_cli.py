@@ -109,22 +109,36 @@ def test_eval_refuses_bad_inputs(tmp_path, rec):
     assert eval_main([str(rec), "--methods", "constant", "imu", "--quiet"]) == 0
 
 
-def test_eval_poses_feed_train_rollouts(trained, rec, tmp_path):
-    """vipose-eval --poses writes the tracker's estimates per recording/object;
-    vipose-train --rollouts starts recorded pairs from them."""
-    import numpy as np
-
+@pytest.fixture(scope="module")
+def rollouts(trained, rec, tmp_path_factory):
+    """vipose-eval --poses on the tiny recording: (npz path, its JSON report)."""
     out, _ = trained
-    poses = tmp_path / "r.npz"
-    js = tmp_path / "e.json"
+    d = tmp_path_factory.mktemp("roll")
+    poses, js = d / "r.npz", d / "e.json"
     assert eval_main([str(rec), "--model", str(out), "--methods", "vipose", "--protocol",
                       "tracking", "--poses", str(poses), "--json", str(js), "--quiet"]) == 0
-    assert json.loads(js.read_text())["tracker"]["prior_gain"] == [0.25, 1.0]  # the service's
+    return poses, json.loads(js.read_text())
+
+
+def test_eval_writes_the_tracker_estimates(rollouts):
+    """vipose-eval --poses writes the tracker's estimates per recording/object,
+    with the service's tracker settings."""
+    import numpy as np
+
+    poses, report = rollouts
+    assert report["tracker"]["prior_gain"] == [0.25, 1.0]  # the service's
     with np.load(poses) as z:
         assert sorted(z.files) == ["tiny/sugar_box", "tiny/tomato_soup_can"]
         arr = z["tiny/sugar_box"]
     assert arr.shape[1:] == (4, 4) and np.isnan(arr[0]).all()  # frame 0 is the GT start
     assert np.isfinite(arr[1:]).all()
+
+
+def test_train_starts_recorded_pairs_from_rollouts(trained, rec, rollouts, tmp_path):
+    """vipose-train --rollouts starts recorded pairs from the estimates; bad
+    values and missing files are refused with exit code 2."""
+    out, _ = trained
+    poses, _ = rollouts
     w = tmp_path / "d.pt"
     args = ["--out", str(w), "--init", str(out), "--objects", "sugar_box", "tomato_soup_can",
             "--recordings", str(rec), "--rollouts", str(poses), "--rollout-prob", "1",
@@ -133,5 +147,7 @@ def test_eval_poses_feed_train_rollouts(trained, rec, tmp_path):
             "--workers", "0", "--val-pairs", "4", "--val-every", "100", "--quiet"]
     assert train_main(args) == 0
     assert "--rollouts" in load_checkpoint(w)[1]["training_command"]
-    assert train_main(args[:-2] + ["--rollout-prob", "2"]) == 2
+    bad = list(args)
+    bad[bad.index("--rollout-prob") + 1] = "2"
+    assert train_main(bad) == 2
     assert train_main([a if a != str(poses) else str(tmp_path / "none.npz") for a in args]) == 2
