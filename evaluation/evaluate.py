@@ -1,7 +1,7 @@
 """Offline evaluation on the service's tracking code path, two protocols.
 
 Every object of a sequence starts from its ground-truth pose at its first frame
-and is tracked through every later frame with :class:`.tracker.Tracker`:
+and is tracked through every later frame with :class:`~vipose.service.vision.tracker.Tracker`:
 
 - ``tracking`` protocol (the headline): never reset. What a user without ground
   truth gets: an object the loss criterion declares lost keeps its last pose
@@ -32,8 +32,9 @@ object and pooled, also by visible fraction (>75%, 25-75%, <25%), re-inits,
 loss declarations judged against ground truth (false: declared lost while the
 estimate was within :data:`FALSE_LOSS_M` ADD-S; missed: object-frames reported
 tracking with ADD-S above :data:`MISSED_LOSS_M`), recoveries (a lost track back
-to tracking by itself, :class:`.tracker.TrackerConfig` ``recover_s``), and speed (tracking time per
-object-frame: crop + render + network + update; decoding reported apart).
+to tracking by itself, :class:`~vipose.service.vision.tracker.TrackerConfig`
+``recover_s``), and speed (tracking time per object-frame: crop + render +
+network + update; decoding reported apart).
 """
 
 from __future__ import annotations

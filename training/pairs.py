@@ -6,12 +6,12 @@ A pair is what the tracker feeds the network for one object and one frame:
 the previous pose ``xi_{t-1}`` on black), both cropped with the paper's
 enlarged box of ``xi_{t-1}`` (:func:`~vipose.service.vision.camera.enlarged_box`)
 at network resolution, and the label ``Delta = [t, w]`` with
-``xi_t = apply_relative(xi_{t-1}, Delta)`` (see :mod:`.geometry`).
+``xi_t = apply_relative(xi_{t-1}, Delta)`` (see :mod:`~vipose.service.vision.geometry`).
 
 :class:`PairSampler` makes them from nothing but meshes, as the paper does with
 its synthetic pairs: draw ``xi_t`` (a uniform rotation, depth 0.35-1.3 m, the
 object inside the image), draw ``Delta`` (Euler angles ~ N(0, 10 deg^2),
-translation ~ N(0, (2 cm)^2): :func:`~.geometry.sample_relative`), and set
+translation ~ N(0, (2 cm)^2): :func:`~vipose.service.vision.geometry.sample_relative`), and set
 ``xi_{t-1} = previous_from_relative(xi_t, Delta)``. Both images are rendered
 straight into the crop window (crop intrinsics), never at 640x480 first.
 
@@ -20,7 +20,7 @@ distractors (other models and primitive shapes nearby, which may occlude it), a
 procedural background (a random rotated / scaled window of one of a pool of
 textures made at start), a random directional + ambient light, with 30 %
 probability an occluding rectangle or ellipse of another texture, black where the
-crop window leaves the camera image (as :func:`~.camera.crop_image` does), and,
+crop window leaves the camera image (as :func:`~vipose.service.vision.camera.crop_image` does), and,
 when the crop window is smaller than the network input (a far object), resampled
 down to the window's own pixel size and back up, so it is as soft as a real
 upsampled crop. Then :func:`augment` (HSV shift, Gaussian noise, Gaussian
@@ -37,14 +37,14 @@ reference light with its intensity jittered, while ``I_t`` keeps the object's
 own look: the network learns to align shape and contours. Those draws come from
 a stream of their own, so poses, labels and ``I_t`` are those of
 ``appearance_prob=0`` with the same seed. Each model gets two extra render
-meshes (white, tinted per render by :meth:`~.renderer.Renderer.render`'s
+meshes (white, tinted per render by :meth:`~vipose.service.vision.renderer.Renderer.render`'s
 ``tints``, and one procedural recolouring), uploaded once.
 
 Cost: a few ms of rendering per pair on llvmpipe, most of it ``I_t``'s passes
 (shaded, label and, when a distractor may be in front, unoccluded silhouettes);
 pairs per second are in docs/performance.md, "Training data".
 
-Processes: a sampler owns one :class:`~.renderer.Renderer` (one GL context),
+Processes: a sampler owns one :class:`~vipose.service.vision.renderer.Renderer` (one GL context),
 created on first use; give each data-loader worker its own sampler and seed.
 """
 
@@ -122,7 +122,7 @@ class Pair:
             ground truth's visible fraction at t).
         box: the crop window in full-image pixels.
         imu: (6, K) float32 gravity-aligned IMU window ending at frame t's stamp
-            (:mod:`.imu_window`); None for synthetic pairs (they have no IMU).
+            (:mod:`~vipose.service.vision.imu_window`); None for synthetic pairs (they have no IMU).
         stamp_ns: frame t's stamp (recorded pairs), else None.
         appearance: how ``img_r`` colours the object, one of :data:`APPEARANCES`.
     """
@@ -598,7 +598,7 @@ class PairSampler:
 
     def _black_outside_image(self, img: np.ndarray, box: CropBox) -> None:
         """Zero the crop pixels whose centres fall outside the camera image, as
-        :func:`~.camera.crop_image` leaves them on a real frame."""
+        :func:`~vipose.service.vision.camera.crop_image` leaves them on a real frame."""
         h, w = img.shape[:2]
         A = crop_affine(box, w, h)
         # Crop-pixel coordinates of the image's edges (-0.5 and size - 0.5).

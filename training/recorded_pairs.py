@@ -1,17 +1,16 @@
 """Training pairs from recordings: stage 1's recorded 1/8 and all of stage 2.
 
-Works on in-memory :class:`~.sequence.Sequence` objects only: load them from
-MCAP recordings with :func:`vipose.datagen.sequences.load_sequences` first (as
-``vipose-train`` does). The vision core reads no files and never imports the
-recordings package (replay depends on the vision core, not the other way);
-a recording path is refused with a :class:`TypeError` that says so.
+Works on in-memory :class:`~vipose.service.vision.sequence.Sequence` objects
+only: load them from MCAP recordings with
+:func:`vipose.datagen.sequences.load_sequences` first (as ``vipose-train``
+does); a recording path is refused with a :class:`TypeError` that says so.
 
 For each object and each frame ``t > 0`` of a recording where the ground truth
 says the object was visible at ``t - 1`` (visible fraction > ``min_visible``)
 and in front of the camera at ``t - 1`` and ``t``, a pair is what the tracker
 would see if its previous estimate were the ground truth ``xi_{t-1}``:
 
-* ``I_t``: the real frame t cropped (:func:`~.camera.crop_image`) with the
+* ``I_t``: the real frame t cropped (:func:`~vipose.service.vision.camera.crop_image`) with the
   enlarged box of ``xi_{t-1}``, at network resolution; :func:`~.pairs.augment`
   applied in :meth:`RecordedPairs.sample` (not in validation iteration);
 * ``I^R_{t-1}``: the mesh rendered at ``xi_{t-1}`` straight into that crop, on
@@ -25,12 +24,12 @@ would see if its previous estimate were the ground truth ``xi_{t-1}``:
   instead (when it is within ``rollout_max`` of the ground truth): the drift the
   tracker itself meets, DAgger-style, rather than a drawn one;
 * with ``prior=True`` the step starts where the tracker's gyro prior starts it
-  (:func:`~.imu_propagation.rotation_prior`: that pose's orientation turned by
+  (:func:`~vipose.service.vision.imu_propagation.rotation_prior`: that pose's orientation turned by
   the camera rotation the recorded gyro measured between the two frames, from
   the samples up to frame t only); crop, render and label follow that start;
-* label ``relative_label(start, xi_t)`` (``[t, w]``, see :mod:`.geometry`);
+* label ``relative_label(start, xi_t)`` (``[t, w]``, see :mod:`~vipose.service.vision.geometry`);
 * the gravity-aligned IMU window (6, K) ending at frame t's stamp
-  (:func:`~.imu_window.imu_window`), from the samples stamped at or before it
+  (:func:`~vipose.service.vision.imu_window.imu_window`), from the samples stamped at or before it
   only, as the live service has them (a recording also holds the samples just
   after the frame; using them would train on a few ms of the future);
 * the ground truth's visible fraction at t.
@@ -145,7 +144,8 @@ class RecordedPairs:
     """Pairs (with IMU windows) from vipose MCAP recordings (module docstring).
 
     Args:
-        paths: sequences in memory (:class:`~.sequence.Sequence`, one per rig of
+        paths: sequences in memory
+            (:class:`~vipose.service.vision.sequence.Sequence`, one per rig of
             a recording), from :func:`vipose.datagen.sequences.load_sequences`
             of recordings made by ``vipose-synth`` or ``vipose-record``; a path
             is refused (:class:`TypeError`).
@@ -172,7 +172,7 @@ class RecordedPairs:
             far outside the crop teaches nothing).
         augment: apply :func:`~.pairs.augment` to ``I_t`` in :meth:`sample`.
         imu_rate_hz, max_gap_s: IMU window grid rate and the longest gap
-            interpolated (see :func:`~.imu_window.imu_window`).
+            interpolated (see :func:`~vipose.service.vision.imu_window.imu_window`).
         frame_cache: decoded full-resolution frames kept (LRU).
     """
 

@@ -1,0 +1,3 @@
+"""Fixtures of the evaluation tests (tests/evaluation)."""
+
+from tests.support.render import renderer  # noqa: F401  (a fixture)
