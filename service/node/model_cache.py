@@ -4,7 +4,8 @@ A model id (``InitRequest.model``) is looked up in ``[models.named]``; no id mea
 ``models.default``. Each checkpoint is read with
 :func:`vipose.service.vision.network.load_checkpoint` (weights only, validated),
 optionally BatchNorm-folded, and wrapped in a
-:class:`~vipose.service.vision.refiner.NetworkPredictor`. Inference on one
+:class:`~vipose.service.vision.refiner.NetworkPredictor` (ONNX exports cached in
+``onnx_cache``: the service's ``<state_dir>/onnx``). Inference on one
 predictor from several rig threads at once is safe: the eval-mode network has
 no state that a forward pass mutates.
 """
@@ -57,8 +58,9 @@ class LoadedNet:
 class ModelCache:
     """Networks by path (see the module docstring). Thread-safe."""
 
-    def __init__(self, config: ModelsConfig) -> None:
+    def __init__(self, config: ModelsConfig, onnx_cache: Path | None = None) -> None:
         self.config = config
+        self.onnx_cache = onnx_cache
         self._nets: dict[str, LoadedNet] = {}
         self._lock = threading.Lock()
 
@@ -102,13 +104,15 @@ class ModelCache:
             model = fold_batchnorm(model)
         predictor = NetworkPredictor(model, use_imu=self.config.use_imu,
                                      trace=self.config.trace, precision=self.config.precision,
-                                     runtime=self.config.runtime)
+                                     runtime=self.config.runtime, onnx_cache=self.onnx_cache)
         t0 = time.perf_counter()
         predictor.prepare()  # here, not on the first frame (it takes ~1 s)
         hw = meta.get("input_hw") or [model.cfg.in_h, model.cfg.in_w]
         net = LoadedNet(str(p), predictor, (int(hw[0]), int(hw[1])), meta)
         how = {"onnxruntime": "onnxruntime", "torch": "torch traced"}[predictor.runtime] \
             if predictor.traced else "torch eager"
+        if predictor.onnx_cached:
+            how += " (cached export)"
         log.info("model loaded: %s (preset %s, input %dx%d, imu %s, %s, %s, %.0f ms)",
                  p, net.preset, net.net_hw[1], net.net_hw[0],
                  "on" if self.config.use_imu else "off", how, predictor.precision,

@@ -165,8 +165,9 @@ class Service:
             cache_size=lim.mesh_cache_size, max_vertices=lim.max_mesh_vertices,
             max_texture_pixels=lim.max_texture_pixels, max_extent_m=lim.max_mesh_extent_m,
             max_cache_bytes=lim.max_mesh_cache_bytes)
-        self.models = ModelCache(config.models)
         path = config.state_path
+        self.models = ModelCache(config.models,
+                                 onnx_cache=path / "onnx" if path is not None else None)
         self.store = StateStore(path) if path is not None else None
         self._limits = Limits(max_payload_bytes=lim.max_payload_bytes)
         self.rig_auth = RigAuth(config)

@@ -5,6 +5,7 @@ Layout::
     <state_dir>/lock              held (flock) while a service uses the directory
     <state_dir>/objects.json      registered objects and their last poses
     <state_dir>/meshes/<sha256>.<type>   inline meshes, content-addressed
+    <state_dir>/onnx/<key>.onnx   the network's ONNX exports (service/vision/runtime.py)
 
 Every file is written to a temporary name in the same directory, flushed,
 fsync'ed and moved over the old one with ``os.replace`` (then the directory is

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import warnings
 
 import numpy as np
@@ -65,11 +66,14 @@ class NetworkPredictor:
     (:class:`.runtime.OnnxHead`, exported on :meth:`prepare` or the first call
     and checked once against the eager forward like the trace); torch where it
     cannot (:func:`.runtime.resolve_runtime`). None: :data:`.runtime.DEFAULT_RUNTIME`.
+    ``onnx_cache``: a directory keeping the exports for the next load (a cached
+    head is checked the same way, and exported again if it fails).
     """
 
     def __init__(self, model: VIPoseNet, use_imu: bool = True,
                  device: str | torch.device = "cpu", trace: bool = True,
-                 precision: str = "float32", runtime: str | None = None) -> None:
+                 precision: str = "float32", runtime: str | None = None,
+                 onnx_cache: str | os.PathLike | None = None) -> None:
         # channels-last weights: the camera crops arrive as NHWC arrays (permuted
         # to NCHW views with channels-last strides), and oneDNN's convolutions run
         # channels-last without reordering every layer's input (docs/performance.md).
@@ -83,6 +87,7 @@ class NetworkPredictor:
         self._traced: dict[bool, torch.jit.ScriptModule | None] = {}
         self.runtime = resolve_runtime(runtime or DEFAULT_RUNTIME, self.precision, self.device)
         self._onnx: dict[bool, OnnxHead] = {}
+        self.onnx_cache = onnx_cache
 
     @property
     def traced(self) -> bool:
@@ -91,6 +96,12 @@ class NetworkPredictor:
         if self.runtime == "onnxruntime":
             return self.use_imu in self._onnx
         return self._traced.get(self.use_imu) is not None
+
+    @property
+    def onnx_cached(self) -> bool:
+        """Whether the ONNX Runtime session in use came from ``onnx_cache``."""
+        head = self._onnx.get(self.use_imu) if self.runtime == "onnxruntime" else None
+        return head is not None and head.cached
 
     @property
     def module(self) -> torch.nn.Module:
@@ -146,18 +157,19 @@ class NetworkPredictor:
         if head is not None:
             return head
         try:
-            head = OnnxHead(self.model, with_imu, threads=torch.get_num_threads())
-            cfg = self.model.cfg
-            rng = np.random.default_rng(0)
-            img = rng.integers(0, 256, (3, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
-            ren = rng.integers(0, 256, (3, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
-            imu = rng.standard_normal((3, 6, cfg.imu_len)).astype(np.float32)
-            for n in (1, 3):
-                m = imu[:n] if with_imu else None
-                eager = self._torch_call(img[:n], ren[:n], m, eager=True)
-                err = np.abs(head(img[:n], ren[:n], m) - eager).max()
-                if not err <= _TRACE_TOL:
-                    raise RuntimeError(f"ONNX Runtime output differs by {err:.3g} at batch {n}")
+            head = OnnxHead(self.model, with_imu, threads=torch.get_num_threads(),
+                            cache_dir=self.onnx_cache)
+            try:
+                self._check_onnx(head, with_imu)
+            except RuntimeError as e:
+                if not head.cached:
+                    raise
+                log.warning("ONNX cache entry %s refused (%s); exporting again",
+                            head.cache_path, e)
+                head.forget()
+                head = OnnxHead(self.model, with_imu, threads=torch.get_num_threads(),
+                                cache_dir=self.onnx_cache)
+                self._check_onnx(head, with_imu)
         except Exception as e:  # an optimisation: never fatal
             log.warning("models.runtime = onnxruntime: export or check failed (%s); "
                         "using torch", e)
@@ -165,6 +177,20 @@ class NetworkPredictor:
             return None
         self._onnx[with_imu] = head
         return head
+
+    def _check_onnx(self, head: OnnxHead, with_imu: bool) -> None:
+        """RuntimeError unless ``head`` gives the eager forward's output at batch 1 and 3."""
+        cfg = self.model.cfg
+        rng = np.random.default_rng(0)
+        img = rng.integers(0, 256, (3, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
+        ren = rng.integers(0, 256, (3, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
+        imu = rng.standard_normal((3, 6, cfg.imu_len)).astype(np.float32)
+        for n in (1, 3):
+            m = imu[:n] if with_imu else None
+            eager = self._torch_call(img[:n], ren[:n], m, eager=True)
+            err = np.abs(head(img[:n], ren[:n], m) - eager).max()
+            if not err <= _TRACE_TOL:
+                raise RuntimeError(f"ONNX Runtime output differs by {err:.3g} at batch {n}")
 
     def _forward(self, a: torch.Tensor, b: torch.Tensor, m: torch.Tensor | None
                  ) -> torch.Tensor:

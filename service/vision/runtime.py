@@ -1,20 +1,25 @@
 """Which inference runtime runs the network: torch (a frozen TorchScript trace) or
 ONNX Runtime's CPU execution provider (an ONNX export of the same model, made at
-load time). Torch-free at import: the service's config validates against
-:data:`RUNTIMES` without loading torch. docs/performance.md, "Runtime", has the
-measurements behind the default."""
+load time, or read from an on-disk cache of earlier exports). Torch-free at
+import: the service's config validates against :data:`RUNTIMES` without loading
+torch. docs/performance.md, "Runtime", has the measurements behind the default."""
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import io
 import logging
+import os
+import tempfile
 import warnings
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["DEFAULT_RUNTIME", "RUNTIMES", "OnnxHead", "onnxruntime_version", "resolve_runtime"]
+__all__ = ["DEFAULT_RUNTIME", "ONNX_CACHE_ENTRIES", "RUNTIMES", "OnnxHead", "onnx_cache_key",
+           "onnxruntime_version", "resolve_runtime"]
 
 log = logging.getLogger(__name__)
 
@@ -26,6 +31,11 @@ RUNTIMES = ("torch", "onnxruntime")
 #: faster on the measured CPU at every batch size, with the same evaluator figures
 #: (docs/performance.md, "Runtime"); torch where it is not installed.
 DEFAULT_RUNTIME = "onnxruntime"
+
+#: Exported heads an ONNX cache directory keeps (least recently used removed).
+ONNX_CACHE_ENTRIES = 8
+
+_OPSET = 17
 
 _warned: set[str] = set()
 
@@ -75,6 +85,32 @@ def resolve_runtime(runtime: str, precision: str = "float32", device: Any = "cpu
     return runtime
 
 
+def _code_version() -> str:
+    """sha256 of the code an export depends on (this module, the network's)."""
+    from . import network
+
+    h = hashlib.sha256()
+    for path in (__file__, network.__file__):
+        h.update(Path(path).read_bytes())
+    return h.hexdigest()
+
+
+def onnx_cache_key(model: Any, with_imu: bool) -> str:
+    """The cache key of one head's export: sha256 over the weights as loaded (names,
+    dtypes, shapes, bytes), the network config, the head, the opset, torch's version
+    and :func:`_code_version`. Any change to one of them is another key."""
+    import torch
+
+    h = hashlib.sha256()
+    h.update(f"{_code_version()}|{torch.__version__}|{_OPSET}|{with_imu}|"
+             f"{model.cfg!r}".encode())
+    for name, t in model.state_dict().items():
+        t = t.detach().cpu().contiguous().reshape(-1)
+        h.update(f"|{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 class OnnxHead:
     """One head of a :class:`~.network.VIPoseNet` as an ONNX Runtime session.
 
@@ -84,39 +120,50 @@ class OnnxHead:
     Exported in memory (batch dynamic) from ``model`` as it is, so fold its
     BatchNorm first. ``threads``: ONNX Runtime's intra-op threads (the service
     passes torch's).
+
+    ``cache_dir``: exports are kept there as ``<onnx_cache_key>.onnx`` and read
+    back instead of exporting again (the export and the ``onnx`` import take
+    seconds); an entry that does not load is exported again. ``cached`` says
+    whether this head came from the cache.
     """
 
-    def __init__(self, model: Any, with_imu: bool, threads: int = 1) -> None:
+    def __init__(self, model: Any, with_imu: bool, threads: int = 1,
+                 cache_dir: str | os.PathLike | None = None) -> None:
         import onnxruntime as ort
-        import torch
 
-        cfg = model.cfg
         self.with_imu = with_imu
-        gen = torch.Generator().manual_seed(0)
-        img = torch.randint(0, 256, (2, cfg.in_h, cfg.in_w, 3), generator=gen,
-                            dtype=torch.uint8)
-        args: tuple = (img, img.flip(0))
-        names = ["img_t", "img_r"]
-        axes = {"img_t": {0: "batch"}, "img_r": {0: "batch"}, "pose": {0: "batch"}}
-        if with_imu:
-            args += (torch.randn(2, 6, cfg.imu_len, generator=gen),)
-            names.append("imu")
-            axes["imu"] = {0: "imu_batch"}  # B windows or one shared
-        buf = io.BytesIO()
-        with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # the TorchScript-based exporter's notices
-            torch.onnx.export(_NhwcUint8(model).eval(), args, buf, input_names=names,
-                              output_names=["pose"], dynamic_axes=axes, opset_version=17,
-                              dynamo=False)
+        self.cached = False
+        self.cache_path: Path | None = None
+        data = None
+        if cache_dir is not None:
+            self.cache_path = Path(cache_dir) / f"{onnx_cache_key(model, with_imu)}.onnx"
+            data = _read_cached(self.cache_path)
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = max(0, int(threads))
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         opts.log_severity_level = 3  # errors only
-        self.session = ort.InferenceSession(buf.getvalue(), opts,
-                                            providers=["CPUExecutionProvider"])
-        self.onnx_bytes = len(buf.getvalue())
+        session = None
+        if data is not None:
+            try:
+                session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+                self.cached = True
+            except Exception as e:  # a damaged entry: export again
+                log.warning("ONNX cache entry %s does not load (%s); exporting again",
+                            self.cache_path, e)
+        if session is None:
+            data = _export(model, with_imu)
+            session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
+            if self.cache_path is not None:
+                _write_cached(self.cache_path, data)
+        self.session = session
+        self.onnx_bytes = len(data)
+
+    def forget(self) -> None:
+        """Remove this head's cache entry (the predictor's check refused it)."""
+        if self.cache_path is not None:
+            self.cache_path.unlink(missing_ok=True)
 
     def __call__(self, img_t: np.ndarray, img_r: np.ndarray,
                  imu: np.ndarray | None = None) -> np.ndarray:
@@ -143,3 +190,56 @@ def _NhwcUint8(model: Any) -> Any:
             return self.model(a, b, imu)
 
     return NhwcUint8()
+
+
+def _export(model: Any, with_imu: bool) -> bytes:
+    """One head of ``model`` as ONNX bytes (uint8 NHWC crops in, batch dynamic)."""
+    import torch
+
+    cfg = model.cfg
+    gen = torch.Generator().manual_seed(0)
+    img = torch.randint(0, 256, (2, cfg.in_h, cfg.in_w, 3), generator=gen, dtype=torch.uint8)
+    args: tuple = (img, img.flip(0))
+    names = ["img_t", "img_r"]
+    axes = {"img_t": {0: "batch"}, "img_r": {0: "batch"}, "pose": {0: "batch"}}
+    if with_imu:
+        args += (torch.randn(2, 6, cfg.imu_len, generator=gen),)
+        names.append("imu")
+        axes["imu"] = {0: "imu_batch"}  # B windows or one shared
+    buf = io.BytesIO()
+    with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript-based exporter's notices
+        torch.onnx.export(_NhwcUint8(model).eval(), args, buf, input_names=names,
+                          output_names=["pose"], dynamic_axes=axes, opset_version=_OPSET,
+                          dynamo=False)
+    return buf.getvalue()
+
+
+def _read_cached(path: Path) -> bytes | None:
+    """The entry's bytes (its time touched: the pruning is least recently used), or None."""
+    try:
+        data = path.read_bytes()
+        os.utime(path)
+    except OSError:
+        return None
+    return data
+
+
+def _write_cached(path: Path, data: bytes) -> None:
+    """Write an entry atomically, then prune the directory to :data:`ONNX_CACHE_ENTRIES`;
+    a cache that cannot be written is logged, never fatal."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".onnx")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        entries = sorted(path.parent.glob("*.onnx"), key=lambda p: p.stat().st_mtime)
+        for old in entries[:-ONNX_CACHE_ENTRIES]:
+            old.unlink(missing_ok=True)
+    except OSError as e:
+        log.warning("ONNX cache %s not written (%s)", path.parent, e)
