@@ -71,14 +71,16 @@ def test_config_subcommand_prints_the_defaults(capsys, tmp_path):
 
 @pytest.mark.zenoh
 def test_router_down_at_start_is_retried(tmp_path, still_model):
-    """--connect to a router that is not up yet: the service starts anyway and links
-    once the router comes up (zenoh retries in the background)."""
+    """--connect to a router that is not up yet: the service starts anyway (it answers
+    on its own endpoint while the router is down) and links once the router comes
+    up (zenoh retries in the background)."""
     router_ep = endpoint()
     cfg = service_config(tmp_path, still_model)
-    t = time.monotonic()
-    with running(cfg, connect=router_ep) as (svc, _ep):
-        assert time.monotonic() - t < 5
-        time.sleep(0.5)
+    with running(cfg, connect=router_ep) as (svc, ep):
+        with client(ep) as s:  # started and serving, no router yet
+            stats = get(s, "vipose/@service/svc/stats")
+            assert stats and stats[0][0], stats
+        time.sleep(0.5)  # a retry or more against the absent router
         conf = zenoh.Config()
         conf.insert_json5("mode", '"router"')
         conf.insert_json5("scouting/multicast/enabled", "false")
