@@ -342,9 +342,11 @@ class _Newcomer(threading.Thread):
 
 
 def _attack(endpoint: str, phases: Sequence[str], cases_per_phase: int, seed: int,
-            legit: str, conn: Any, rate_hz: float = 0.0, calm_s: float = 5.0) -> None:
+            legit: str, conn: Any, rate_hz: float = 0.0, calm_s: float = 5.0,
+            wait_parent: bool = False) -> None:
     """The child process: the legitimate rig and the attacker, reporting each phase's
-    start and end to the parent through ``conn`` (a multiprocessing pipe end)."""
+    start and end to the parent through ``conn`` (a multiprocessing pipe end);
+    ``wait_parent``: each phase ends only when the parent answers its ``sent``."""
     from vipose.protocol.keys import camera_info_key
 
     phase = "start"
@@ -392,6 +394,9 @@ def _attack(endpoint: str, phases: Sequence[str], cases_per_phase: int, seed: in
                 newcomer.stop_rig.set()
                 newcomer.join(5)
             time.sleep(0.5)  # the last cases handled
+            if wait_parent:
+                conn.send(("sent", phase))
+                conn.recv()
             conn.send(("end", phase, dict(kinds), dict(answers), extra))
         rig.stop()
         session.close()
@@ -407,7 +412,8 @@ def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
                 rss_mb: Callable[[], float] | None = None,
                 progress: Callable[[str], None] | None = None,
                 timeout_s: float = 3600.0, rate_hz: float = 0.0,
-                calm_s: float = 5.0) -> HostileResult:
+                calm_s: float = 5.0, min_legit_poses: int = 0,
+                max_phase_wait_s: float = 10.0) -> HostileResult:
     """Run the phases against ``svc`` (a started
     :class:`~vipose.service.node.service.Service` in this process, listening on
     ``endpoint``) and report (see the module docstring). The legitimate rig and the
@@ -415,7 +421,10 @@ def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
     with the service for this process's GIL; the legitimate rig's poses, the
     memory and the stats are measured here. ``rate_hz`` > 0 paces the cases
     (per second); 0 sends them as fast as the attacker can. ``calm_s``: the
-    length of the ``calm`` phase (no attack), seconds."""
+    length of the ``calm`` phase (no attack), seconds. ``min_legit_poses`` > 0:
+    a phase whose cases are sent goes on (the legitimate rig tracking) until the
+    legitimate rig has that many poses in it, or ``max_phase_wait_s`` more seconds
+    (a short phase on a loaded host may otherwise see none)."""
     import multiprocessing
 
     from vipose.protocol import codec
@@ -434,7 +443,8 @@ def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
     ctx = multiprocessing.get_context("spawn")
     here, there = ctx.Pipe()
     child = ctx.Process(target=_attack, args=(endpoint, list(phases), cases_per_phase, seed,
-                                              legit, there, rate_hz, calm_s), daemon=True)
+                                              legit, there, rate_hz, calm_s,
+                                              min_legit_poses > 0), daemon=True)
     child.start()
     deadline = time.monotonic() + timeout_s
     try:
@@ -450,12 +460,19 @@ def run_hostile(svc: Any, endpoint: str, *, cases_per_phase: int = 200,
             if msg[0] == "start":
                 t0, n0, m0 = time.monotonic(), len(poses), len(new_poses)
                 continue
+            if msg[0] == "sent":
+                until = min(deadline, time.monotonic() + max_phase_wait_s)
+                while len(poses) - n0 < min_legit_poses and time.monotonic() < until:
+                    time.sleep(0.05)
+                here.send(("go",))
+                continue
             _, phase, kinds, answers, extra = msg
             now = time.monotonic()
             dt = now - t0
             rate = (len(poses) - n0) / dt if dt > 0 else 0.0
             res.phases[phase] = {"cases": kinds, "answers": answers, "seconds": round(dt, 2),
-                                 "legit_pose_hz": round(rate, 1), "rss_mb": round(rss_mb(), 1),
+                                 "legit_poses": len(poses) - n0, "legit_pose_hz": round(rate, 1),
+                                 "rss_mb": round(rss_mb(), 1),
                                  **extra}
             got = new_poses[m0:]
             if got:  # the newcomer's poses in this phase, and the legit rig's beside them

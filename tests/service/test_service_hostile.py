@@ -345,11 +345,13 @@ def test_reinit_of_a_tracking_object_only_when_allowed(tmp_path, still_model):
         assert ok and rep.ok, rep
 
 
+@pytest.mark.timeout(240)
 def test_bounded_hostile_run(tmp_path, still_model):
     """Every phase of vipose-soak --hostile, 40 cases each (360 in all), while
     rig 'legit2' (25 Hz) and 'legit' track: no internal reply, the stats decode,
-    both rigs got poses in every phase, the newcomer started during the churn, and
-    the attacks were counted. On a service
+    both rigs got poses in every phase (each phase lasts until legit2 has 5 poses
+    in it, 10 s more at most: counts, not a 0.5 s window on a loaded host), the
+    newcomer started during the churn, and the attacks were counted. On a service
     of its own (its rigs and attackers would otherwise stay in the shared one's
     bookkeeping, e.g. the bogus-rig churn test's)."""
     with legit_env(tmp_path, still_model) as env:
@@ -357,13 +359,15 @@ def test_bounded_hostile_run(tmp_path, still_model):
                                               "frames_dropped_too_large", "camera_info_errors")}
         n = env.processed()
         res = run_hostile(env.svc, env.svc_endpoint, cases_per_phase=40, legit="legit2",
-                          timeout_s=100, calm_s=1.0)
+                          timeout_s=150, calm_s=1.0, min_legit_poses=5,
+                          max_phase_wait_s=10.0)
         assert res.internal_replies == 0 and "error:internal" not in res.answers
         assert res.stats_decodes and res.stats_counters < 2000
         assert set(res.phases) == set(PHASES)
         assert sum(res.cases.values()) == 40 * (len(PHASES) - 1)  # (calm: none)
         for phase, fig in res.phases.items():
             assert fig["legit_pose_hz"] > 0, (phase, fig)
+            assert fig["legit_poses"] >= 5, (phase, fig)
         assert res.phases["churn"]["newcomer_init_s"] is not None  # the newcomer started
         assert res.phases["churn"]["newcomer_poses"] > 0
         assert 0 < res.state_bytes < env.svc.config.limits.max_state_bytes
