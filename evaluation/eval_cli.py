@@ -21,6 +21,7 @@ from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.imu_propagation import (
     DEFAULT_PRIOR_ROTATION_GAIN,
     DEFAULT_PRIOR_TRANSLATION_GAIN,
+    DEFAULT_PRIOR_VELOCITY,
 )
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
@@ -97,6 +98,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="largest residual rotation (degrees) and translation (mm) per camera "
                    "period applied from the gyro prior, as the service's "
                    "tracking.prior_max_step (default: no limit)")
+    p.add_argument("--prior-velocity", type=float, default=DEFAULT_PRIOR_VELOCITY, metavar="F",
+                   help="fraction of the object's smoothed camera-frame velocity added to the "
+                   "gyro prior's position, as the service's tracking.prior_velocity "
+                   f"(default: the service's, {DEFAULT_PRIOR_VELOCITY:g}; 0 = off)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     add_json_option(p, "every figure")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
@@ -116,6 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--iterations must be at least 1 and --recover-s not negative")
     if not all(0.0 < g <= 1.0 for g in args.prior_gain):
         parser.error("--prior-gain values must be in (0, 1]")
+    if not 0.0 <= args.prior_velocity <= 1.0:
+        parser.error("--prior-velocity must be in [0, 1]")
     if args.prior_max_step is not None and not all(x > 0 for x in args.prior_max_step):
         parser.error("--prior-max-step values must be positive")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -185,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
         config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode,
                                iterations=args.iterations, recover_s=args.recover_s,
                                **prior_settings(*args.prior_gain, *(args.prior_max_step
-                                                                    or (0.0, 0.0))))
+                                                                    or (0.0, 0.0)),
+                                                velocity=args.prior_velocity))
         for protocol in protocols:
             results[protocol] = evaluate(seqs, args.methods, predictors, renderer, config,
                                          progress=bar.update,
@@ -202,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
            "reduced_decode": config.reduced_decode,
            "tracker": {"iterations": config.iterations, "recover_s": config.recover_s,
                        "prior_gain": list(args.prior_gain),
-                       "prior_max_step": args.prior_max_step},
+                       "prior_max_step": args.prior_max_step,
+                       "prior_velocity": args.prior_velocity},
            "wall_s": round(time.perf_counter() - t0, 2), "protocols": summaries}
     for protocol in protocols:
         print(format_table(summaries[protocol], protocol))

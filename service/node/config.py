@@ -36,6 +36,7 @@ from vipose.service.vision.imu_propagation import (
     DEFAULT_PRIOR_MAX_STEP,
     DEFAULT_PRIOR_ROTATION_GAIN,
     DEFAULT_PRIOR_TRANSLATION_GAIN,
+    DEFAULT_PRIOR_VELOCITY,
 )
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
@@ -272,6 +273,10 @@ class TrackingConfig:
         prior_max_step_deg, prior_max_step_mm: the largest residual rotation
             (degrees) / translation (mm) per camera period applied from the
             prior; a longer one is shortened to it. 0 = no limit.
+        prior_velocity: fraction in [0, 1] of the object's smoothed camera-frame
+            velocity (from its last estimates) added to the prior's position: a
+            constant-velocity model for the translation the gyro cannot see.
+            0 = off.
         revalidate_frames: after a gap of more than ``stale_after_s`` between a
             track's last pose and a frame, the object reports ``stale`` until the
             loss criterion has passed this many frames.
@@ -296,6 +301,7 @@ class TrackingConfig:
     prior_translation_gain: float = DEFAULT_PRIOR_TRANSLATION_GAIN
     prior_max_step_deg: float = 0.0 if DEFAULT_PRIOR_MAX_STEP is None else DEFAULT_PRIOR_MAX_STEP[0]
     prior_max_step_mm: float = 0.0 if DEFAULT_PRIOR_MAX_STEP is None else DEFAULT_PRIOR_MAX_STEP[1]
+    prior_velocity: float = DEFAULT_PRIOR_VELOCITY
 
 
 @dataclass(frozen=True)
@@ -590,6 +596,9 @@ def _validate(cfg: ServiceConfig) -> None:
         g = getattr(tr, name)
         if not 0.0 < g <= 1.0:
             raise ConfigError(f"tracking.{name}: expected a fraction in (0, 1], got {g}")
+    if not 0.0 <= tr.prior_velocity <= 1.0:
+        raise ConfigError(f"tracking.prior_velocity: expected a fraction in [0, 1], got "
+                          f"{tr.prior_velocity}")
     if tr.imu_capacity_s * tr.imu_rate_hz < tr.imu_window:
         raise ConfigError(
             f"tracking.imu_capacity_s: {tr.imu_capacity_s} s at {tr.imu_rate_hz} Hz holds fewer "
@@ -845,6 +854,7 @@ prior_rotation_gain = 0.25 # fraction of the network's residual rotation applied
 prior_translation_gain = 1.0  # the same for translation (1 = the network alone)
 prior_max_step_deg = 0.0   # longest residual rotation per frame from the prior (0 = no limit)
 prior_max_step_mm = 0.0    # longest residual translation per frame from the prior (0 = no limit)
+prior_velocity = 0.0       # share of the object's camera-frame velocity in the prior (0 = off)
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

@@ -369,7 +369,8 @@ class RigWorker(threading.Thread):
                                                 trk.prior_rotation_gain,
                                                 trk.prior_translation_gain,
                                                 trk.prior_max_step_deg,
-                                                trk.prior_max_step_mm)))
+                                                trk.prior_max_step_mm,
+                                                trk.prior_velocity)))
             self._trackers[net.path] = tracker
         return tracker
 

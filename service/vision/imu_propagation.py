@@ -25,8 +25,9 @@ import numpy as np
 from .geometry import invert, make_pose
 
 __all__ = ["DEFAULT_FUSED_HEAD", "DEFAULT_GYRO_PRIOR", "DEFAULT_PRIOR_MAX_STEP",
-           "DEFAULT_PRIOR_ROTATION_GAIN", "DEFAULT_PRIOR_TRANSLATION_GAIN", "camera_rotation",
-           "gyro_camera_rotation", "integrate_gyro", "propagate_pose", "rotation_prior"]
+           "DEFAULT_PRIOR_ROTATION_GAIN", "DEFAULT_PRIOR_TRANSLATION_GAIN",
+           "DEFAULT_PRIOR_VELOCITY", "camera_rotation", "gyro_camera_rotation", "integrate_gyro",
+           "propagate_pose", "rotation_prior"]
 
 
 #: Whether the tracker starts each step from the gyro prior by default (the
@@ -50,6 +51,10 @@ DEFAULT_PRIOR_TRANSLATION_GAIN = 1.0
 #: Largest residual (degrees, mm) per camera period applied from the prior
 #: (``tracking.prior_max_step_deg`` / ``_mm``); None = no limit.
 DEFAULT_PRIOR_MAX_STEP: tuple[float, float] | None = None
+#: Fraction of the object's smoothed camera-frame velocity added to the prior's
+#: position (``tracking.prior_velocity``): a constant-velocity model for the
+#: translation the gyro cannot see. 0 = off.
+DEFAULT_PRIOR_VELOCITY = 0.0
 
 
 def integrate_gyro(stamps_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: int

@@ -62,14 +62,16 @@ from .imu_propagation import (
     DEFAULT_PRIOR_MAX_STEP,
     DEFAULT_PRIOR_ROTATION_GAIN,
     DEFAULT_PRIOR_TRANSLATION_GAIN,
+    DEFAULT_PRIOR_VELOCITY,
     rotation_prior,
 )
 from .meshes import ObjectModel
 from .renderer import Light, Renderer
 
 __all__ = ["CameraRotation", "Predictor", "StepTimings", "Track", "TrackStatus", "Tracker",
-           "TrackerConfig", "clamp_step", "frame_decode_reduction", "prior_gain",
-           "prior_settings"]
+           "TrackerConfig", "VELOCITY_MAX_PERIODS", "VELOCITY_SMOOTHING", "clamp_step",
+           "frame_decode_reduction", "prior_gain", "prior_settings", "smoothed_velocity",
+           "velocity_step"]
 
 #: img_t (B,H,W,3) uint8 RGB, img_r (B,H,W,3) uint8, imu (1,6,K) float32 (the rig's
 #: window, shared by all B objects) or None -> (B, 6) float64 relative poses
@@ -123,6 +125,10 @@ class TrackerConfig:
     prior_max_step: tuple[float, float] | None = (
         None if DEFAULT_PRIOR_MAX_STEP is None else
         (float(np.deg2rad(DEFAULT_PRIOR_MAX_STEP[0])), DEFAULT_PRIOR_MAX_STEP[1] * 1e-3))
+    # Fraction of the object's smoothed camera-frame velocity (from the last
+    # estimates) added to the gyro prior's position (beyond the paper): a
+    # constant-velocity model for translation, which the gyro cannot see. 0 = off.
+    prior_velocity: float = DEFAULT_PRIOR_VELOCITY
     light: Light = field(default_factory=Light)
     # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
     # (camera.decode_reduction); beyond the paper, for speed.
@@ -145,6 +151,15 @@ class Track:
     lost_reason: str = ""
     lost_at_ns: int | None = None  # stamp of the loss, while recovery may bring it back
     recoveries: int = 0
+    # smoothed camera-frame velocity of the object (m/s), from successive estimates
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+#: Weight of the newest frame-to-frame velocity in :attr:`Track.velocity` (EMA).
+VELOCITY_SMOOTHING = 0.5
+#: Longest extrapolation of :attr:`Track.velocity` into a prior (camera periods):
+#: after a gap the object's motion is unknown.
+VELOCITY_MAX_PERIODS = 2.0
 
 
 @dataclass
@@ -235,7 +250,8 @@ class Tracker:
                    camera_rotation: CameraRotation | None) -> np.ndarray:
         """Where the step starts for ``tr`` at ``stamp_ns``: the gyro prior
         (:func:`imu_propagation.rotation_prior`) when ``camera_rotation`` is given,
-        else the previous estimate."""
+        its position moved on by ``config.prior_velocity`` of the track's velocity
+        (:func:`velocity_step`), else the previous estimate."""
         if camera_rotation is None:
             return tr.T_co
         R = camera_rotation(tr.stamp_ns, int(stamp_ns))
@@ -244,7 +260,11 @@ class Tracker:
         R = np.asarray(R, np.float64)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)):
             return tr.T_co
-        return rotation_prior(tr.T_co, R)
+        T = rotation_prior(tr.T_co, R)
+        if self.config.prior_velocity > 0 and tr.status is TrackStatus.TRACKING:
+            dt = min((int(stamp_ns) - tr.stamp_ns) * 1e-9, VELOCITY_MAX_PERIODS * self.period_s)
+            T[:3, 3] += velocity_step(tr.velocity, dt, self.config.prior_velocity)
+        return T
 
     def crops(self, image: np.ndarray, tracks: Iterable[Track], image_scale: float = 1.0,
               poses: Iterable[np.ndarray] | None = None, lose_uncroppable: bool = True,
@@ -360,8 +380,12 @@ class Tracker:
         if not np.all(np.isfinite(delta)):
             self._lose(tr, "network produced a non-finite pose")
             return
-        periods = max(1.0, (int(stamp_ns) - tr.stamp_ns) * 1e-9 / self.period_s)
-        tr.T_co = apply_relative(tr.T_co if start is None else start, delta)
+        dt = (int(stamp_ns) - tr.stamp_ns) * 1e-9
+        periods = max(1.0, dt / self.period_s)
+        T_new = apply_relative(tr.T_co if start is None else start, delta)
+        tr.velocity = smoothed_velocity(tr.velocity, tr.T_co[:3, 3], T_new[:3, 3], dt,
+                                        VELOCITY_SMOOTHING)
+        tr.T_co = T_new
         tr.stamp_ns = int(stamp_ns)
         tr.frames += 1
         tr.last_delta = delta
@@ -390,8 +414,25 @@ class Tracker:
         tr.confidence = 0.0
         tr.lost_reason = reason
         tr.lost_at_ns = None if recover_from_ns is None else int(recover_from_ns)
+        tr.velocity = np.zeros(3)
         if recover_from_ns is not None:
             tr.deltas.clear()
+
+
+def smoothed_velocity(velocity: np.ndarray, p_old: np.ndarray, p_new: np.ndarray, dt: float,
+                      alpha: float) -> np.ndarray:
+    """The exponential moving average of a position's velocity (units / s): weight
+    ``alpha`` for the newest ``(p_new - p_old) / dt``; unchanged when ``dt <= 0``."""
+    if dt <= 0:
+        return np.asarray(velocity, np.float64)
+    v = (np.asarray(p_new, np.float64) - np.asarray(p_old, np.float64)) / dt
+    return alpha * v + (1.0 - alpha) * np.asarray(velocity, np.float64)
+
+
+def velocity_step(velocity: np.ndarray, dt: float, gain: float) -> np.ndarray:
+    """The constant-velocity displacement ``gain * velocity * dt`` (m; ``dt`` s,
+    none for ``dt <= 0``)."""
+    return float(gain) * max(float(dt), 0.0) * np.asarray(velocity, np.float64)
 
 
 def prior_gain(delta: np.ndarray, translation_gain: float, rotation_gain: float
@@ -407,14 +448,16 @@ def prior_gain(delta: np.ndarray, translation_gain: float, rotation_gain: float
 
 
 def prior_settings(rotation_gain: float, translation_gain: float, max_step_deg: float,
-                   max_step_mm: float) -> dict:
+                   max_step_mm: float, velocity: float = DEFAULT_PRIOR_VELOCITY) -> dict:
     """:class:`TrackerConfig` keyword arguments of the prior's filter from the units
     a user writes (the service's ``tracking.prior_*``, ``vipose-eval --prior-*``):
-    gains as fractions, the step limit in degrees and mm (0 or less = no limit)."""
+    gains as fractions, the step limit in degrees and mm (0 or less = no limit),
+    the velocity fraction."""
     limit = None if max_step_deg <= 0 or max_step_mm <= 0 else \
         (float(np.deg2rad(max_step_deg)), float(max_step_mm) * 1e-3)
     return {"prior_rotation_gain": float(rotation_gain),
-            "prior_translation_gain": float(translation_gain), "prior_max_step": limit}
+            "prior_translation_gain": float(translation_gain), "prior_max_step": limit,
+            "prior_velocity": float(velocity)}
 
 
 def clamp_step(delta: np.ndarray, max_rotation: float, max_translation: float) -> np.ndarray:

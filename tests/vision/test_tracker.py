@@ -16,6 +16,8 @@ from vipose.service.vision.tracker import (
     clamp_step,
     prior_gain,
     prior_settings,
+    smoothed_velocity,
+    velocity_step,
 )
 
 pytestmark = pytest.mark.render
@@ -165,3 +167,40 @@ def test_prior_settings_from_user_units():
     assert got["prior_max_step"] == pytest.approx((np.deg2rad(2.0), 0.005))
     assert prior_settings(1.0, 1.0, 0.0, 5.0)["prior_max_step"] is None  # 0 = no limit
     TrackerConfig(**got)  # the keywords are the config's
+
+
+def test_smoothed_velocity_and_step_by_hand():
+    v = smoothed_velocity(np.zeros(3), [0.0, 0.0, 0.5], [0.004, 0.0, 0.5], 0.04, 0.5)
+    np.testing.assert_allclose(v, [0.05, 0.0, 0.0])  # half of 4 mm / 40 ms
+    v = smoothed_velocity(v, [0.004, 0.0, 0.5], [0.008, 0.0, 0.5], 0.04, 0.5)
+    np.testing.assert_allclose(v, [0.075, 0.0, 0.0])
+    np.testing.assert_array_equal(smoothed_velocity(v, [0, 0, 0], [1, 1, 1], 0.0, 0.5), v)
+    np.testing.assert_allclose(velocity_step([0.1, 0.0, -0.2], 0.04, 0.5), [0.002, 0, -0.004])
+    np.testing.assert_array_equal(velocity_step([0.1, 0.0, 0.0], -1.0, 1.0), np.zeros(3))
+
+
+def test_the_prior_carries_the_velocity_of_the_estimates(renderer):
+    """With ``prior_velocity`` the gyro prior's position moves on by that fraction
+    of the smoothed velocity of the previous estimates; off (0) it stays put; a
+    loss forgets the velocity."""
+    step = np.array([0.004, 0.0, 0.0, 0.0, 0.0, 0.0])  # the network moves it 4 mm a frame
+
+    def predict(img_t, img_r, imu):
+        return np.tile(step, (len(img_t), 1))
+
+    T = make_pose(np.eye(3), [0.0, 0.0, 0.6])
+    img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    R = np.eye(3)
+    trk = Tracker(predict, renderer, INTR, TrackerConfig(prior_velocity=0.5))
+    tr = trk.init("box", builtin_model("sugar_box"), T, 0)
+    np.testing.assert_allclose(trk.start_pose(tr, PERIOD, lambda t0, t1: R), T)  # no motion yet
+    trk.step(img, PERIOD, camera_rotation=lambda t0, t1: R)
+    np.testing.assert_allclose(tr.velocity, [0.05, 0.0, 0.0])  # EMA of 0.1 m/s from rest
+    start = trk.start_pose(tr, 2 * PERIOD, lambda t0, t1: R)
+    np.testing.assert_allclose(start[:3, 3] - tr.T_co[:3, 3], [0.001, 0, 0])  # 0.5 * 0.05 * 0.04
+    off = Tracker(predict, renderer, INTR, TrackerConfig())
+    tr_off = off.init("box", builtin_model("sugar_box"), T, 0)
+    off.step(img, PERIOD, camera_rotation=lambda t0, t1: R)
+    np.testing.assert_allclose(off.start_pose(tr_off, 2 * PERIOD, lambda t0, t1: R), tr_off.T_co)
+    trk._lose(tr, "test")
+    np.testing.assert_array_equal(tr.velocity, np.zeros(3))
