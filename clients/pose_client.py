@@ -567,12 +567,15 @@ class PoseClient:
         deadline = time.monotonic() + timeout
         out: dict[str, ServiceStats] = {}
         # A querier never reports a match for a wildcard under ``@service``, so the
-        # query (read-only, safe to repeat) is sent again until someone answers.
+        # query (read-only, safe to repeat) is sent again until someone answers, each
+        # time waiting twice as long (a busy service may take over 0.5 s to answer).
+        wait = 0.5
         while not out:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 raise NoServiceError(key, timeout)
-            for reply in self.session.get(key, timeout=min(remaining, 0.5)):
+            attempt, wait = min(remaining, wait), wait * 2
+            for reply in self.session.get(key, timeout=attempt):
                 msg = _decode_reply(reply, key, ServiceStats)
                 assert isinstance(msg, ServiceStats)
                 out[msg.instance] = msg

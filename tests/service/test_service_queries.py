@@ -250,7 +250,8 @@ def test_vipose_pose_stats_prints_counters_and_latencies(tmp_path, still_model, 
         assert ok and rep.ok, rep
         wait_for(lambda: svc.stats.counters().get("frames_processed", 0) >= 3, 10, "frames")
         out = tmp_path / "stats.json"
-        assert pose_main(["stats", "--json", str(out), "--connect", ep]) == 0
+        # --timeout 20: the answer, not its speed (a loaded host's service is slow)
+        assert pose_main(["stats", "--json", str(out), "--timeout", "20", "--connect", ep]) == 0
         [st] = json.loads(out.read_text())
         assert st["instance"] == svc.instance and st["counters"]["frames_processed"] >= 3
         assert st["latencies"] and all(v >= 0 for d in st["latencies"].values()
@@ -258,6 +259,6 @@ def test_vipose_pose_stats_prints_counters_and_latencies(tmp_path, still_model, 
         text = capsys.readouterr().out
         assert f"service {svc.instance}" in text and "frames_processed" in text
         assert "latencies (ms):" in text
-        assert pose_main(["stats", svc.instance, "--connect", ep]) == 0
+        assert pose_main(["stats", svc.instance, "--timeout", "20", "--connect", ep]) == 0
         # an instance nobody runs: exit 3, "no service answered"
         assert pose_main(["stats", "nobody", "--timeout", "0.5", "--connect", ep]) == 3
