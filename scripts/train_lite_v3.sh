@@ -41,4 +41,4 @@ done
   --prior --recorded-perturb tracking --min-visible 0 --stage1-recorded-fraction 0.5 \
   --perturb tracking --occluder-prob 0.5 --stage2-epochs 0 --stage1-epochs 6 \
   --stage1-minutes 45 --epoch-samples 5000 --batch 32 --optimizer adam --lr-scale 0.2 \
-  --threads 1 --workers 1 --val-pairs 256 --val-every 300 --json "$OUT/lite_v3.train.json" --quiet
+  --threads 1 --workers 1 --val-pairs 256 --val-every 300 --fp16 --json "$OUT/lite_v3.train.json" --quiet

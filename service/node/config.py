@@ -854,7 +854,7 @@ prior_rotation_gain = 0.25 # fraction of the network's residual rotation applied
 prior_translation_gain = 1.0  # the same for translation (1 = the network alone)
 prior_max_step_deg = 0.0   # longest residual rotation per frame from the prior (0 = no limit)
 prior_max_step_mm = 0.0    # longest residual translation per frame from the prior (0 = no limit)
-prior_velocity = 0.0       # share of the object's camera-frame velocity in the prior (0 = off)
+prior_velocity = 0.5       # share of the object's camera-frame velocity in the prior (0 = off)
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

@@ -54,7 +54,7 @@ DEFAULT_PRIOR_MAX_STEP: tuple[float, float] | None = None
 #: Fraction of the object's smoothed camera-frame velocity added to the prior's
 #: position (``tracking.prior_velocity``): a constant-velocity model for the
 #: translation the gyro cannot see. 0 = off.
-DEFAULT_PRIOR_VELOCITY = 0.0
+DEFAULT_PRIOR_VELOCITY = 0.5
 
 
 def integrate_gyro(stamps_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: int

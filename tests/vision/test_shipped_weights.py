@@ -16,7 +16,7 @@ WEIGHTS = Path(__file__).resolve().parents[2] / "service" / "weights"
 
 @pytest.mark.parametrize("name, trained_on", [
     ("lite.pt", "generic:cracker_box,sugar_box,tomato_soup_can,mustard_bottle,large_clamp,"
-                "procedural:0-299"),
+                "procedural:0-399"),
     ("generic_procedural.pt", "generic:procedural:0-63"),
 ])
 def test_shipped_checkpoint(name: str, trained_on: str) -> None:

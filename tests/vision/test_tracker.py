@@ -198,7 +198,7 @@ def test_the_prior_carries_the_velocity_of_the_estimates(renderer):
     np.testing.assert_allclose(tr.velocity, [0.05, 0.0, 0.0])  # EMA of 0.1 m/s from rest
     start = trk.start_pose(tr, 2 * PERIOD, lambda t0, t1: R)
     np.testing.assert_allclose(start[:3, 3] - tr.T_co[:3, 3], [0.001, 0, 0])  # 0.5 * 0.05 * 0.04
-    off = Tracker(predict, renderer, INTR, TrackerConfig())
+    off = Tracker(predict, renderer, INTR, TrackerConfig(prior_velocity=0.0))
     tr_off = off.init("box", builtin_model("sugar_box"), T, 0)
     off.step(img, PERIOD, camera_rotation=lambda t0, t1: R)
     np.testing.assert_allclose(off.start_pose(tr_off, 2 * PERIOD, lambda t0, t1: R), tr_off.T_co)
