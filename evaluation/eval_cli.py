@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of the object's smoothed camera-frame velocity added to the "
                    "gyro prior's position, as the service's tracking.prior_velocity "
                    f"(default: the service's, {DEFAULT_PRIOR_VELOCITY:g}; 0 = off)")
+    p.add_argument("--loss-min-frames", type=int, default=1, metavar="N",
+                   help="frames the loss criterion's window must hold before it may declare "
+                   "a loss, as the service's tracking.loss_min_frames (default 1: the paper)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     add_json_option(p, "every figure")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
@@ -191,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     with Renderer() as renderer:
         config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode,
                                iterations=args.iterations, recover_s=args.recover_s,
+                               loss_min_frames=args.loss_min_frames,
                                **prior_settings(*args.prior_gain, *(args.prior_max_step
                                                                     or (0.0, 0.0)),
                                                 velocity=args.prior_velocity))

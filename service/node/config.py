@@ -277,6 +277,9 @@ class TrackingConfig:
             velocity (from its last estimates) added to the prior's position: a
             constant-velocity model for the translation the gyro cannot see.
             0 = off.
+        loss_min_frames: frames the loss criterion's window must hold before it
+            may declare a loss (1 = the paper's: right after an init the first
+            residuals alone judge it).
         revalidate_frames: after a gap of more than ``stale_after_s`` between a
             track's last pose and a frame, the object reports ``stale`` until the
             loss criterion has passed this many frames.
@@ -294,6 +297,7 @@ class TrackingConfig:
     reduced_decode: bool = True
     max_frame_lead_s: float = 0.5
     revalidate_frames: int = 10
+    loss_min_frames: int = 1
     gyro_prior: bool = DEFAULT_GYRO_PRIOR
     recover_s: float = 1.0
     iterations: int = 1
@@ -589,7 +593,7 @@ def _validate(cfg: ServiceConfig) -> None:
     tr = cfg.tracking
     _positive("tracking", tr, ("imu_window", "imu_rate_hz", "imu_capacity_s", "imu_max_gap_s",
                                "face_budget", "stale_after_s", "rig_idle_s", "clock_reset_s",
-                               "frame_queue", "max_frame_lead_s", "iterations"))
+                               "frame_queue", "max_frame_lead_s", "iterations", "loss_min_frames"))
     _positive("tracking", tr, ("revalidate_frames", "recover_s", "prior_max_step_deg",
                                "prior_max_step_mm"), allow_zero=True)
     for name in ("prior_rotation_gain", "prior_translation_gain"):
@@ -847,6 +851,7 @@ frame_queue = 2            # frames waiting per rig (1 = latest-frame-wins); ful
 reduced_decode = true      # JPEG at 1/2 or 1/4 size when every crop window allows
 max_frame_lead_s = 0.5     # a frame this far ahead of the rig's clock is dropped ("ahead")
 revalidate_frames = 10     # after a gap: "stale" until the loss criterion passed this many
+loss_min_frames = 1        # frames in the loss window before a loss may be declared (1 = paper)
 gyro_prior = true          # start each step from the gyro-rotated previous pose (IMU rigs)
 recover_s = 1.0            # a lost object is still tracked this long and may come back by itself
 iterations = 1             # network passes per frame (2+: render again at the estimate, correct)

@@ -364,6 +364,7 @@ class RigWorker(threading.Thread):
             tracker = Tracker(net.predict, self._renderer, intr,
                               TrackerConfig(net_hw=net.net_hw,
                                             recover_s=trk.recover_s,
+                                            loss_min_frames=trk.loss_min_frames,
                                             iterations=trk.iterations,
                                             **prior_settings(
                                                 trk.prior_rotation_gain,

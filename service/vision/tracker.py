@@ -99,6 +99,10 @@ class TrackerConfig:
     net_hw: tuple[int, int] = (120, 160)  # network input (height, width), pixels
     lam: float = PAPER_LAMBDA
     loss_window: int = 10  # frames
+    # Frames in the window before the criterion may declare a loss (beyond the
+    # paper, whose criterion judges whatever the window holds: 1). Right after an
+    # init the first residuals alone would judge it.
+    loss_min_frames: int = 1
     # Camera period (s) assumed until the tracker has seen frame intervals; then the
     # median of the recent intervals between stepped frames is used. A prediction
     # spanning several periods (skipped frames) is divided by the periods it spans.
@@ -400,7 +404,7 @@ class Tracker:
                 tr.confidence = float(np.clip(1.0 - ratio, 0.0, 1.0))
             return
         tr.confidence = float(np.clip(1.0 - ratio, 0.0, 1.0))
-        if ratio > 1.0:
+        if ratio > 1.0 and len(tr.deltas) >= cfg.loss_min_frames:
             self._lose(tr, f"mean motion over {len(tr.deltas)} frames "
                            f"{np.degrees(rot):.1f} deg / {trans * 100:.1f} cm exceeds "
                            f"{np.degrees(cfg.rot_limit):.0f} deg / {cfg.trans_limit * 100:.0f} cm",

@@ -63,6 +63,7 @@ def test_config_file_paths_are_relative_to_the_file(tmp_path):
     ("[tracking]\nprior_translation_gain = 1.5", "tracking.prior_translation_gain"),
     ("[tracking]\nprior_max_step_mm = -1.0", "tracking.prior_max_step_mm"),
     ("[tracking]\nprior_velocity = 1.5", "tracking.prior_velocity"),
+    ("[tracking]\nloss_min_frames = 0", "tracking.loss_min_frames"),
     ("[threads]\ntorch = true", "threads.torch"),
     ('[zenoh]\nmode = "mesh"', "zenoh.mode"),
     ("[models]\nnamed = { 'a/b' = 'x.pt' }", "models.named"),

@@ -204,3 +204,17 @@ def test_the_prior_carries_the_velocity_of_the_estimates(renderer):
     np.testing.assert_allclose(off.start_pose(tr_off, 2 * PERIOD, lambda t0, t1: R), tr_off.T_co)
     trk._lose(tr, "test")
     np.testing.assert_array_equal(tr.velocity, np.zeros(3))
+
+
+def test_loss_min_frames_waits_for_a_fuller_window(renderer):
+    """The paper's criterion judges whatever the window holds (one wild first
+    residual declares a loss); with ``loss_min_frames`` it waits for that many."""
+    paper = Tracker(Scripted({0}), renderer, INTR, TrackerConfig(recover_s=0.0))
+    paper.init("box", builtin_model("sugar_box"), make_pose(np.eye(3), [0.0, 0.0, 0.6]), 0)
+    assert _run(paper, 1) == [TrackStatus.LOST]
+    patient = Tracker(Scripted({0}), renderer, INTR,
+                      TrackerConfig(recover_s=0.0, loss_min_frames=3))
+    patient.init("box", builtin_model("sugar_box"), make_pose(np.eye(3), [0.0, 0.0, 0.6]), 0)
+    # 5 cm then nothing: the mean over 3 frames is 1.7 cm, still over 1 cm at the 3rd
+    assert _run(patient, 4) == [TrackStatus.TRACKING, TrackStatus.TRACKING,
+                                TrackStatus.LOST, TrackStatus.LOST]
