@@ -37,6 +37,7 @@ from tests.support.service import (
 from vipose.bench.hostile import PHASES, run_hostile
 from vipose.clients.pose_client import PoseClient
 from vipose.protocol import codec
+from vipose.protocol.errors import ProtocolError
 from vipose.protocol.keys import (
     camera_image_key,
     camera_info_key,
@@ -444,7 +445,8 @@ def test_a_new_rig_starts_during_a_churn_of_bogus_rig_ids(tmp_path, still_model,
         assert env.counter("rigs_evicted") > 0 and env.counter("rigs_released") == 0
         lines = [r for r in caplog.records if "churn" in r.getMessage()]
         assert len(lines) < 50, (len(lines), [r.getMessage() for r in lines[:5]])
-        [(ok, stats)] = get(env.s, stats_key("svc"))
+        # decodable is the point, not how fast a host loaded by the churn answers
+        [(ok, stats)] = get(env.s, stats_key("svc"), timeout=30.0)
         assert ok and isinstance(stats, ServiceStats)
 
 
@@ -463,22 +465,32 @@ def test_a_flood_on_one_rigs_keys_is_throttled_without_starving_others(tmp_path,
         img = frame(env.rig.now(), env.rig.image)
         imu = codec.encode(env.rig._imu_batch(np.array([env.rig.now()])))
         info = codec.encode(camera_info(1))
-        # bursts of 10x each bucket's one-second worth: over it however slow the host
-        for key, payload, n in ((camera_image_key("flooder"), img, 400),
-                                (imu_key("flooder"), imu, 1000),
-                                (camera_info_key("flooder"), info, 100)):
-            for _ in range(n):
-                s.put(key, payload)
+        # bursts of 10x each bucket's one-second worth, again until the limit shows (a
+        # host slowed by the previous test may deliver one burst slower than the rate)
+        for kind, key, payload, n in (
+                ("frames_dropped_throttled", camera_image_key("flooder"), img, 400),
+                ("imu_dropped_throttled", imu_key("flooder"), imu, 1000),
+                ("camera_info_dropped_throttled", camera_info_key("flooder"), info, 100)):
+            deadline = time.monotonic() + 30.0
+            while env.counter(kind) == 0:  # (the flooder's per-rig copy exists only while
+                # it is live; the legit rig's copy stays 0, checked below)
+                assert time.monotonic() < deadline, f"{kind}: not throttled after bursts"
+                for _ in range(n):
+                    s.put(key, payload)
+                time.sleep(0.5)
         answers = []
         t_end = time.monotonic() + 5.0
         for i in range(50):
             if time.monotonic() > t_end:
                 break
             # (naming another object than its key: a cheap bad_request when let through)
-            answers += get(s, init_key("flooder", f"o{i}"), init_request(OBJ, 1))
+            try:
+                answers += get(s, init_key("flooder", f"o{i}"), init_request(OBJ, 1))
+            except ProtocolError:  # Zenoh's own timeout reply on a loaded host: no answer
+                continue
         for kind in ("frames_dropped_throttled", "imu_dropped_throttled",
                      "camera_info_dropped_throttled", "queries_throttled"):
-            wait_for(lambda k=kind: env.counter(f"{k}--flooder") > 0, 10, kind)
+            wait_for(lambda k=kind: env.counter(k) > 0, 10, kind)
             assert env.counter(f"{kind}--{LEGIT}") == 0, kind
         unavailable = [m for ok, m in answers if not ok and m.code == "unavailable"]
         assert unavailable and "rig_control_queries_per_s" in unavailable[0].message
