@@ -25,6 +25,7 @@ from vipose.service.vision.imu_propagation import (
 )
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
+from vipose.service.vision.tracker import DEFAULT_LOSS_MIN_FRAMES
 
 log = logging.getLogger("vipose.eval")
 
@@ -54,7 +55,8 @@ def build_parser() -> argparse.ArgumentParser:
         "and, on the same frames, the baselines, under two protocols: tracking (never reset, "
         "what a user without ground truth gets) and paper (re-initialised from ground truth "
         "by the paper's loss criterion, re-inits counted). Methods: vipose (the service's "
-        "default: fused head from the gyro prior; visual head on recordings without IMU), "
+        "default: the visual head from the gyro prior; without the prior on recordings "
+        "without IMU), "
         "fused (the paper's VIPose, no prior), fused+prior, visual+prior, visual (no IMU), "
         "prior (gyro prior alone), imu (rotation about the camera), constant.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -102,9 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of the object's smoothed camera-frame velocity added to the "
                    "gyro prior's position, as the service's tracking.prior_velocity "
                    f"(default: the service's, {DEFAULT_PRIOR_VELOCITY:g}; 0 = off)")
-    p.add_argument("--loss-min-frames", type=int, default=1, metavar="N",
+    p.add_argument("--loss-min-frames", type=int, default=DEFAULT_LOSS_MIN_FRAMES, metavar="N",
                    help="frames the loss criterion's window must hold before it may declare "
-                   "a loss, as the service's tracking.loss_min_frames (default 1: the paper)")
+                   "a loss, as the service's tracking.loss_min_frames (default: the service's, "
+                   f"{DEFAULT_LOSS_MIN_FRAMES}; 1 = the paper)")
     p.add_argument("--max-frames", type=int, default=None, help="only the first N frames")
     add_json_option(p, "every figure")
     p.add_argument("--plots", metavar="DIR", help="write accuracy curves + a contact sheet")
@@ -124,6 +127,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--iterations must be at least 1 and --recover-s not negative")
     if not all(0.0 < g <= 1.0 for g in args.prior_gain):
         parser.error("--prior-gain values must be in (0, 1]")
+    if args.loss_min_frames < 1:
+        parser.error("--loss-min-frames must be at least 1")
     if not 0.0 <= args.prior_velocity <= 1.0:
         parser.error("--prior-velocity must be in [0, 1]")
     if args.prior_max_step is not None and not all(x > 0 for x in args.prior_max_step):
@@ -215,7 +220,8 @@ def main(argv: list[str] | None = None) -> int:
            "tracker": {"iterations": config.iterations, "recover_s": config.recover_s,
                        "prior_gain": list(args.prior_gain),
                        "prior_max_step": args.prior_max_step,
-                       "prior_velocity": args.prior_velocity},
+                       "prior_velocity": args.prior_velocity,
+                       "loss_min_frames": args.loss_min_frames},
            "wall_s": round(time.perf_counter() - t0, 2), "protocols": summaries}
     for protocol in protocols:
         print(format_table(summaries[protocol], protocol))

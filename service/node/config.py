@@ -297,6 +297,8 @@ class TrackingConfig:
     reduced_decode: bool = True
     max_frame_lead_s: float = 0.5
     revalidate_frames: int = 10
+    # tracker.DEFAULT_LOSS_MIN_FRAMES (a test checks; importing the tracker here would
+    # pull in the renderer)
     loss_min_frames: int = 1
     gyro_prior: bool = DEFAULT_GYRO_PRIOR
     recover_s: float = 1.0

@@ -206,23 +206,22 @@ class Registry:
 
     def tracked(self, rig: str) -> bool:
         """Live with objects registered, or configured by name."""
-        if rig in self.config.rigs:
-            return True
-        state = self.get(rig)
-        if state is None:
-            return False
-        with state.lock:
-            return bool(state.objects)
+        return self._configured_or(rig, lambda st: bool(st.objects))
 
     def known(self, rig: str) -> bool:
         """Heard from, restored, or configured by name (see the module docstring)."""
+        return self._configured_or(rig, lambda st: st.heard or bool(st.objects))
+
+    def _configured_or(self, rig: str, test: Callable[[RigState], bool]) -> bool:
+        """True for a rig configured by name, else ``test`` of its state under its lock
+        (False when it holds no slot)."""
         if rig in self.config.rigs:
             return True
         state = self.get(rig)
         if state is None:
             return False
         with state.lock:
-            return state.heard or bool(state.objects)
+            return test(state)
 
     def n_objects(self) -> int:
         """Objects registered over every rig."""

@@ -68,10 +68,10 @@ from .imu_propagation import (
 from .meshes import ObjectModel
 from .renderer import Light, Renderer
 
-__all__ = ["CameraRotation", "Predictor", "StepTimings", "Track", "TrackStatus", "Tracker",
-           "TrackerConfig", "VELOCITY_MAX_PERIODS", "VELOCITY_SMOOTHING", "clamp_step",
-           "frame_decode_reduction", "prior_gain", "prior_settings", "smoothed_velocity",
-           "velocity_step"]
+__all__ = ["DEFAULT_LOSS_MIN_FRAMES", "VELOCITY_MAX_PERIODS", "VELOCITY_SMOOTHING",
+           "CameraRotation", "Predictor", "StepTimings", "Track", "TrackStatus", "Tracker",
+           "TrackerConfig", "clamp_step", "frame_decode_reduction", "prior_gain",
+           "prior_settings", "smoothed_velocity", "velocity_step"]
 
 #: img_t (B,H,W,3) uint8 RGB, img_r (B,H,W,3) uint8, imu (1,6,K) float32 (the rig's
 #: window, shared by all B objects) or None -> (B, 6) float64 relative poses
@@ -92,6 +92,12 @@ class TrackStatus(str, Enum):
     LOST = "lost"
 
 
+#: Frames the loss window must hold before a loss may be declared (the
+#: tracker's ``loss_min_frames``, the service's ``tracking.loss_min_frames``).
+#: 1 = the paper's criterion, which judges whatever the window holds.
+DEFAULT_LOSS_MIN_FRAMES = 1
+
+
 @dataclass(frozen=True)
 class TrackerConfig:
     """Tracking parameters (the paper's unless noted)."""
@@ -102,7 +108,7 @@ class TrackerConfig:
     # Frames in the window before the criterion may declare a loss (beyond the
     # paper, whose criterion judges whatever the window holds: 1). Right after an
     # init the first residuals alone would judge it.
-    loss_min_frames: int = 1
+    loss_min_frames: int = DEFAULT_LOSS_MIN_FRAMES
     # Camera period (s) assumed until the tracker has seen frame intervals; then the
     # median of the recent intervals between stepped frames is used. A prediction
     # spanning several periods (skipped frames) is divided by the periods it spans.

@@ -456,8 +456,11 @@ def test_a_flood_on_one_rigs_keys_is_throttled_without_starving_others(tmp_path,
     dropped and counted per rig (throttled inits answered unavailable), the legit
     rig's messages (under the same per-rig rates) are never throttled and it keeps
     tracking."""
+    # the shared budget of ids without a slot low too: should the flooder lose its slot,
+    # its messages are judged by that one
     limits = LimitsConfig(max_rigs=8, rig_frames_per_s=40, rig_imu_batches_per_s=100,
-                          rig_camera_infos_per_s=10, rig_control_queries_per_s=5)
+                          rig_camera_infos_per_s=10, rig_control_queries_per_s=5,
+                          unknown_rig_messages_per_s=10)
     with legit_env(tmp_path, still_model, limits) as env, client(env.svc_endpoint) as s:
         s.put(camera_info_key("flooder"), codec.encode(camera_info(1)))
         wait_for(lambda: env.svc.registry.known("flooder"), 5, "the flooder heard")

@@ -234,6 +234,19 @@ def test_stats_percentiles_and_rig_counters():
     assert snap.latencies["fps"]["r1"] == pytest.approx(10.0, rel=0.01)
 
 
+def test_tracking_defaults_are_the_trackers():
+    """The service's tracking defaults are the tracker's (what vipose-eval runs)."""
+    from vipose.service.node.config import TrackingConfig
+    from vipose.service.vision.tracker import TrackerConfig, prior_settings
+
+    svc, trk = TrackingConfig(), TrackerConfig()
+    assert (svc.recover_s, svc.iterations, svc.loss_min_frames) == \
+        (trk.recover_s, trk.iterations, trk.loss_min_frames)
+    assert TrackerConfig(**prior_settings(svc.prior_rotation_gain, svc.prior_translation_gain,
+                                          svc.prior_max_step_deg, svc.prior_max_step_mm,
+                                          svc.prior_velocity)) == trk
+
+
 def test_default_config_is_valid():
     cfg = ServiceConfig()
     assert cfg.all_rigs and cfg.owns_object("anything") and cfg.state_path is not None
