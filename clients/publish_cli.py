@@ -269,7 +269,8 @@ def _run_ros2(args: argparse.Namespace) -> int:
     with pub:
         try:
             relay = Ros2SensorRelay(pub, topics, encoding="jpeg" if args.encoding == "jpeg"
-                                    else "raw", T_cam_imu=extr)
+                                    else "raw", T_cam_imu=extr,
+                                    max_frames=args.max_frames)
         except (ValueError, MissingDependency) as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return EXIT_USAGE if isinstance(exc, ValueError) else EXIT_FAILURE
@@ -278,9 +279,9 @@ def _run_ros2(args: argparse.Namespace) -> int:
                   file=sys.stderr, flush=True)
         t0 = time.monotonic()
         try:
-            while not (args.max_frames and relay.frames >= args.max_frames) and not (
+            while not relay.done.wait(0.05) and not (
                     args.duration and time.monotonic() - t0 >= args.duration):
-                time.sleep(0.05)
+                pass
         except KeyboardInterrupt:
             code = EXIT_INTERRUPTED
         relay.close()

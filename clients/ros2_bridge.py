@@ -145,18 +145,25 @@ class Ros2SensorRelay:
         encoding: raw Image frames as ``jpeg`` or ``raw`` (CompressedImage passes through).
         imu_batch: IMU samples per ImuBatch.
         T_cam_imu: 4x4 IMU -> camera extrinsics for the CameraInfo, or None.
+        max_frames: relay this many frames, then none (``done`` is set); None: no limit.
+            Checked under the relay's lock, so a frame arriving while the caller
+            reacts to ``done`` is not relayed.
     """
 
     def __init__(self, pub: SensorPublisher, topics: Mapping[str, str], *,
                  encoding: str = "jpeg", imu_batch: int = 4,
-                 T_cam_imu: np.ndarray | None = None) -> None:
+                 T_cam_imu: np.ndarray | None = None, max_frames: int | None = None) -> None:
         unknown = sorted(set(topics) - set(SENSOR_TYPES))
         if unknown or not topics:
             raise ValueError(f"topics: kinds must be among {sorted(SENSOR_TYPES)}, got "
                              f"{sorted(topics)}")
         if imu_batch < 1:
             raise ValueError(f"imu_batch: expected >= 1, got {imu_batch}")
+        if max_frames is not None and max_frames < 1:
+            raise ValueError(f"max_frames: expected >= 1 or None, got {max_frames}")
         self.pub = pub
+        self.max_frames = max_frames
+        self.done = threading.Event()
         self.encoding = encoding
         self.imu_batch = int(imu_batch)
         self.T_cam_imu = T_cam_imu
@@ -200,11 +207,15 @@ class Ros2SensorRelay:
             if not _same_calibration(self.pub.camera_info, info):
                 self.pub.publish_camera_info(info)
         else:
+            if self.done.is_set():
+                return
             self._flush_imu()
             frame = image_from_ros(ros, now, encoding=self.encoding,
                                    jpeg_quality=self.pub.jpeg_quality)
             self.pub.put_frame(dataclasses.replace(frame, frame_id=self.pub.camera_frame_id))
             self.frames += 1
+            if self.max_frames is not None and self.frames >= self.max_frames:
+                self.done.set()
 
     def _flush_imu(self) -> None:
         if not self._pending:

@@ -83,14 +83,14 @@ class Env:
 
 
 @contextlib.contextmanager
-def legit_env(tmp: Path, still_model: Path, limits: LimitsConfig | None = None
-              ) -> Iterator[Env]:
+def legit_env(tmp: Path, still_model: Path, limits: LimitsConfig | None = None,
+              imu_batch: int = 4) -> Iterator[Env]:
     """A service with rig ``legit`` tracking ``OBJ`` (``limits``: default max_rigs 8,
-    rig_release_s 1 s)."""
+    rig_release_s 1 s; IMU at 200 Hz in batches of ``imu_batch``)."""
     cfg = service_config(tmp, still_model,
                          limits=limits or LimitsConfig(max_rigs=8, rig_release_s=1.0))
     with running(cfg) as (svc, ep), client(ep) as s, \
-            FakeRig(s, LEGIT, fps=20, encoding="jpeg") as rig:
+            FakeRig(s, LEGIT, fps=20, encoding="jpeg", imu_batch=imu_batch) as rig:
         poses = Collector()
         s.declare_subscriber(f"vipose/{LEGIT}/objects/*/pose", poses)
         wait_for(lambda: svc.registry.known(LEGIT), 5, "the legit rig heard")
@@ -457,11 +457,15 @@ def test_a_flood_on_one_rigs_keys_is_throttled_without_starving_others(tmp_path,
     rig's messages (under the same per-rig rates) are never throttled and it keeps
     tracking."""
     # the shared budget of ids without a slot low too: should the flooder lose its slot,
-    # its messages are judged by that one
-    limits = LimitsConfig(max_rigs=8, rig_frames_per_s=40, rig_imu_batches_per_s=100,
+    # its messages are judged by that one. Each rate is twice the legit rig's (20 frames,
+    # 20 IMU batches of 10 samples, 1 camera info a second) and well under what a loaded
+    # host's callbacks take in (about 100 IMU batches a second measured on a loaded CI
+    # host, where a limit of 100 was not reached in 30 s of bursts)
+    limits = LimitsConfig(max_rigs=8, rig_frames_per_s=40, rig_imu_batches_per_s=40,
                           rig_camera_infos_per_s=10, rig_control_queries_per_s=5,
                           unknown_rig_messages_per_s=10)
-    with legit_env(tmp_path, still_model, limits) as env, client(env.svc_endpoint) as s:
+    with legit_env(tmp_path, still_model, limits, imu_batch=10) as env, \
+            client(env.svc_endpoint) as s:
         s.put(camera_info_key("flooder"), codec.encode(camera_info(1)))
         wait_for(lambda: env.svc.registry.known("flooder"), 5, "the flooder heard")
         n = env.processed()

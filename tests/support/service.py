@@ -207,7 +207,8 @@ class Collector:
 
 class FakeRig:
     """A live rig on its own thread: camera info once (and again every second), IMU
-    at 200 Hz in batches of 4 (still, rotating about the camera's y axis at ``yaw_rate``),
+    at 200 Hz in batches of ``imu_batch`` (default 4; still, rotating about the camera's
+    y axis at ``yaw_rate``),
     raw rgb8 frames of a fixed random texture at ``fps`` (``encoding="jpeg"``: the
     same texture as a JPEG). Stamps: the monotonic clock in ns (sensor clock).
     ``send_frames`` / ``send_imu`` = False pause a stream. ``token``: the rig token,
@@ -215,8 +216,10 @@ class FakeRig:
 
     def __init__(self, session: zenoh.Session, rig: str = "rig0", *, fps: float = 20.0,
                  info: bool = True, yaw_rate: float = 0.0, prefix: str = "vipose",
-                 encoding: str = "rgb8", imu: bool = True, token: str | None = None) -> None:
+                 encoding: str = "rgb8", imu: bool = True, token: str | None = None,
+                 imu_batch: int = 4) -> None:
         self.session = session
+        self.imu_batch = imu_batch
         self.rig = rig
         self.attachment = token_attachment(token) if token is not None else None
         self.fps = fps
@@ -286,7 +289,7 @@ class FakeRig:
                         orientation=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)))
 
     def _run(self) -> None:
-        period_imu = 0.02  # 4 samples of 5 ms
+        period_imu = 0.005 * self.imu_batch  # samples of 5 ms
         next_imu = next_frame = next_info = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
@@ -296,7 +299,8 @@ class FakeRig:
             if now >= next_imu:
                 if self.send_imu:
                     t = self.now()
-                    stamps = t - np.arange(3, -1, -1, dtype=np.int64) * 5_000_000
+                    stamps = t - np.arange(self.imu_batch - 1, -1, -1,
+                                           dtype=np.int64) * 5_000_000
                     self._imu.put(codec.encode(self._imu_batch(stamps)),
                                   attachment=self.attachment)
                 next_imu += period_imu
