@@ -25,7 +25,7 @@ from vipose.service.vision.imu_propagation import (
 )
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
-from vipose.service.vision.tracker import DEFAULT_LOSS_MIN_FRAMES
+from vipose.service.vision.tracker import DEFAULT_LOSS_MIN_FRAMES, TrackerConfig
 
 log = logging.getLogger("vipose.eval")
 
@@ -127,8 +127,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--iterations must be at least 1 and --recover-s not negative")
     if not all(0.0 < g <= 1.0 for g in args.prior_gain):
         parser.error("--prior-gain values must be in (0, 1]")
-    if args.loss_min_frames < 1:
-        parser.error("--loss-min-frames must be at least 1")
+    if not 1 <= args.loss_min_frames <= TrackerConfig().loss_window:
+        parser.error(f"--loss-min-frames must be in 1..{TrackerConfig().loss_window} (the loss "
+                     "window)")
     if not 0.0 <= args.prior_velocity <= 1.0:
         parser.error("--prior-velocity must be in [0, 1]")
     if args.prior_max_step is not None and not all(x > 0 for x in args.prior_max_step):
@@ -144,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     from vipose.service.vision.network import CheckpointError, load_checkpoint
     from vipose.service.vision.refiner import NetworkPredictor
     from vipose.service.vision.renderer import Renderer, rasterize_inline
-    from vipose.service.vision.tracker import TrackerConfig, prior_settings
+    from vipose.service.vision.tracker import prior_settings
 
     rasterize_inline()  # the tracker's crop renders, as in the service
 

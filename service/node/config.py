@@ -61,6 +61,8 @@ __all__ = [
 ALL = "*"
 _LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR")
 _LOG_FORMATS = ("text", "json")
+#: The tracker's loss window in frames (tracker.TrackerConfig.loss_window; a test checks).
+LOSS_WINDOW = 10
 
 
 class ConfigError(ValueError):
@@ -299,7 +301,7 @@ class TrackingConfig:
     revalidate_frames: int = 10
     # tracker.DEFAULT_LOSS_MIN_FRAMES (a test checks; importing the tracker here would
     # pull in the renderer)
-    loss_min_frames: int = 1
+    loss_min_frames: int = 10
     gyro_prior: bool = DEFAULT_GYRO_PRIOR
     recover_s: float = 1.0
     iterations: int = 1
@@ -605,6 +607,10 @@ def _validate(cfg: ServiceConfig) -> None:
     if not 0.0 <= tr.prior_velocity <= 1.0:
         raise ConfigError(f"tracking.prior_velocity: expected a fraction in [0, 1], got "
                           f"{tr.prior_velocity}")
+    if tr.loss_min_frames > LOSS_WINDOW:
+        raise ConfigError(f"tracking.loss_min_frames: at most the loss window's "
+                          f"{LOSS_WINDOW} frames, got {tr.loss_min_frames} (a loss could "
+                          "never be declared)")
     if tr.imu_capacity_s * tr.imu_rate_hz < tr.imu_window:
         raise ConfigError(
             f"tracking.imu_capacity_s: {tr.imu_capacity_s} s at {tr.imu_rate_hz} Hz holds fewer "
@@ -853,7 +859,7 @@ frame_queue = 2            # frames waiting per rig (1 = latest-frame-wins); ful
 reduced_decode = true      # JPEG at 1/2 or 1/4 size when every crop window allows
 max_frame_lead_s = 0.5     # a frame this far ahead of the rig's clock is dropped ("ahead")
 revalidate_frames = 10     # after a gap: "stale" until the loss criterion passed this many
-loss_min_frames = 1        # frames in the loss window before a loss may be declared (1 = paper)
+loss_min_frames = 10       # frames in the loss window before a loss may be declared (1 = paper)
 gyro_prior = true          # start each step from the gyro-rotated previous pose (IMU rigs)
 recover_s = 1.0            # a lost object is still tracked this long and may come back by itself
 iterations = 1             # network passes per frame (2+: render again at the estimate, correct)

@@ -95,7 +95,7 @@ class TrackStatus(str, Enum):
 #: Frames the loss window must hold before a loss may be declared (the
 #: tracker's ``loss_min_frames``, the service's ``tracking.loss_min_frames``).
 #: 1 = the paper's criterion, which judges whatever the window holds.
-DEFAULT_LOSS_MIN_FRAMES = 1
+DEFAULT_LOSS_MIN_FRAMES = 10
 
 
 @dataclass(frozen=True)

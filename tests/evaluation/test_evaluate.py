@@ -9,8 +9,13 @@ from vipose.evaluation.evaluate import evaluate, summarize
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.geometry import relative_label
 from vipose.service.vision.renderer import Renderer
+from vipose.service.vision.tracker import TrackerConfig
 
 pytestmark = pytest.mark.render
+
+#: The paper's loss criterion (a loss may be declared from the first residual on):
+#: these 15-frame recordings are shorter than the service's default wait.
+PAPER = TrackerConfig(loss_min_frames=1)
 
 
 @pytest.fixture(scope="module")
@@ -39,7 +44,8 @@ def _oracle(seq, offset=None):
 
 def test_oracle_scores_perfectly_and_baselines_do_not(seq):
     with Renderer() as r:
-        res = evaluate([seq], ["fused", "constant", "imu", "prior"], {"fused": _oracle(seq)}, r)
+        res = evaluate([seq], ["fused", "constant", "imu", "prior"], {"fused": _oracle(seq)}, r,
+                       PAPER)
     s = summarize(res)
     assert s["fused"]["pooled"]["add_auc"] > 99.9
     assert s["fused"]["pooled"]["reinits"] == 0
@@ -62,8 +68,8 @@ def test_a_diverging_predictor_is_reinitialised(seq):
     bad = np.array([0.0, 0.0, 0.0, np.deg2rad(15), 0.0, 0.0])  # 15 deg every frame
     shift = np.array([0.10, 0.0, 0.0, 0.0, 0.0, 0.0])  # 10 cm every frame
     with Renderer() as r:
-        s = summarize(evaluate([seq], ["fused"], {"fused": _oracle(seq, bad)}, r))
-        far = summarize(evaluate([seq], ["fused"], {"fused": _oracle(seq, shift)}, r))
+        s = summarize(evaluate([seq], ["fused"], {"fused": _oracle(seq, bad)}, r, PAPER))
+        far = summarize(evaluate([seq], ["fused"], {"fused": _oracle(seq, shift)}, r, PAPER))
     # every frame exceeds 10 deg: lost and re-initialised from ground truth each time
     n = 2 * (seq.n_frames - 1)
     assert s["fused"]["pooled"]["reinits"] == s["fused"]["losses"]["declared"] == n
@@ -78,7 +84,7 @@ def test_a_diverging_predictor_is_reinitialised(seq):
 def test_tracking_protocol_never_resets(seq):
     bad = np.array([0.0, 0.0, 0.0, np.deg2rad(15), 0.0, 0.0])
     with Renderer() as r:
-        s = summarize(evaluate([seq], ["fused"], {"fused": _oracle(seq, bad)}, r,
+        s = summarize(evaluate([seq], ["fused"], {"fused": _oracle(seq, bad)}, r, PAPER,
                                protocol="tracking"))["fused"]
     # lost on its first step, each object keeps that pose and is scored with it to the end
     assert s["protocol"] == "tracking"
@@ -127,7 +133,7 @@ def test_loss_criterion_judges_motion_per_camera_period():
 
     step = np.array([0.02, 0, 0, 0, 0, 0])
     tr = Tracker(lambda a, b, c: np.tile(step, (len(a), 1)), None,
-                 Intrinsics(640, 480, 600, 600, 319.5, 239.5))
+                 Intrinsics(640, 480, 600, 600, 319.5, 239.5), PAPER)
     T = make_pose(np.eye(3), [0, 0, 0.6])
     a = tr.init("a", builtin_model("sugar_box"), T, 0)
     tr._update(a, step, 160_000_000)  # 4 periods of 40 ms later

@@ -64,6 +64,7 @@ def test_config_file_paths_are_relative_to_the_file(tmp_path):
     ("[tracking]\nprior_max_step_mm = -1.0", "tracking.prior_max_step_mm"),
     ("[tracking]\nprior_velocity = 1.5", "tracking.prior_velocity"),
     ("[tracking]\nloss_min_frames = 0", "tracking.loss_min_frames"),
+    ("[tracking]\nloss_min_frames = 11", "tracking.loss_min_frames"),
     ("[threads]\ntorch = true", "threads.torch"),
     ('[zenoh]\nmode = "mesh"', "zenoh.mode"),
     ("[models]\nnamed = { 'a/b' = 'x.pt' }", "models.named"),
@@ -236,12 +237,12 @@ def test_stats_percentiles_and_rig_counters():
 
 def test_tracking_defaults_are_the_trackers():
     """The service's tracking defaults are the tracker's (what vipose-eval runs)."""
-    from vipose.service.node.config import TrackingConfig
+    from vipose.service.node.config import LOSS_WINDOW, TrackingConfig
     from vipose.service.vision.tracker import TrackerConfig, prior_settings
 
     svc, trk = TrackingConfig(), TrackerConfig()
-    assert (svc.recover_s, svc.iterations, svc.loss_min_frames) == \
-        (trk.recover_s, trk.iterations, trk.loss_min_frames)
+    assert (svc.recover_s, svc.iterations, svc.loss_min_frames, LOSS_WINDOW) == \
+        (trk.recover_s, trk.iterations, trk.loss_min_frames, trk.loss_window)
     assert TrackerConfig(**prior_settings(svc.prior_rotation_gain, svc.prior_translation_gain,
                                           svc.prior_max_step_deg, svc.prior_max_step_mm,
                                           svc.prior_velocity)) == trk

@@ -51,7 +51,7 @@ def _run(tracker: Tracker, frames: int) -> list[TrackStatus]:
 
 def test_a_lost_track_recovers_after_a_full_window_that_passes(renderer):
     predict = Scripted(bad={0, 1})
-    tracker = Tracker(predict, renderer, INTR, TrackerConfig(recover_s=1.0))
+    tracker = Tracker(predict, renderer, INTR, TrackerConfig(recover_s=1.0, loss_min_frames=1))
     tracker.init("box", builtin_model("sugar_box"), make_pose(np.eye(3), [0, 0, 0.6]), 0)
     status = _run(tracker, 14)
     assert status[0] is TrackStatus.LOST  # 5 cm in one frame
@@ -67,12 +67,13 @@ def test_recovery_gives_up_after_recover_s_and_zero_holds_at_once(renderer):
     model = builtin_model("sugar_box")
     T = make_pose(np.eye(3), [0, 0, 0.6])
     late = Tracker(Scripted(bad=set(range(12))), renderer, INTR,
-                   TrackerConfig(recover_s=0.2))  # 5 periods
+                   TrackerConfig(recover_s=0.2, loss_min_frames=1))  # 5 periods
     late.init("box", model, T, 0)
     _run(late, 20)
     assert late.tracks["box"].status is TrackStatus.LOST
     assert late.predict.calls == 6  # the loss frame + 5 frames of recovery, then held
-    held = Tracker(Scripted(bad={0}), renderer, INTR, TrackerConfig(recover_s=0.0))
+    held = Tracker(Scripted(bad={0}), renderer, INTR,
+                   TrackerConfig(recover_s=0.0, loss_min_frames=1))
     held.init("box", model, T, 0)
     assert _run(held, 12)[-1] is TrackStatus.LOST and held.predict.calls == 1
 
@@ -209,7 +210,8 @@ def test_the_prior_carries_the_velocity_of_the_estimates(renderer):
 def test_loss_min_frames_waits_for_a_fuller_window(renderer):
     """The paper's criterion judges whatever the window holds (one wild first
     residual declares a loss); with ``loss_min_frames`` it waits for that many."""
-    paper = Tracker(Scripted({0}), renderer, INTR, TrackerConfig(recover_s=0.0))
+    paper = Tracker(Scripted({0}), renderer, INTR,
+                    TrackerConfig(recover_s=0.0, loss_min_frames=1))
     paper.init("box", builtin_model("sugar_box"), make_pose(np.eye(3), [0.0, 0.0, 0.6]), 0)
     assert _run(paper, 1) == [TrackStatus.LOST]
     patient = Tracker(Scripted({0}), renderer, INTR,

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# The second DAgger-style round, on top of the weights of scripts/train_lite_v3.sh:
+# run that tracker (the service's default: the visual head from the gyro prior, the
+# constant-velocity translation of tracking.prior_velocity) on the same 11 training
+# recordings, keep its own estimates (vipose-eval --poses), and train the visual
+# branch and head again from them beside synthetic pairs, a fifth of which show the
+# object in another appearance than the image (--appearance-prob). CPU, JOBS
+# rollouts at once.
+#
+# Never in training: procedural:800+ (validation 850-859, held-out 900-909), the
+# scanned meshes of scripts/eval.sh, and every test / validation seed (< 1000).
+#
+#   OUT=out/train_v4 bash scripts/train_lite_v4.sh   # then copy OUT/lite_v4_fp16.pt
+#                                                     # to service/weights/lite.pt
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+bash scripts/setup.sh
+export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-egl}"
+OUT=${OUT:-out/train_v4}
+BASE=${BASE:-service/weights/lite.pt}  # the lite weights of train_lite_v3.sh
+JOBS=${JOBS:-2}
+mkdir -p "$OUT/rollouts"
+R3=data/train_v3/train_1010_heavy_aggressive_m0.mcap
+if ! ls data/train_v2/train_10*.mcap >/dev/null 2>&1 || [ ! -f "$R3" ]; then
+  echo "data/train_v2 or $R3 is missing: run scripts/train_lite_v2.sh and" \
+       "scripts/train_lite_v3.sh first (they make them)" >&2
+  exit 2
+fi
+RECS=(data/train_v2/train_10*.mcap "$R3")
+# 1. the tracker's own estimates, tracking protocol (first 10 s of each recording)
+printf '%s\n' "${RECS[@]}" | xargs -P "$JOBS" -I{} sh -c '
+  n=$(basename "$1" .mcap)
+  [ -f "$2/rollouts/$n.npz" ] || .venv/bin/vipose-eval "$1" --model "$3" \
+    --protocol tracking --methods vipose --threads 1 --quiet --max-frames 250 \
+    --poses "$2/rollouts/$n.npz" --json "$2/rollouts/$n.json" > "$2/rollouts/$n.txt"
+' _ {} "$OUT" "$BASE"
+# 2. the visual branch and head, as in train_lite_v3.sh, at half its learning rate
+[ -f "$OUT/lite_v4.pt" ] || .venv/bin/vipose-train --out "$OUT/lite_v4.pt" --init "$BASE" \
+  --objects cracker_box sugar_box tomato_soup_can mustard_bottle large_clamp procedural:0-399 \
+  --recordings "${RECS[@]}" --rollouts "$OUT"/rollouts/*.npz --rollout-prob 0.5 \
+  --prior --recorded-perturb tracking --min-visible 0 --stage1-recorded-fraction 0.5 \
+  --perturb tracking --occluder-prob 0.5 --appearance-prob 0.2 --stage2-epochs 0 \
+  --stage1-epochs 6 --stage1-minutes "${MINUTES:-32}" --epoch-samples 5000 --batch 32 \
+  --optimizer adam --lr-scale 0.1 --threads "${THREADS:-2}" --workers 1 --val-pairs 256 \
+  --val-every 300 --fp16 --seed 4 --json "$OUT/lite_v4.train.json" --quiet
