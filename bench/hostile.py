@@ -42,6 +42,8 @@ import numpy as np
 
 from vipose.protocol.cli_args import add_json_option, write_json
 
+from .common import loopback_endpoint, peer_config, wait_linked
+
 __all__ = ["PHASES", "HostileResult", "main", "mutate", "run_hostile"]
 
 PHASES = ("calm", "random", "mutated", "bombs", "ahead", "churn", "imu", "queries", "inits",
@@ -284,16 +286,9 @@ def _session(endpoint: str) -> Any:
     """A loopback peer linked to ``endpoint``, multicast scouting off."""
     import zenoh
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
-    session = zenoh.open(conf)
-    deadline = time.monotonic() + 10
-    while not list(session.info.peers_zid()):
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"no link to {endpoint}")
-        time.sleep(0.01)
+    session = zenoh.open(peer_config(connect=endpoint))
+    if not wait_linked(session, 10):
+        raise RuntimeError(f"no link to {endpoint}")
     return session
 
 
@@ -543,13 +538,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from vipose.service.node.config import ModelsConfig, ServiceConfig
     from vipose.service.node.service import Service
 
-    from .service import _free_port
-
     with tempfile.TemporaryDirectory(prefix="vipose-hostile-") as tmp:
         # the shipped limits (rig_release_s 30 s: churned slots turn over by eviction)
         cfg = ServiceConfig(instance="hostile", state_dir=str(Path(tmp) / "state"),
                             models=ModelsConfig(default=args.model))
-        ep = f"tcp/127.0.0.1:{_free_port()}"
+        ep = loopback_endpoint()
         with Service(cfg, listen=[ep]) as svc:
             res = run_hostile(svc, ep, cases_per_phase=args.cases_per_phase,
                               phases=phases, seed=args.seed, rate_hz=args.rate,

@@ -24,6 +24,8 @@ from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.camera import Intrinsics, crop_intrinsics, enlarged_box
 from vipose.service.vision.renderer import Renderer
 
+from .common import percentiles
+
 # VIPose's camera: 640x480; fx = fy = 600 is close to the YCB-Video cameras.
 FRAME_K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 SIZES = ((640, 480, "frame"), (320, 240, "crop"), (160, 120, "crop"))
@@ -100,7 +102,7 @@ def run(repeats: int, warmup: int) -> tuple[list[dict], dict]:
                             "size": f"{width}x{height}", "kind": kind, "objects": n,
                             "mode": mode, "visibility": visibility,
                             "median_ms": float(np.median(ms)),
-                            "p90_ms": float(np.percentile(ms, 90)),
+                            "p90_ms": percentiles(ms, (90,))["p90"],
                             "repeats": repeats,
                         })
         rows.extend(_crop_rows(renderer, repeats, warmup))
@@ -134,7 +136,7 @@ def _crop_rows(renderer: Renderer, repeats: int, warmup: int) -> list[dict]:
                 rows.append({
                     "size": f"{width}x{height}", "kind": "crops", "objects": n, "mode": mode,
                     "visibility": False, "median_ms": float(np.median(ms)),
-                    "p90_ms": float(np.percentile(ms, 90)), "repeats": len(ms),
+                    "p90_ms": percentiles(ms, (90,))["p90"], "repeats": len(ms),
                     "ratio": float(np.median(ms)) / per_crop,
                 })
     return rows

@@ -19,10 +19,8 @@ All times are ``time.perf_counter`` of this process. The run is bounded:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import queue
-import socket
 import sys
 import tempfile
 import threading
@@ -40,6 +38,8 @@ from vipose.replay.recorder import message_stamp_ns
 from vipose.replay.recording import RecordingWriter
 from vipose.replay.replay_summary import PublishRecord
 from vipose.replay.replayer import Replayer
+
+from .common import loopback_endpoint, peer_config, percentiles
 
 __all__ = ["build_recording", "format_report", "main", "run_bench"]
 
@@ -91,23 +91,10 @@ def build_recording(path: Path, seconds: float, *, rig: str = "bench", seed: int
     return count
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _peer(listen: str | None = None, connect: str | None = None) -> Any:
     import zenoh
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    return zenoh.open(conf)
+    return zenoh.open(peer_config(listen=listen, connect=connect))
 
 
 class _Receiver:
@@ -143,9 +130,7 @@ def _stats_ms(values: Sequence[float]) -> dict[str, float] | None:
     if not values:
         return None
     a = np.asarray(values, dtype=np.float64) * 1e3
-    p50, p95, p99 = np.percentile(a, [50, 95, 99])
-    return {"p50": round(float(p50), 3), "p95": round(float(p95), 3),
-            "p99": round(float(p99), 3), "max": round(float(a.max()), 3), "n": int(a.size)}
+    return {**percentiles(a, ndigits=3), "max": round(float(a.max()), 3), "n": int(a.size)}
 
 
 def _analyse(trace: list[PublishRecord], received: list[tuple[str, int, float]]
@@ -184,7 +169,7 @@ def run_bench(seconds: float = 5.0, *, speed: float = 1.0) -> dict[str, Any]:
         t = time.perf_counter()
         n = build_recording(path, seconds)
         build_s = time.perf_counter() - t
-        ep = f"tcp/127.0.0.1:{_free_port()}"
+        ep = loopback_endpoint()
         pub_session = _peer(listen=ep)
         sub_session = _peer(connect=ep)
         receiver = _Receiver()

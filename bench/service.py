@@ -33,21 +33,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import RUNTIMES
 
+from .common import loopback_endpoint, peer_config, percentiles, wait_linked
+
 __all__ = ["main", "run_once"]
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _untrained_model(path: Path) -> Path:
@@ -83,9 +75,7 @@ def _recording(cache: Path, n_objects: int, seconds: float, width: int, height: 
 def _ms(values: Sequence[float]) -> dict[str, float] | None:
     if not len(values):
         return None
-    p50, p95, p99 = np.percentile(np.asarray(values) * 1e3, [50, 95, 99])
-    return {"p50": round(float(p50), 2), "p95": round(float(p95), 2),
-            "p99": round(float(p99), 2), "n": len(values)}
+    return {**percentiles(values, scale=1e3, ndigits=2), "n": len(values)}
 
 
 def _drive(recording: str, ep: str, speed: float, out: str) -> None:
@@ -110,15 +100,9 @@ def _drive(recording: str, ep: str, speed: float, out: str) -> None:
         with lock:
             received.append((stamp, str(sample.key_expr), t))
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([ep]))
-    session = zenoh.open(conf)
+    session = zenoh.open(peer_config(connect=ep))
     try:
-        deadline = time.monotonic() + 5
-        while not list(session.info.peers_zid()) and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_linked(session, 5)
         sub = session.declare_subscriber("vipose/*/objects/*/pose", on_pose)
         ru0, w0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
         replayer = Replayer(session, open_source(Path(recording)), speed=speed,
@@ -165,7 +149,7 @@ def run_once(recording: Path, model: Path, *, speed: float = 1.0, torch_threads:
     from vipose.service.node.service import Service
 
     tracking = TrackingConfig() if frame_queue is None else TrackingConfig(frame_queue=frame_queue)
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = loopback_endpoint()
     cfg = ServiceConfig(instance="bench", persist=state_dir is not None,
                         state_dir=str(state_dir) if state_dir else None, stats_interval_s=0,
                         models=ModelsConfig(default=str(model), trace=trace,

@@ -65,7 +65,8 @@ import numpy as np
 
 from vipose.protocol.cli_args import add_json_option, write_json
 
-from .service import _free_port, _ms, _recording, _untrained_model
+from .common import loopback_endpoint, peer_config, wait_linked
+from .service import _ms, _recording, _untrained_model
 
 __all__ = ["main", "run_scenario"]
 
@@ -194,20 +195,14 @@ def _load(spec_path: str) -> None:
 
     spec = json.loads(Path(spec_path).read_text())
     prefix = spec["prefix"]
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([spec["ep"]]))
-    session = zenoh.open(conf)
+    session = zenoh.open(peer_config(connect=spec["ep"]))
     t_start: list[float] = []  # perf_counter of the first message published
     stop = threading.Event()
     resets = {"lost_events": 0, "sent": 0, "ok": 0, "failed": 0, "no_gt": 0}
     loss_q: queue.Queue = queue.Queue()
     rigs: dict[str, list[str]] = spec["rigs"]
     try:
-        deadline = time.monotonic() + 10
-        while not list(session.info.peers_zid()) and time.monotonic() < deadline:
-            time.sleep(0.01)
+        wait_linked(session, 10)
         loads = []
         for rig, objs in rigs.items():
             src = _LoadSource(open_source(Path(spec["recording"]), prefix=prefix), objs, prefix)
@@ -314,11 +309,7 @@ def _client(spec_path: str) -> None:
     spec = json.loads(Path(spec_path).read_text())
     prefix = spec["prefix"]
     stop = Path(spec["stop"])
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([spec["ep"]]))
-    session = zenoh.open(conf)
+    session = zenoh.open(peer_config(connect=spec["ep"]))
     queries: list[tuple[float, float | None, str]] = []
 
     def ask(rig: str, obj: str) -> tuple[float | None, str]:
@@ -402,7 +393,7 @@ def run_scenario(name: str, recording: Path, model: Path, *, minutes: float, war
     objs = list(objects or BUILTIN_OBJECTS[:_RECORDED_OBJECTS])
     rigs = _layout(name, objs)
     duration_s = warmup_s + minutes * 60.0
-    ep = f"tcp/127.0.0.1:{_free_port()}"
+    ep = loopback_endpoint()
     samples: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="vipose-soak-") as tmp:
         # A service as deployed (state persisted, stats published), on its own port.

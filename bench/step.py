@@ -50,6 +50,8 @@ from vipose.service.vision.camera import JPEG_REDUCTIONS
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import RUNTIMES, onnxruntime_version
 
+from .common import loopback_endpoint, peer_config
+
 __all__ = ["main", "offline_run"]
 
 _STAGES = ("decode", "imu", "render", "crop", "network", "update", "encode", "publish")
@@ -372,7 +374,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     import zenoh
 
     from vipose.datagen.sequences import load_sequence
-    from vipose.protocol.session_options import make_zenoh_config
     from vipose.service.node.heap import settle
 
     from . import service as bench
@@ -386,9 +387,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     cache.mkdir(parents=True, exist_ok=True)
     rec = bench._recording(cache, 5, max(4.0, (args.frames + 2) / 25), 640, 480)
     seq = load_sequence(rec)
-    ep = f"tcp/127.0.0.1:{bench._free_port()}"  # --listen/--connect: multicast off
-    pub_session = zenoh.open(make_zenoh_config({"listen": [ep]}, zenoh.Config))
-    sub_session = zenoh.open(make_zenoh_config({"connect": [ep]}, zenoh.Config))
+    ep = loopback_endpoint()
+    pub_session = zenoh.open(peer_config(listen=ep))
+    sub_session = zenoh.open(peer_config(connect=ep))
     received = [0]
     sub = sub_session.declare_subscriber("vipose/bench/objects/*/pose",
                                          lambda _s: received.__setitem__(0, received[0] + 1))

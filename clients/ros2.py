@@ -37,12 +37,12 @@ from __future__ import annotations
 
 import functools
 import math
-import struct
 from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
+from vipose.protocol.image_header import encoded_size, sniff_encoding
 from vipose.protocol.messages import (
     DISTORTION_MODELS,
     CameraImage,
@@ -191,33 +191,6 @@ def camera_info_from_ros(ros: Any, fallback_ns: int = 0,
                       T_cam_imu=T_cam_imu)
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a JPEG's SOF marker, without decoding it."""
-    i = 2
-    while i + 9 < len(data):
-        if data[i] != 0xFF:
-            return None
-        marker = data[i + 1]
-        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
-            i += 2
-            continue
-        (length,) = struct.unpack(">H", data[i + 2:i + 4])
-        # SOF0..SOF15 except DHT (C4), JPG (C8), DAC (CC) carry the frame size.
-        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            height, width = struct.unpack(">HH", data[i + 5:i + 9])
-            return width, height
-        i += 2 + length
-    return None
-
-
-def _png_size(data: bytes) -> tuple[int, int] | None:
-    """(width, height) from a PNG's IHDR chunk."""
-    if len(data) < 24 or data[12:16] != b"IHDR":
-        return None
-    width, height = struct.unpack(">II", data[16:24])
-    return width, height
-
-
 def _decoded_size(data: bytes) -> tuple[int, int]:
     cv2 = import_cv2("the size of an image without a readable header")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -228,13 +201,12 @@ def _decoded_size(data: bytes) -> tuple[int, int]:
 
 def _compressed_image(ros: Any, fallback_ns: int) -> CameraImage:
     data = bytes(ros.data)
-    if data.startswith(b"\xff\xd8\xff"):
-        encoding, size = "jpeg", _jpeg_size(data)
-    elif data.startswith(b"\x89PNG\r\n\x1a\n"):
-        encoding, size = "png", _png_size(data)
-    else:
+    encoding = sniff_encoding(data)
+    if encoding is None:
         raise ValueError(f"compressed format {ros.format!r} is neither JPEG nor PNG")
-    if size is None:
+    try:
+        size = encoded_size(data, encoding)
+    except ValueError:  # no readable header: the decoder says
         size = _decoded_size(data)
     return CameraImage(stamp_ns=stamp_ns_from_ros(ros.header, fallback_ns),
                        frame_id=ros.header.frame_id or "camera", encoding=encoding,

@@ -34,6 +34,7 @@ from .fields import (
     Str,
     wire,
 )
+from .image_header import JPEG_MAGIC, PNG_MAGIC
 from .limits import Limits
 from .poses import matrix_from_pose, pose_from_matrix
 
@@ -89,8 +90,6 @@ QUATERNION_TOLERANCE = 1e-3
 an unnormalised or garbage quaternion does not."""
 
 _RIGID_TOLERANCE = 1e-5
-_JPEG_MAGIC = b"\xff\xd8\xff"
-_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 STAMP = Int(0)
 ID = Str(id=True)
@@ -190,7 +189,7 @@ class CameraImage(Message):
                     "CameraImage.data",
                 )
         # A mislabelled encoding would be decoded wrongly downstream: check the magic.
-        magic = _JPEG_MAGIC if self.encoding == "jpeg" else _PNG_MAGIC
+        magic = JPEG_MAGIC if self.encoding == "jpeg" else PNG_MAGIC
         if self.encoding in ("jpeg", "png") and not self.data.startswith(magic):
             raise ProtocolError(
                 f"data does not start with the {self.encoding} signature {magic!r}, "

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vipose.service.vision.sequence import encoded_size
+from vipose.protocol.image_header import encoded_size, sniff_encoding
 
 __all__ = [
     "LeadGuard",
@@ -238,9 +238,8 @@ def _gltf_image_pixels(doc: dict, blob: bytes) -> int:
             data = base64.b64decode(b64[:1 << 20], validate=False)
         if not data:
             continue
-        enc = "png" if data[:8] == b"\x89PNG\r\n\x1a\n" else \
-            "jpeg" if data[:2] == b"\xff\xd8" else ""
-        if not enc:
+        enc = sniff_encoding(data)
+        if enc is None:
             continue  # another codec: the image loader's own pixel limit applies
         w, h = encoded_size(data, enc)
         largest = max(largest, w * h)

@@ -15,6 +15,7 @@ import pytest
 import trimesh
 
 from vipose.objects.builtin import builtin_glb
+from vipose.protocol.image_header import JPEG_HEADER_MARKERS, encoded_size
 from vipose.service.node.budgets import (
     ENCODED_SLACK_BYTES,
     LeadGuard,
@@ -34,7 +35,6 @@ from vipose.service.node.logs import RateLimitedLog
 from vipose.service.node.registry import Registry
 from vipose.service.node.state_store import QuotaError, StateStore
 from vipose.service.node.stats import Stats, capped_counters
-from vipose.service.vision.sequence import JPEG_HEADER_MARKERS, encoded_size
 
 SOI = b"\xff\xd8"
 EMPTY_COM = b"\xff\xfe\x00\x02"  # a comment segment with no text: 4 bytes

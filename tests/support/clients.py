@@ -8,9 +8,7 @@ with protocol messages, so these tests pin the client side of the contract.
 from __future__ import annotations
 
 import contextlib
-import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -21,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from vipose.bench.common import free_port as free_port
+from vipose.bench.common import peer_config as peer_config
 from vipose.protocol import (
     ErrorReply,
     InitRequest,
@@ -39,25 +39,6 @@ REPO = Path(__file__).resolve().parents[2]
 T0 = 1_403_636_579_763_555_584  # an EuRoC-like sensor epoch, ns
 FRAME_NS = 50_000_000  # 20 Hz, EuRoC's camera rate
 IMU_NS = 5_000_000  # 200 Hz
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def peer_config(listen: str | None = None, connect: str | None = None) -> zenoh.Config:
-    """Peer on loopback with explicit endpoints and multicast scouting off."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    return conf
 
 
 @contextlib.contextmanager

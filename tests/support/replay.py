@@ -5,8 +5,6 @@ tests/replay/test_replay_support.py checks them."""
 from __future__ import annotations
 
 import contextlib
-import json
-import socket
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,6 +14,8 @@ import numpy as np
 import trimesh
 import zenoh
 
+from vipose.bench.common import free_port as free_port
+from vipose.bench.common import peer_config as peer_config
 from vipose.protocol import CameraImage, CameraInfo, GroundTruth, ImuBatch
 from vipose.protocol.keys import camera_image_key, camera_info_key, gt_key, imu_key
 from vipose.replay.recording import RecordingReader, RecordingWriter
@@ -23,25 +23,6 @@ from vipose.replay.recording import RecordingReader, RecordingWriter
 T0 = 1_700_000_000_000_000_000  # a realistic sensor epoch, ns
 FRAME_NS = 40_000_000  # 25 Hz
 IMU_NS = 5_000_000  # 200 Hz
-
-
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def peer_config(listen: str | None = None, connect: str | None = None) -> zenoh.Config:
-    """Peer on loopback with explicit endpoints, multicast scouting off (as the CLIs do)."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    if listen:
-        conf.insert_json5("listen/endpoints", json.dumps([listen]))
-    if connect:
-        conf.insert_json5("connect/endpoints", json.dumps([connect]))
-    return conf
 
 
 @contextlib.contextmanager

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -19,6 +17,9 @@ import numpy as np
 import torch
 import zenoh
 
+from vipose.bench.common import free_port as free_port
+from vipose.bench.common import loopback_endpoint as endpoint
+from vipose.bench.common import peer_config
 from vipose.protocol import codec
 from vipose.protocol.keys import camera_image_key, camera_info_key, imu_key, token_attachment
 from vipose.protocol.messages import (
@@ -37,31 +38,10 @@ W, H, FX = 160, 120, 150.0
 Z = 0.5  # object distance in the fake rig's scenes, metres
 
 
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def endpoint() -> str:
-    """A fresh loopback endpoint."""
-    return f"tcp/127.0.0.1:{free_port()}"
-
-
-def client_config(*connect: str) -> zenoh.Config:
-    """A peer on loopback connecting to ``connect``, multicast scouting off."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    return conf
-
-
 @contextlib.contextmanager
 def client(*connect: str, timeout: float = 5.0) -> Iterator[zenoh.Session]:
     """A session linked to the peer(s) at ``connect`` (waits for every link)."""
-    s = zenoh.open(client_config(*connect))
+    s = zenoh.open(peer_config(connect=connect))
     try:
         deadline = time.monotonic() + timeout
         while len(list(s.info.peers_zid())) < len(connect):

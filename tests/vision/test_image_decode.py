@@ -9,7 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vipose.service.vision.sequence import decode_image, encoded_size
+from vipose.protocol.image_header import encoded_size
+from vipose.service.vision.sequence import decode_image
 
 
 def _enc(w: int, h: int, ext: str, params: list[int] | None = None) -> bytes:
