@@ -4,9 +4,7 @@ tests/replay/test_replay_support.py checks them."""
 
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -14,6 +12,7 @@ import numpy as np
 import trimesh
 import zenoh
 
+from tests.support.clients import peers as peers
 from vipose.bench.common import free_port as free_port
 from vipose.bench.common import peer_config as peer_config
 from vipose.protocol import CameraImage, CameraInfo, GroundTruth, ImuBatch
@@ -23,23 +22,6 @@ from vipose.replay.recording import RecordingReader, RecordingWriter
 T0 = 1_700_000_000_000_000_000  # a realistic sensor epoch, ns
 FRAME_NS = 40_000_000  # 25 Hz
 IMU_NS = 5_000_000  # 200 Hz
-
-
-@contextlib.contextmanager
-def peers() -> Iterator[tuple[zenoh.Session, zenoh.Session, str]]:
-    """(listening session, connecting session, endpoint), linked before yielding."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    a = zenoh.open(peer_config(listen=ep))
-    b = zenoh.open(peer_config(connect=ep))
-    try:
-        deadline = time.monotonic() + 5
-        while not list(b.info.peers_zid()) and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert list(b.info.peers_zid()), "peers did not link within 5 s"
-        yield a, b, ep
-    finally:
-        b.close()
-        a.close()
 
 
 def wait_matching(pub_session: zenoh.Session, key: str, timeout: float = 5.0) -> None:
