@@ -3,7 +3,7 @@
 # protocol first (never reset), the paper's beside it, with the shipped weights
 # and every baseline. Recordings are made deterministically if missing; no
 # training run uses any of them (training seeds are 1000+, training objects the
-# built-ins and procedural:0-299, never 900+ and never a mesh folder given here).
+# built-ins and procedural:0-399, never 800+ and never a mesh folder given here).
 #
 #   seen:     the five built-in objects (in training), heavy occlusion, calm and
 #             aggressive (seeds 1, 2): data/test/
