@@ -4,20 +4,21 @@
 # constant-velocity translation of tracking.prior_velocity) on the same 11 training
 # recordings, keep its own estimates (vipose-eval --poses), and train the visual
 # branch and head again from them beside synthetic pairs, a fifth of which show the
-# object in another appearance than the image (--appearance-prob). CPU, JOBS
-# rollouts at once.
+# object in another appearance than the image (--appearance-prob); then average
+# the new weights with the first round's (a model soup). CPU, JOBS rollouts at once.
 #
 # Never in training: procedural:800+ (validation 850-859, held-out 900-909), the
 # scanned meshes of scripts/eval.sh, and every test / validation seed (< 1000).
 #
-#   OUT=out/train_v4 bash scripts/train_lite_v4.sh   # then copy OUT/lite_v4_fp16.pt
+#   OUT=out/train_v4 bash scripts/train_lite_v4.sh   # then copy OUT/soup_50.pt
 #                                                     # to service/weights/lite.pt
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/setup.sh
 export PYOPENGL_PLATFORM="${PYOPENGL_PLATFORM:-egl}"
 OUT=${OUT:-out/train_v4}
-BASE=${BASE:-service/weights/lite.pt}  # the lite weights of train_lite_v3.sh
+# the weights of train_lite_v3.sh (the lite.pt shipped before this round)
+BASE=${BASE:-out/train_v3/lite_v3_fp16.pt}
 JOBS=${JOBS:-2}
 mkdir -p "$OUT/rollouts"
 R3=data/train_v3/train_1010_heavy_aggressive_m0.mcap
@@ -43,3 +44,7 @@ printf '%s\n' "${RECS[@]}" | xargs -P "$JOBS" -I{} sh -c '
   --stage1-epochs 6 --stage1-minutes "${MINUTES:-32}" --epoch-samples 5000 --batch 32 \
   --optimizer adam --lr-scale 0.1 --threads "${THREADS:-2}" --workers 1 --val-pairs 256 \
   --val-every 300 --fp16 --seed 4 --json "$OUT/lite_v4.train.json" --quiet
+# 3. the mean of the two rounds' weights (a model soup): it kept the validation
+# figures of both (calm: the second round's; heavy, aggressive: the first's)
+[ -f "$OUT/soup_50.pt" ] || .venv/bin/python -m vipose.training.average "$BASE" \
+  "$OUT/lite_v4.pt" --weights 0.5 0.5 --out "$OUT/soup_50.pt" --fp16
