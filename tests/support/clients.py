@@ -20,6 +20,7 @@ import numpy as np
 import zenoh
 
 from vipose.bench.common import free_port as free_port
+from vipose.bench.common import loopback_endpoint, wait_linked
 from vipose.bench.common import peer_config as peer_config
 from vipose.protocol import (
     ErrorReply,
@@ -44,14 +45,11 @@ IMU_NS = 5_000_000  # 200 Hz
 @contextlib.contextmanager
 def peers() -> Iterator[tuple[zenoh.Session, zenoh.Session, str]]:
     """(listening session, connecting session, endpoint), linked before yielding."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = loopback_endpoint()
     a = zenoh.open(peer_config(listen=ep))
     b = zenoh.open(peer_config(connect=ep))
     try:
-        deadline = time.monotonic() + 5
-        while not list(b.info.peers_zid()) and time.monotonic() < deadline:
-            time.sleep(0.005)
-        assert list(b.info.peers_zid()), "peers did not link within 5 s"
+        assert wait_linked(b, 5), "peers did not link within 5 s"
         yield a, b, ep
     finally:
         b.close()
