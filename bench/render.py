@@ -105,7 +105,8 @@ def run(repeats: int, warmup: int) -> tuple[list[dict], dict]:
                             "p90_ms": percentiles(ms, (90,))["p90"],
                             "repeats": repeats,
                         })
-        rows.extend(_crop_rows(renderer, repeats, warmup))
+        with Renderer(lean_shader=False) as reference:
+            rows.extend(_crop_rows(renderer, reference, repeats, warmup))
     meta = {
         "gl": info, "python": sys.version.split()[0], "machine": platform.machine(),
         "cpus": os.cpu_count(), "faces": {m.name: m.n_faces for m, _ in scene(5)},
@@ -113,9 +114,12 @@ def run(repeats: int, warmup: int) -> tuple[list[dict], dict]:
     return rows, meta
 
 
-def _crop_rows(renderer: Renderer, repeats: int, warmup: int) -> list[dict]:
+def _crop_rows(renderer: Renderer, reference: Renderer, repeats: int, warmup: int
+               ) -> list[dict]:
     """The tracker's per-object crops: one ``render`` per crop against one
-    ``render_crops`` pass, timed in alternating blocks so drift hits both alike."""
+    ``render_crops`` pass, and that pass shaded by pyrender's own ``mesh.frag``
+    (``reference``, the same images), timed in alternating blocks so drift hits
+    all alike."""
     rows = []
     for width, height, _ in SIZES[1:]:
         for n in (1, 5, 8):
@@ -124,6 +128,8 @@ def _crop_rows(renderer: Renderer, repeats: int, warmup: int) -> list[dict]:
                 "render x N": lambda v=views, w=width, h=height: [
                     renderer.render([(m, T)], Kc, w, h).rgb for m, T, Kc in v],
                 "render_crops": lambda v=views, w=width, h=height: renderer.render_crops(v, w, h),
+                "pyrender.frag": lambda v=views, w=width, h=height: reference.render_crops(
+                    v, w, h),
             }
             times: dict[str, list[np.ndarray]] = {k: [] for k in calls}
             block = max(1, repeats // 5)
@@ -143,12 +149,12 @@ def _crop_rows(renderer: Renderer, repeats: int, warmup: int) -> list[dict]:
 
 
 def format_table(rows: Sequence[dict]) -> str:
-    header = f"{'size':>8} {'kind':>5} {'obj':>3} {'mode':>12} {'vis':>3} " \
+    header = f"{'size':>8} {'kind':>5} {'obj':>3} {'mode':>13} {'vis':>3} " \
              f"{'median ms':>9} {'p90 ms':>7} {'calls/s':>7} {'ratio':>5}"
     lines = [header, "-" * len(header)]
     for r in rows:
         lines.append(
-            f"{r['size']:>8} {r['kind']:>5} {r['objects']:>3} {r['mode']:>12} "
+            f"{r['size']:>8} {r['kind']:>5} {r['objects']:>3} {r['mode']:>13} "
             f"{'yes' if r['visibility'] else 'no':>3} {r['median_ms']:9.2f} {r['p90_ms']:7.2f} "
             f"{1000.0 / r['median_ms']:7.0f}"
             + (f" {r['ratio']:5.2f}" if "ratio" in r else "")
@@ -162,7 +168,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         description="Time the renderer on built-in objects: frame and crop sizes, "
         "1 and 5 objects, shaded or masks only, with and without visibility; then the "
         "tracker's crops (kind 'crops': 1, 5, 8 objects, each in its own crop window), "
-        "one render per crop against one render_crops pass (ratio = to one per crop).",
+        "one render per crop against one render_crops pass, and that pass with pyrender's "
+        "own shader (pyrender.frag: the same images; ratio = to one render per crop).",
     )
     parser.add_argument("--repeats", type=int, default=50, help="timed calls per row")
     parser.add_argument("--warmup", type=int, default=5, help="untimed calls per row first")

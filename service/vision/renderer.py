@@ -35,6 +35,12 @@ Implementation notes (pyrender 0.1.45; costs in docs/performance.md, "Rendering"
 * Meshes are uploaded once per ``render_key`` and stay in the persistent scene,
   hidden when unused (pyrender frees the buffers of any mesh that leaves the
   scene); visible ones are drawn nearest first so the depth test culls early.
+* Shading: pyrender's ``mesh.frag`` loops over up to four lights of each kind
+  with shadow and texture variants. Every shaded pass here has one directional
+  light and matte, untextured-but-for-colour materials, so ``_GLRenderer`` hands
+  its program cache ``shaders/one_light.frag`` instead: the same terms for that
+  one case, the same images bit for bit on llvmpipe, about half the fragment
+  cost (``Renderer(lean_shader=False)`` gives pyrender's own).
 * Masks: with one object the mask is where depth was written (no extra pass);
   with several, one flat-colour (SEG) pass labels the front-most object per
   pixel. Unoccluded masks for ``visibility`` come from one more flat pass with
@@ -58,6 +64,7 @@ import numpy as np  # noqa: E402
 import pyrender  # noqa: E402
 from OpenGL import EGL, GL  # noqa: E402
 from pyrender.constants import ProgramFlags, RenderFlags  # noqa: E402
+from pyrender.shader_program import ShaderProgramCache  # noqa: E402
 
 from .meshes import ObjectModel, render_arrays  # noqa: E402
 
@@ -167,6 +174,44 @@ def _light_pose(direction: Sequence[float]) -> np.ndarray:
 # --------------------------------------------------------------------------- GL back end
 
 
+SHADER_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "shaders")
+
+# Defines of pyrender's mesh.frag that one_light.frag does not implement.
+_NOT_IN_ONE_LIGHT = (
+    "HAS_NORMAL_TEX", "HAS_OCCLUSION_TEX", "HAS_EMISSIVE_TEX", "HAS_METALLIC_ROUGHNESS_TEX",
+    "HAS_DIFFUSE_TEX", "HAS_SPECULAR_GLOSSINESS_TEX", "USE_GLOSSY_MATERIAL",
+    "DIRECTIONAL_LIGHT_SHADOWS", "SPOT_LIGHT_SHADOWS", "POINT_LIGHT_SHADOWS",
+)
+
+
+def one_light_applies(defines: dict, n_directional: int, n_spot: int, n_point: int) -> bool:
+    """Whether ``one_light.frag`` shades a primitive exactly as pyrender's ``mesh.frag``
+    would: a metallic-roughness material with at most a base-colour texture, one
+    directional light, no other lights, no shadows."""
+    return (
+        "USE_METALLIC_MATERIAL" in defines
+        and not any(name in defines for name in _NOT_IN_ONE_LIGHT)
+        and (n_directional, n_spot, n_point) == (1, 0, 0)
+    )
+
+
+class _ShaderCache(ShaderProgramCache):
+    """pyrender's program cache, handing out ``one_light.frag`` for ``mesh.frag``
+    while ``lights`` (directional, spot, point counts of the pass's scene, set by
+    ``_GLRenderer``) and a primitive's defines fit it."""
+
+    def __init__(self, lean: bool) -> None:
+        super().__init__()
+        self.lean = lean
+        self.lights = (0, 0, 0)
+
+    def get_program(self, vertex_shader, fragment_shader, geometry_shader=None, defines=None):
+        if (self.lean and fragment_shader == "mesh.frag"
+                and one_light_applies(defines or {}, *self.lights)):
+            fragment_shader = os.path.join(SHADER_DIR, "one_light.frag")
+        return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+
+
 class _GLRenderer(pyrender.Renderer):
     """pyrender's Renderer with single-sample framebuffers (one per size) and lean reads.
 
@@ -175,8 +220,10 @@ class _GLRenderer(pyrender.Renderer):
     for OFFSCREEN renders, which is all this module does.
     """
 
-    def __init__(self, width: int, height: int, max_sizes: int = 4) -> None:
+    def __init__(self, width: int, height: int, max_sizes: int = 4, lean_shader: bool = True
+                 ) -> None:
         super().__init__(width, height)
+        self._program_cache = _ShaderCache(lean_shader)
         self._fbos: OrderedDict[tuple[int, int], tuple[int, int, int]] = OrderedDict()
         self._max_sizes = max_sizes
         self.read: tuple[str, ...] = ("rgb", "depth")
@@ -195,6 +242,10 @@ class _GLRenderer(pyrender.Renderer):
             GL.glLogicOp(GL.GL_OR)
 
     def _forward_pass(self, scene, flags, seg_node_map=None):
+        self._program_cache.lights = (
+            len(scene.directional_light_nodes), len(scene.spot_light_nodes),
+            len(scene.point_light_nodes),
+        )
         if self.crops is None:
             return super()._forward_pass(scene, flags, seg_node_map)
         return self._crops_forward_pass(scene, flags)
@@ -335,7 +386,8 @@ class _Context:
     the process, so closing one renderer would break all others (EGL_BAD_DISPLAY).
     """
 
-    def __init__(self, width: int, height: int, size_cache: int = 4) -> None:
+    def __init__(self, width: int, height: int, size_cache: int = 4,
+                 lean_shader: bool = True) -> None:
         from pyrender.platforms import egl
 
         device = egl.get_device_by_index(int(os.environ.get("EGL_DEVICE_ID", "0")))
@@ -346,7 +398,7 @@ class _Context:
         platform._egl_display = platform._egl_context = None
         self.acquire()
         try:
-            self.gl = _GLRenderer(width, height, max_sizes=size_cache)
+            self.gl = _GLRenderer(width, height, max_sizes=size_cache, lean_shader=lean_shader)
         finally:
             self.release()
 
@@ -385,6 +437,9 @@ class Renderer:
             ``znear``; 0.01 m gives sub-millimetre depth steps out to several m).
         mesh_cache_size: most object meshes kept uploaded (LRU by render key).
         size_cache: most image sizes whose framebuffers are kept.
+        lean_shader: shade with ``shaders/one_light.frag`` where it gives pyrender's
+            images (always, for this class's scenes); False: pyrender's own
+            ``mesh.frag``, for comparison (``vipose-bench-render``).
 
     The GL context is created on first use. Use as a context manager, or call
     :meth:`close`, to free it deterministically.
@@ -397,6 +452,7 @@ class Renderer:
         zfar: float = 20.0,
         mesh_cache_size: int = 64,
         size_cache: int = 4,
+        lean_shader: bool = True,
     ) -> None:
         if not 0 < znear < zfar:
             raise RenderError(f"need 0 < znear < zfar, got znear={znear}, zfar={zfar}")
@@ -405,6 +461,7 @@ class Renderer:
             raise RenderError("mesh_cache_size and size_cache must be >= 1")
         self._cache_size = int(mesh_cache_size)
         self._size_cache = int(size_cache)
+        self.lean_shader = bool(lean_shader)
         self._ctx: _Context | None = None
         self._lock = threading.Lock()
         self._closed = False
@@ -559,7 +616,7 @@ class Renderer:
             if self._closed:
                 raise RenderError("renderer is closed")
             if self._ctx is None:
-                self._ctx = _Context(width, height, self._size_cache)
+                self._ctx = _Context(width, height, self._size_cache, self.lean_shader)
             ctx = self._ctx
             ctx.acquire()
             try:

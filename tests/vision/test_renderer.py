@@ -372,3 +372,57 @@ def test_render_crops_bad_inputs(box: ObjectModel) -> None:
         assert r.render_crops([(box, _pose(), Ks)], 64, 48).any()
     with pytest.raises(RenderError, match="closed"):
         r.render_crops([(box, _pose(), K)], 64, 48)
+
+
+# ---------------------------------------------------------------------------- the lean shader
+
+
+def test_one_light_applies_only_where_it_shades_like_pyrender() -> None:
+    from vipose.service.vision.renderer import one_light_applies
+
+    plain = {"USE_METALLIC_MATERIAL": 1, "NORMAL_LOC": 1, "MAX_DIRECTIONAL_LIGHTS": 4}
+    assert one_light_applies(plain, 1, 0, 0)
+    assert one_light_applies({**plain, "HAS_BASE_COLOR_TEX": 1, "COLOR_0_LOC": 3}, 1, 0, 0)
+    assert not one_light_applies(plain, 2, 0, 0)  # two lights
+    assert not one_light_applies(plain, 1, 1, 0)  # a spot light beside
+    assert not one_light_applies(plain, 1, 0, 1)  # a point light beside
+    assert not one_light_applies(plain, 0, 0, 0)  # no light: pyrender shades ambient only
+    for extra in ("HAS_NORMAL_TEX", "HAS_EMISSIVE_TEX", "DIRECTIONAL_LIGHT_SHADOWS"):
+        assert not one_light_applies({**plain, extra: 1}, 1, 0, 0)
+    assert not one_light_applies({"USE_GLOSSY_MATERIAL": 1}, 1, 0, 0)
+
+
+def test_lean_shader_gives_pyrenders_images_bit_for_bit(renderer: Renderer, box: ObjectModel,
+                                                       red_sphere: ObjectModel) -> None:
+    """Textured built-ins, vertex colours, a uniform colour, a tint, another light, the
+    crops pass: what the network was trained on must not change by one level."""
+    from vipose.bench.render import FRAME_K, scene
+    from vipose.datagen.models import builtin_model
+
+    uniform = recoloured(red_sphere, colour=(0.3, 0.7, 0.2))
+    white = recoloured(builtin_model("sugar_box"), colour=(1.0, 1.0, 1.0))
+    light = Light(intensity=2.0, direction=(0.4, -0.3, 1.0), ambient=0.25,
+                  colour=(1.0, 0.9, 0.7))
+    objects = [*scene(5), (box, _pose((0.05, 0.05, 0.3), (0.3, 0.5, 0.1))),
+               (red_sphere, _pose((-0.06, 0.04, 0.35))), (uniform, _pose((0.0, -0.06, 0.4)))]
+    views = _crop_views(5)
+    with Renderer(lean_shader=False) as reference:
+        assert renderer.lean_shader and not reference.lean_shader
+        for kwargs in ({}, {"light": light}):
+            want = reference.render(objects, FRAME_K, W, H, **kwargs)
+            got = renderer.render(objects, FRAME_K, W, H, **kwargs)
+            np.testing.assert_array_equal(got.rgb, want.rgb)
+            np.testing.assert_array_equal(got.depth, want.depth)
+            np.testing.assert_array_equal(renderer.render_crops(views, 160, 120, **kwargs),
+                                          reference.render_crops(views, 160, 120, **kwargs))
+        tinted = [(white, _pose((0.0, 0.0, 0.4), (0.2, 0.9, 0.0)))]
+        np.testing.assert_array_equal(
+            renderer.render(tinted, K, W, H, tints=[(0.9, 0.5, 0.1)]).rgb,
+            reference.render(tinted, K, W, H, tints=[(0.9, 0.5, 0.1)]).rgb)
+        # ... and the two really ran different programs.
+        names = {n for key in renderer._ctx.gl._program_cache._program_cache
+                 for n, _ in key[1:]}
+        ref_names = {n for key in reference._ctx.gl._program_cache._program_cache
+                     for n, _ in key[1:]}
+    assert "one_light.frag" in names and "mesh.frag" not in names
+    assert "mesh.frag" in ref_names and "one_light.frag" not in ref_names
