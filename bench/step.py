@@ -22,7 +22,9 @@ One run measures, per preset (``--preset lite|paper|both``):
 
 Every row names its inference runtime (``--runtime``: the service's
 ``models.runtime``; ``both``: torch and onnxruntime alternating per object count,
-with the ratio), and the header the CPU kernels torch uses and the load average.
+with the ratio) and the renderer's shader (``--shader``: one_light, the service's;
+``both``: pyrender's own shader beside it, the same images), and the header the
+CPU kernels torch uses and the load average.
 
 The lite preset uses the shipped weights; the paper preset has no trained
 weights, so it runs a random-init network (the same compute). Objects that the
@@ -34,6 +36,7 @@ figures depend on the machine and its load (run it on an idle machine).
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import platform
 import sys
@@ -54,6 +57,9 @@ from .common import loopback_endpoint, peer_config
 
 __all__ = ["main", "offline_run"]
 
+# The renderer's shaders (Renderer(lean_shader=...)): pyrender's mesh.frag and the
+# project's one_light.frag, the same images.
+SHADERS = ("pyrender", "one_light")
 _STAGES = ("decode", "imu", "render", "crop", "network", "update", "encode", "publish")
 
 
@@ -69,9 +75,10 @@ def _models(seq, n: int) -> list[tuple[str, str]]:
 
 
 def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
-                iterations: int = 1) -> dict[str, Any]:
+                iterations: int = 1, lean_shader: bool = True) -> dict[str, Any]:
     """Time every stage of ``frames`` tracking steps of ``n_objects`` objects
-    (``iterations`` network passes per frame: the tracker's test-time refinement)."""
+    (``iterations`` network passes per frame: the tracker's test-time refinement;
+    ``lean_shader`` False: pyrender's own shader, the same images, for comparison)."""
     from vipose.protocol import codec
     from vipose.protocol.keys import pose_key
     from vipose.service.node.replies import pose_message
@@ -87,7 +94,7 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
         else {}
     imu = ImuBuffer(capacity_s=2.0)
     reinits = reduced = 0
-    with Renderer() as renderer:
+    with Renderer(lean_shader=lean_shader) as renderer:
         tracker = Tracker(predictor, renderer, seq.intr,
                           TrackerConfig(net_hw=predictor.input_hw, iterations=iterations))
         for obj, src in objs:
@@ -238,7 +245,7 @@ def _table(res: dict[str, Any]) -> str:
              f"{env.get('loadavg_end')} at the end"]
     for preset, r in res["presets"].items():
         lines.append(f"\n[{preset}] model: {r['model']}, {r['precision']}, runtime "
-                     f"{r['runtime']}")
+                     f"{r['runtime']}, shader {r.get('shader', 'one_light')}")
         head = "objects |     runtime | " + " | ".join(f"{s:>7}" for s in _STAGES) + \
             " |  step ms |  fps | obj-fps | track obj-fps"
         lines.append(head)
@@ -324,11 +331,13 @@ def targets(presets: dict[str, Any]) -> list[dict[str, Any]]:
 
 def _variant_pairs(presets: dict[str, Any]) -> list[tuple[str, str]]:
     """(first key, second key) of the runs of one preset that differ in precision
-    alone (float32, bfloat16) or in runtime alone (torch, onnxruntime)."""
+    alone (float32, bfloat16), in runtime alone (torch, onnxruntime) or in shader
+    alone (pyrender, one_light)."""
     out = []
     for k in presets:
         parts = k.split("/")
-        for a, b in (("float32", "bfloat16"), ("torch", "onnxruntime")):
+        for a, b in (("float32", "bfloat16"), ("torch", "onnxruntime"),
+                     ("pyrender", "one_light")):
             if a in parts:
                 other = "/".join(b if x == a else x for x in parts)
                 if other in presets:
@@ -356,6 +365,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--runtime", choices=(*RUNTIMES, "both"), default=None,
                    help="inference runtime (default: the service's models.runtime); both: "
                    "torch and onnxruntime, alternating per object count, with the ratio")
+    p.add_argument("--shader", choices=(*SHADERS, "both"), default="one_light",
+                   help="the renderer's shader (default one_light, the service's); both: "
+                   "pyrender's own mesh.frag (the same images) and one_light, alternating "
+                   "per object count, with the ratio; the end-to-end run is one_light's")
     p.add_argument("--no-service", action="store_true", help="skip the end-to-end run")
     p.add_argument("--e2e-seconds", type=float, default=8.0,
                    help="length of the end-to-end replay, s")
@@ -408,31 +421,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     precisions = ("float32", "bfloat16") if args.precision == "both" else (
         args.precision or ModelsConfig().precision,)
     runtimes = RUNTIMES if args.runtime == "both" else (args.runtime or ModelsConfig().runtime,)
+    shaders = SHADERS if args.shader == "both" else (args.shader,)
     try:
         for preset in presets:
             # the variants of a preset alternate per object count (a loaded machine
             # drifts between runs; what is compared should run side by side)
             preds = {}
             for precision in precisions:
-                for runtime in runtimes:
+                for runtime, shader in itertools.product(runtimes, shaders):
                     key = "/".join([preset] + [precision] * (len(precisions) > 1)
-                                   + [runtime] * (len(runtimes) > 1))
+                                   + [runtime] * (len(runtimes) > 1)
+                                   + [shader] * (len(shaders) > 1))
                     pred, what = _predictor(preset, device, precision, runtime)
                     if pred.runtime != runtime and len(runtimes) > 1:
                         print(f"[{key}] skipped: runs on {pred.runtime}", file=sys.stderr)
                         continue
-                    preds[key] = pred, precision, runtime
+                    preds[key] = pred, precision, runtime, shader
                     res["presets"][key] = {"model": what, "precision": pred.precision,
-                                           "runtime": pred.runtime, "offline": []}
+                                           "runtime": pred.runtime, "shader": shader,
+                                           "offline": []}
             settle(f"bench {preset}")
             for n in args.objects:
-                for key, (pred, _, _) in preds.items():
+                for key, (pred, _, _, shader) in preds.items():
                     print(f"[{key}] {n} object(s), {args.frames} frames ...", file=sys.stderr,
                           flush=True)
                     res["presets"][key]["offline"].append(
-                        offline_run(seq, pred, n, args.frames, pub_session, args.iterations))
-            for key, (_, precision, runtime) in preds.items():
-                if not args.no_service:
+                        offline_run(seq, pred, n, args.frames, pub_session, args.iterations,
+                                    lean_shader=shader == "one_light"))
+            for key, (_, precision, runtime, shader) in preds.items():
+                if not args.no_service and shader == "one_light":
                     print(f"[{key}] end to end through the service ...", file=sys.stderr,
                           flush=True)
                     res["presets"][key]["e2e"] = _e2e(preset, cache, args.e2e_seconds,

@@ -75,6 +75,21 @@ def test_bench_precision_both_measures_each_and_the_ratio(tmp_path, capsys):
     assert "bfloat16 / lite/float32 step time: 1 obj" in capsys.readouterr().out
 
 
+def test_bench_shader_both_measures_each_and_the_ratio(tmp_path, capsys):
+    out = tmp_path / "bench.json"
+    rc = bench_all.main(["--preset", "lite", "--objects", "1", "--frames", "2",
+                         "--shader", "both", "--no-service",
+                         "--cache", str(tmp_path / "cache"), "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert sorted(res["presets"]) == ["lite/one_light", "lite/pyrender"]
+    assert [res["presets"][k]["shader"] for k in sorted(res["presets"])] == \
+        ["one_light", "pyrender"]
+    assert all(res["presets"][k]["offline"][0]["stages_ms"]["render"] > 0
+               for k in res["presets"])
+    assert "one_light / lite/pyrender step time: 1 obj" in capsys.readouterr().out
+
+
 def test_bench_refuses_bad_arguments():
     with pytest.raises(SystemExit) as e:
         bench_all.main(["--objects", "0"])
