@@ -1,9 +1,10 @@
 """``vipose-bench-service``: the service against a replay at 25 Hz, per object count.
 
-For each ``--objects N``: a synthetic recording of the first N built-in objects
-(``vipose-synth``'s generator; cached under ``--cache``), an in-process service
-on an embedded peer (127.0.0.1, its own port) and a replaying peer linked to it
-over TCP loopback, ``--init-from-gt``. Reported:
+For each ``--objects N``: a synthetic recording of N objects (the built-ins, then
+procedural ones beyond five; ``vipose-synth``'s generator, cached under
+``--cache``), an in-process service on an embedded peer (127.0.0.1, its own
+port) and a replaying peer linked to it over TCP loopback, ``--init-from-gt``.
+Reported:
 
 - frames in / processed / dropped (by reason) from the service's counters;
 - frame-to-pose latency: receive time of each object's pose at the replaying
@@ -42,6 +43,10 @@ from .common import loopback_endpoint, peer_config, percentiles, wait_linked
 __all__ = ["main", "run_once"]
 
 
+#: Most objects on one rig a run tracks (the performance target's 8).
+MAX_BENCH_OBJECTS = 8
+
+
 def _untrained_model(path: Path) -> Path:
     import torch
 
@@ -64,7 +69,9 @@ def _recording(cache: Path, n_objects: int, seconds: float, width: int, height: 
 
     path = cache / f"bench-{n_objects}obj-{seconds:g}s-{width}x{height}.mcap"
     if not path.exists():
-        objs = tuple(BUILTIN_OBJECTS[:n_objects])
+        # the built-ins, then procedural objects beyond five
+        objs = tuple(BUILTIN_OBJECTS[:n_objects]) + tuple(
+            f"procedural:{i}" for i in range(max(0, n_objects - len(BUILTIN_OBJECTS))))
         print(f"synthesizing {path.name} ({', '.join(objs)}) ...", file=sys.stderr)
         scale = width / 640
         synthesize(SynthConfig(objects=objs, seconds=seconds, width=width, height=height,
@@ -248,7 +255,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="vipose-bench-service", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--objects", type=int, nargs="+", default=[1, 5], metavar="N",
-                   help="object counts to run (1..5 built-in objects on one rig)")
+                   help="object counts to run on one rig (1..8: the built-in objects, "
+                   "then procedural ones)")
     p.add_argument("--seconds", type=float, default=10.0, help="recording length, s")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)
@@ -271,8 +279,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="where synthesized recordings are kept")
     add_json_option(p, "the figures too")
     args = p.parse_args(argv)
-    if any(not 1 <= n <= 5 for n in args.objects):
-        p.error("--objects: 1 to 5")
+    if any(not 1 <= n <= MAX_BENCH_OBJECTS for n in args.objects):
+        p.error(f"--objects: 1 to {MAX_BENCH_OBJECTS}")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)

@@ -94,3 +94,17 @@ def test_bench_refuses_bad_arguments():
     with pytest.raises(SystemExit) as e:
         bench_all.main(["--objects", "0"])
     assert e.value.code == 2
+
+
+def test_service_bench_recording_of_eight_objects(tmp_path):
+    """vipose-bench-service's rig beyond the five built-ins: procedural objects."""
+    from vipose.bench import service as bench_service
+    from vipose.datagen.sequences import load_sequence
+
+    rec = bench_service._recording(tmp_path, 8, 0.2, 160, 120)
+    names = sorted(load_sequence(rec).models)
+    assert len(names) == 8
+    assert sum(n.startswith("procedural") for n in names) == 3
+    with pytest.raises(SystemExit) as e:
+        bench_service.main(["--objects", "9", "--cache", str(tmp_path)])
+    assert e.value.code == 2
