@@ -40,7 +40,8 @@ Implementation notes (pyrender 0.1.45; costs in docs/performance.md, "Rendering"
   light and matte, untextured-but-for-colour materials, so ``_GLRenderer`` hands
   its program cache ``shaders/one_light.frag`` instead: the same terms for that
   one case, the same images bit for bit on llvmpipe, about half the fragment
-  cost (``Renderer(lean_shader=False)`` gives pyrender's own).
+  cost; its programs also look each uniform's location up once instead of on
+  every call (``Renderer(lean_shader=False)`` gives pyrender's own of both).
 * Masks: with one object the mask is where depth was written (no extra pass);
   with several, one flat-colour (SEG) pass labels the front-most object per
   pixel. Unoccluded masks for ``visibility`` come from one more flat pass with
@@ -56,6 +57,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 import contextlib  # noqa: E402
 import threading  # noqa: E402
+import types  # noqa: E402
 from collections import OrderedDict  # noqa: E402
 from collections.abc import Iterator, Sequence  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
@@ -64,7 +66,7 @@ import numpy as np  # noqa: E402
 import pyrender  # noqa: E402
 from OpenGL import EGL, GL  # noqa: E402
 from pyrender.constants import ProgramFlags, RenderFlags  # noqa: E402
-from pyrender.shader_program import ShaderProgramCache  # noqa: E402
+from pyrender.shader_program import ShaderProgram, ShaderProgramCache  # noqa: E402
 
 from .meshes import ObjectModel, render_arrays  # noqa: E402
 
@@ -195,10 +197,42 @@ def one_light_applies(defines: dict, n_directional: int, n_spot: int, n_point: i
     )
 
 
+def _set_uniform(program: ShaderProgram, name: str, value, unsigned: bool = False) -> None:
+    """pyrender's ``ShaderProgram.set_uniform`` with each location looked up once per
+    program (pyrender asks GL for it on every call, about 16 per object per render)
+    and names the program lacks skipped without raising; the same GL calls else."""
+    locations = program.__dict__.setdefault("_locations", {})
+    key = (program._program_id, name)
+    loc = locations.get(key)
+    if loc is None:
+        loc = locations[key] = GL.glGetUniformLocation(program._program_id, name)
+    if loc == -1:
+        return
+    try:
+        if isinstance(value, np.ndarray):
+            if value.ndim == 1:
+                if unsigned or np.issubdtype(value.dtype, np.unsignedinteger):
+                    kind, value = "u", value.astype(np.uint32)
+                elif np.issubdtype(value.dtype, np.integer):
+                    kind, value = "i", value.astype(np.int32)
+                else:
+                    kind, value = "f", value.astype(np.float32)
+                ShaderProgram._FUNC_MAP[(value.shape[0], kind)](loc, 1, value)
+            else:
+                ShaderProgram._FUNC_MAP[value.shape[:2]](loc, 1, GL.GL_TRUE, value)
+        elif isinstance(value, float):
+            GL.glUniform1f(loc, value)
+        elif isinstance(value, int):  # bool too, as pyrender
+            (GL.glUniform1ui if unsigned else GL.glUniform1i)(loc, value)
+    except Exception:  # noqa: BLE001 - pyrender ignores a uniform it cannot set
+        pass
+
+
 class _ShaderCache(ShaderProgramCache):
     """pyrender's program cache, handing out ``one_light.frag`` for ``mesh.frag``
     while ``lights`` (directional, spot, point counts of the pass's scene, set by
-    ``_GLRenderer``) and a primitive's defines fit it."""
+    ``_GLRenderer``) and a primitive's defines fit it, and programs whose
+    ``set_uniform`` caches locations (:func:`_set_uniform`)."""
 
     def __init__(self, lean: bool) -> None:
         super().__init__()
@@ -209,7 +243,10 @@ class _ShaderCache(ShaderProgramCache):
         if (self.lean and fragment_shader == "mesh.frag"
                 and one_light_applies(defines or {}, *self.lights)):
             fragment_shader = os.path.join(SHADER_DIR, "one_light.frag")
-        return super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+        program = super().get_program(vertex_shader, fragment_shader, geometry_shader, defines)
+        if self.lean and "set_uniform" not in program.__dict__:
+            program.set_uniform = types.MethodType(_set_uniform, program)
+        return program
 
 
 class _GLRenderer(pyrender.Renderer):
@@ -438,8 +475,9 @@ class Renderer:
         mesh_cache_size: most object meshes kept uploaded (LRU by render key).
         size_cache: most image sizes whose framebuffers are kept.
         lean_shader: shade with ``shaders/one_light.frag`` where it gives pyrender's
-            images (always, for this class's scenes); False: pyrender's own
-            ``mesh.frag``, for comparison (``vipose-bench-render``).
+            images (always, for this class's scenes) and look each uniform's
+            location up once; False: pyrender's own ``mesh.frag`` and uniform
+            calls, for comparison (``vipose-bench-render``, ``vipose-bench --shader``).
 
     The GL context is created on first use. Use as a context manager, or call
     :meth:`close`, to free it deterministically.

@@ -424,5 +424,10 @@ def test_lean_shader_gives_pyrenders_images_bit_for_bit(renderer: Renderer, box:
                  for n, _ in key[1:]}
         ref_names = {n for key in reference._ctx.gl._program_cache._program_cache
                      for n, _ in key[1:]}
+        programs = list(renderer._ctx.gl._program_cache._program_cache.values())
+        ref_programs = list(reference._ctx.gl._program_cache._program_cache.values())
     assert "one_light.frag" in names and "mesh.frag" not in names
     assert "mesh.frag" in ref_names and "one_light.frag" not in ref_names
+    # the lean path's programs looked their uniforms up once; pyrender's ask GL each call
+    assert all(p.__dict__.get("_locations") for p in programs)
+    assert not any("_locations" in p.__dict__ for p in ref_programs)
