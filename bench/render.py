@@ -117,9 +117,9 @@ def run(repeats: int, warmup: int) -> tuple[list[dict], dict]:
 def _crop_rows(renderer: Renderer, reference: Renderer, repeats: int, warmup: int
                ) -> list[dict]:
     """The tracker's per-object crops: one ``render`` per crop against one
-    ``render_crops`` pass, and that pass shaded by pyrender's own ``mesh.frag``
-    (``reference``, the same images), timed in alternating blocks so drift hits
-    all alike."""
+    ``render_crops`` pass, and that pass shaded by pyrender's own ``mesh.frag`` and
+    uniform calls (``reference``, the same images), timed in alternating blocks so
+    drift hits all alike."""
     rows = []
     for width, height, _ in SIZES[1:]:
         for n in (1, 5, 8):
@@ -169,7 +169,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "1 and 5 objects, shaded or masks only, with and without visibility; then the "
         "tracker's crops (kind 'crops': 1, 5, 8 objects, each in its own crop window), "
         "one render per crop against one render_crops pass, and that pass with pyrender's "
-        "own shader (pyrender.frag: the same images; ratio = to one render per crop).",
+        "own shader and uniform calls (pyrender.frag: the same images; ratio = to one "
+        "render per crop).",
     )
     parser.add_argument("--repeats", type=int, default=50, help="timed calls per row")
     parser.add_argument("--warmup", type=int, default=5, help="untimed calls per row first")

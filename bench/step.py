@@ -78,7 +78,8 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
                 iterations: int = 1, lean_shader: bool = True) -> dict[str, Any]:
     """Time every stage of ``frames`` tracking steps of ``n_objects`` objects
     (``iterations`` network passes per frame: the tracker's test-time refinement;
-    ``lean_shader`` False: pyrender's own shader, the same images, for comparison)."""
+    ``lean_shader`` False: pyrender's own shader and uniform calls, the same images,
+    for comparison)."""
     from vipose.protocol import codec
     from vipose.protocol.keys import pose_key
     from vipose.service.node.replies import pose_message
