@@ -3,10 +3,10 @@
 # (scripts/train_lite_v4.sh): eight more training recordings (procedural:305-344, six
 # of them with one held, moving object, six under heavy occlusion); the shipped
 # tracker run on all 19 training recordings (vipose-eval --poses); then the visual
-# branch and head
-# trained again from those estimates beside synthetic pairs, this time with no
-# appearance randomisation (the second round's --appearance-prob 0.2 is the suspect
-# of its heavy-occlusion losses on textured objects); then averaged with the base.
+# branch and head trained again from those estimates beside synthetic pairs, this
+# time with no appearance randomisation (the second round's --appearance-prob 0.2
+# is the suspect of its heavy-occlusion losses on textured objects); then averaged
+# with the base.
 #
 # Never in training: procedural:800+ (validation 850-889, held-out 900-909), the
 # scanned meshes of scripts/eval.sh, and every test / validation seed (< 1000).
