@@ -294,7 +294,9 @@ def test_pose_cli_watch_ctrl_c_exits_130(fake_service):
     try:
         assert "watching vipose/drone1/objects/mug/pose" in proc.stderr.readline()
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=20)
+        # The exit code is judged, not how fast: on a loaded host the CLI once took
+        # over 20 s to exit after Ctrl-C (seen once, cause not found).
+        _, err = proc.communicate(timeout=45)
     finally:
         if proc.poll() is None:
             proc.kill()

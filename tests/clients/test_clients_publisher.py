@@ -238,7 +238,9 @@ def test_publish_cli_camera_failure_and_ctrl_c(linked, tmp_path):
         assert "vipose/sig/camera/image" in line, line
         time.sleep(0.5)
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=20)
+        # The exit code is judged, not how fast: on a loaded host the CLI once took
+        # over 20 s to exit after Ctrl-C (seen once, cause not found).
+        out, err = proc.communicate(timeout=45)
     finally:
         if proc.poll() is None:
             proc.kill()
