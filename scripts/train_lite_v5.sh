@@ -49,22 +49,12 @@ printf '%s\n' "${new[@]}" | xargs -P "$JOBS" -L1 sh -c '
   fi
 '
 RECS=(data/train_v2/train_10*.mcap "$R3" data/train_v5/train_10*.mcap)
+# shellcheck source=scripts/dagger_round.sh
+source scripts/dagger_round.sh
 # 2. the tracker's own estimates, tracking protocol (first 10 s of each recording)
-printf '%s\n' "${RECS[@]}" | xargs -P "$JOBS" -I{} sh -c '
-  n=$(basename "$1" .mcap)
-  [ -f "$2/rollouts/$n.npz" ] || .venv/bin/vipose-eval "$1" --model "$3" \
-    --protocol tracking --methods vipose --threads 1 --quiet --max-frames 250 \
-    --poses "$2/rollouts/$n.npz" --json "$2/rollouts/$n.json" > "$2/rollouts/$n.txt"
-' _ {} "$OUT" "$BASE"
+dagger_rollouts "$OUT" "$BASE" "$JOBS" "${RECS[@]}"
 # 3. the visual branch and head, as in train_lite_v4.sh, without --appearance-prob
-[ -f "$OUT/lite_v5.pt" ] || .venv/bin/vipose-train --out "$OUT/lite_v5.pt" --init "$BASE" \
-  --objects cracker_box sugar_box tomato_soup_can mustard_bottle large_clamp procedural:0-399 \
-  --recordings "${RECS[@]}" --rollouts "$OUT"/rollouts/*.npz --rollout-prob 0.5 \
-  --prior --recorded-perturb tracking --min-visible 0 --stage1-recorded-fraction 0.5 \
-  --perturb tracking --occluder-prob 0.5 --stage2-epochs 0 \
-  --stage1-epochs 8 --stage1-minutes "${MINUTES:-40}" --epoch-samples 5000 --batch 32 \
-  --optimizer adam --lr-scale 0.1 --threads "${THREADS:-2}" --workers 1 --val-pairs 256 \
-  --val-every 300 --fp16 --seed 5 --json "$OUT/lite_v5.train.json" --quiet
+dagger_train "$OUT" lite_v5 "$BASE" --stage1-epochs 8 --stage1-minutes "${MINUTES:-40}" \
+  --seed 5
 # 4. the mean with the base (itself the mean of the first two rounds)
-[ -f "$OUT/soup.pt" ] || .venv/bin/python -m vipose.training.average "$BASE" \
-  "$OUT/lite_v5.pt" --weights 0.5 0.5 --out "$OUT/soup.pt" --fp16
+dagger_average "$BASE" "$OUT/lite_v5.pt" "$OUT/soup.pt"

@@ -1,0 +1,41 @@
+# Shared steps of one DAgger-style round (scripts/train_lite_v4.sh, v5, v6): source
+# this file, then call the three functions. Every step is skipped when its output
+# exists, so a round resumes where it stopped.
+#
+#   dagger_rollouts OUT BASE JOBS REC...    the BASE tracker's own estimates (tracking
+#                                           protocol, first 10 s) on each recording
+#   dagger_train OUT NAME BASE ARG...       the visual branch and head from BASE on
+#                                           synthetic pairs and the recordings (RECS)
+#                                           from those estimates; ARG: round-specific
+#                                           vipose-train options
+#   dagger_average BASE NEW OUT             the mean of the two weights (a model soup)
+
+dagger_rollouts() {
+  local out=$1 base=$2 jobs=$3
+  shift 3
+  mkdir -p "$out/rollouts"
+  printf '%s\n' "$@" | xargs -P "$jobs" -I{} sh -c '
+    n=$(basename "$1" .mcap)
+    [ -f "$2/rollouts/$n.npz" ] || .venv/bin/vipose-eval "$1" --model "$3" \
+      --protocol tracking --methods vipose --threads 1 --quiet --max-frames 250 \
+      --poses "$2/rollouts/$n.npz" --json "$2/rollouts/$n.json" > "$2/rollouts/$n.txt"
+  ' _ {} "$out" "$base"
+}
+
+dagger_train() {
+  local out=$1 name=$2 base=$3
+  shift 3
+  [ -f "$out/$name.pt" ] || .venv/bin/vipose-train --out "$out/$name.pt" --init "$base" \
+    --objects cracker_box sugar_box tomato_soup_can mustard_bottle large_clamp procedural:0-399 \
+    --recordings "${RECS[@]}" --rollouts "$out"/rollouts/*.npz --rollout-prob 0.5 \
+    --prior --recorded-perturb tracking --min-visible 0 --stage1-recorded-fraction 0.5 \
+    --perturb tracking --occluder-prob 0.5 --stage2-epochs 0 "$@" \
+    --epoch-samples 5000 --batch 32 --optimizer adam --lr-scale 0.1 \
+    --threads "${THREADS:-2}" --workers 1 --val-pairs 256 --val-every 300 --fp16 \
+    --json "$out/$name.train.json" --quiet
+}
+
+dagger_average() {
+  [ -f "$3" ] || .venv/bin/python -m vipose.training.average "$1" "$2" \
+    --weights 0.5 0.5 --out "$3" --fp16
+}
