@@ -22,6 +22,7 @@ from vipose.service.vision.imu_propagation import (
     DEFAULT_PRIOR_ROTATION_GAIN,
     DEFAULT_PRIOR_TRANSLATION_GAIN,
     DEFAULT_PRIOR_VELOCITY,
+    DEFAULT_VISIBILITY_GATE,
 )
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
@@ -104,6 +105,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fraction of the object's smoothed camera-frame velocity added to the "
                    "gyro prior's position, as the service's tracking.prior_velocity "
                    f"(default: the service's, {DEFAULT_PRIOR_VELOCITY:g}; 0 = off)")
+    p.add_argument("--visibility-gate", type=float, nargs=2, default=DEFAULT_VISIBILITY_GATE,
+                   metavar=("LO", "HI"),
+                   help="with a model that has a visibility head: from the gyro prior, no "
+                   "residual where it sees under LO of the object, all of it from HI up, "
+                   "ramped between, as the service's tracking.visibility_gate_lo / _hi "
+                   f"(default: the service's, {DEFAULT_VISIBILITY_GATE[0]:g} "
+                   f"{DEFAULT_VISIBILITY_GATE[1]:g}: off)")
     p.add_argument("--loss-min-frames", type=int, default=DEFAULT_LOSS_MIN_FRAMES, metavar="N",
                    help="frames the loss criterion's window must hold before it may declare "
                    "a loss, as the service's tracking.loss_min_frames (default: the service's, "
@@ -132,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
                      "window)")
     if not 0.0 <= args.prior_velocity <= 1.0:
         parser.error("--prior-velocity must be in [0, 1]")
+    if not 0.0 <= args.visibility_gate[0] <= args.visibility_gate[1] <= 1.0:
+        parser.error("--visibility-gate needs 0 <= LO <= HI <= 1")
     if args.prior_max_step is not None and not all(x > 0 for x in args.prior_max_step):
         parser.error("--prior-max-step values must be positive")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -203,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
                                loss_min_frames=args.loss_min_frames,
                                **prior_settings(*args.prior_gain, *(args.prior_max_step
                                                                     or (0.0, 0.0)),
-                                                velocity=args.prior_velocity))
+                                                velocity=args.prior_velocity,
+                                                visibility_gate=tuple(args.visibility_gate)))
         for protocol in protocols:
             results[protocol] = evaluate(seqs, args.methods, predictors, renderer, config,
                                          progress=bar.update,
@@ -222,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
                        "prior_gain": list(args.prior_gain),
                        "prior_max_step": args.prior_max_step,
                        "prior_velocity": args.prior_velocity,
+                       "visibility_gate": list(args.visibility_gate),
                        "loss_min_frames": args.loss_min_frames},
            "wall_s": round(time.perf_counter() - t0, 2), "protocols": summaries}
     for protocol in protocols:

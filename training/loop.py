@@ -43,7 +43,8 @@ from vipose.service.vision.network import (
 
 log = logging.getLogger("vipose.train")
 
-__all__ = ["StageConfig", "TrainConfig", "batch_to_torch", "run_stage"]
+__all__ = ["StageConfig", "TrainConfig", "batch_to_torch", "run_stage", "train_visibility",
+           "visibility_metrics"]
 
 
 @dataclass(frozen=True)
@@ -224,6 +225,76 @@ def run_stage(
             t_ckpt = time.monotonic()
     _save(ckpt_path, model, meta, stage, state, opt, done=True)
     return state
+
+
+def visibility_metrics(prob: np.ndarray, target: np.ndarray, threshold: float = 0.25
+                       ) -> dict[str, float]:
+    """How well predicted visible shares ``prob`` match the true ones ``target``
+    (both (N,), 0-1): mean absolute error, and the recall / precision of "under
+    ``threshold`` visible" (the frames a gate would hold; NaN where undefined)."""
+    prob = np.asarray(prob, np.float64)
+    target = np.asarray(target, np.float64)
+    low_t, low_p = target < threshold, prob < threshold
+    hits = float(np.sum(low_t & low_p))
+    return {"mae": float(np.mean(np.abs(prob - target))) if len(prob) else float("nan"),
+            "low_recall": hits / low_t.sum() if low_t.any() else float("nan"),
+            "low_precision": hits / low_p.sum() if low_p.any() else float("nan"),
+            "low_share": float(low_t.mean()) if len(prob) else float("nan")}
+
+
+def train_visibility(model: VIPoseNet, batches: Iterator[dict[str, np.ndarray]],
+                     device: torch.device, minutes: float, lr: float = 1e-3,
+                     validate: Callable[[VIPoseNet], dict[str, float]] | None = None,
+                     val_every: int = 100, max_samples: int | None = None,
+                     progress: Callable[[int, dict], None] | None = None) -> dict[str, Any]:
+    """Train only the visibility head (``model.head_vis``) for ``minutes`` of wall
+    clock (or until ``max_samples`` pairs): binary cross-entropy of its logit
+    against each pair's true visible share (``batch["visible_fraction"]``), on the
+    frozen visual branch's features (eval mode: its BatchNorm statistics
+    untouched), Adam at ``lr``. The poses the model predicts do not change.
+    Returns the run's record (samples, steps, history)."""
+    if not model.cfg.visibility_head:
+        raise ValueError("the model has no visibility head (add_visibility_head)")
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    params = list(model.head_vis.parameters())
+    for p in params:
+        p.requires_grad_(True)
+    opt = torch.optim.Adam(params, lr=lr)
+    samples = steps = 0
+    history: list[dict] = []
+    t0 = time.monotonic()
+    try:
+        while time.monotonic() - t0 < 60 * minutes and (max_samples is None
+                                                        or samples < max_samples):
+            batch = next(batches)
+            img_t, img_r, _, _ = batch_to_torch(batch, device)
+            target = torch.from_numpy(np.asarray(batch["visible_fraction"], np.float32)
+                                      ).to(device).clamp(0, 1)
+            with torch.no_grad():
+                feat = model.visual(img_t, img_r)
+            logit = model.head_vis(feat).squeeze(1)
+            loss = torch.nn.functional.binary_cross_entropy_with_logits(logit, target)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            samples += len(target)
+            steps += 1
+            rec: dict[str, Any] = {"step": steps, "samples": samples, "loss": float(loss),
+                                   "t": round(time.monotonic() - t0, 1)}
+            if validate is not None and steps % val_every == 0:
+                rec["val"] = validate(model)
+                log.info("visibility step %d: %s", steps, json.dumps(rec["val"]))
+            if steps % 20 == 0 or "val" in rec:
+                history.append(rec)
+            if progress:
+                progress(samples, rec)
+    finally:
+        for p in model.parameters():
+            p.requires_grad_(True)
+    return {"samples": samples, "steps": steps, "minutes": round((time.monotonic() - t0) / 60, 2),
+            "history": history[-200:]}
 
 
 def _save(path: Path, model: VIPoseNet, meta: dict, stage: StageConfig, state: StageState,

@@ -39,6 +39,9 @@ examples:
   # perturbation mixture a tracker meets):
   vipose-train --out my_part.pt --init service/weights/lite.pt --objects ./my_part.ply \
       --stage2-epochs 0 --stage1-minutes 20 --optimizer adam --perturb tracking
+  # a visibility head on top of trained weights (the rest of the network frozen):
+  vipose-train --out lite_vis.pt --init service/weights/lite.pt --stage1-epochs 0 \
+      --stage2-epochs 0 --visibility-minutes 10 --objects procedural:0-99 --occluder-prob 0.5
 """
 
 
@@ -76,7 +79,8 @@ class PairStream(IterableDataset):
                 parts.append(syn.sample_batch(n_syn))
             if rec is not None:
                 parts.append(rec.sample_batch(n_rec))
-            keys = ("img_t", "img_r", "label") + (("imu",) if not n_syn else ())
+            keys = ("img_t", "img_r", "label", "visible_fraction") + \
+                (("imu",) if not n_syn else ())
             yield {k: np.concatenate([p[k] for p in parts]) for k in keys}
 
 
@@ -153,13 +157,27 @@ def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int
 
 def _validation(objects: list[str], recordings: list[str], out_hw, imu_len: int, seed: int,
                 n: int, device: torch.device, rec_options: dict | None = None):
-    """Fixed held-out pairs and a function scoring a model on them (median errors)."""
-    from vipose.training.loop import batch_to_torch
+    """Fixed held-out pairs and two functions scoring a model on them: ``score(model,
+    use_imu)`` (median pose errors) and ``score_visibility(model)`` (the visibility
+    head against the pairs' true visible shares, :func:`.loop.visibility_metrics`)."""
+    from vipose.service.vision.network import split_visibility
+    from vipose.training.loop import batch_to_torch, visibility_metrics
 
     sets: dict[str, dict] = {"synthetic": _pair_sampler(objects, out_hw, seed).sample_batch(n)}
     rec = _recorded_pairs(recordings, out_hw, imu_len, seed, **(rec_options or {}))
     if rec is not None:
         sets["recorded"] = rec.sample_batch(n)
+
+    def score_visibility(model) -> dict[str, float]:
+        out = {}
+        for name, b in sets.items():
+            img_t, img_r, _, _ = batch_to_torch(b, device)
+            with torch.no_grad():
+                _, vis = split_visibility(model(img_t, img_r, None).cpu().numpy())
+            if vis is not None:
+                for k, v in visibility_metrics(vis, b["visible_fraction"]).items():
+                    out[f"{name}_vis_{k}"] = v
+        return out
 
     def score(model, use_imu: bool) -> dict[str, float]:
         out = {}
@@ -167,7 +185,7 @@ def _validation(objects: list[str], recordings: list[str], out_hw, imu_len: int,
             img_t, img_r, imu, label = batch_to_torch(b, device)
             with torch.no_grad():
                 pred = model(img_t, img_r, imu if (use_imu and imu is not None) else None)
-            err = (pred - label).cpu().numpy()
+            err = (pred[:, :6] - label).cpu().numpy()
             lab = label.cpu().numpy()
             for tag, e in (("", err), ("_identity", lab)):  # identity = predict no motion
                 rot = np.median(np.linalg.norm(e[:, 3:], axis=1))
@@ -176,7 +194,7 @@ def _validation(objects: list[str], recordings: list[str], out_hw, imu_len: int,
                 out[f"{name}{tag}_trans_cm"] = float(100 * trans)
         return out
 
-    return score
+    return score, score_visibility
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -244,6 +262,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stage2-epochs", type=int, default=20)
     p.add_argument("--stage1-minutes", type=float, default=None, help="wall-clock cap, stage 1")
     p.add_argument("--stage2-minutes", type=float, default=None, help="wall-clock cap, stage 2")
+    p.add_argument("--visibility-minutes", type=float, default=0.0, metavar="M",
+                   help="after the stages (or alone, from --init), train a visibility head "
+                        "for M wall-clock minutes on the frozen network: it predicts the "
+                        "share of the object the camera crop shows, which the tracker "
+                        "uses to gate the network's correction (tracking.visibility_gate)"
+                        "; 0 = none (default)")
     p.add_argument("--imu-pretrain-minutes", type=float, default=2.0,
                    help="RoNIN-like pre-training of the inertial branch (0 = off)")
     p.add_argument("--batch", type=int, default=64)
@@ -384,8 +408,9 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
                               "stages": {}}
     t_all = time.monotonic()
     model = None
-    validate = _validation(objects, recordings, (net_cfg.in_h, net_cfg.in_w), net_cfg.imu_len,
-                           args.seed + 424242, args.val_pairs, device, rec_opts)
+    validate, validate_visibility = _validation(
+        objects, recordings, (net_cfg.in_h, net_cfg.in_w), net_cfg.imu_len,
+        args.seed + 424242, args.val_pairs, device, rec_opts)
     for i, stage in enumerate(stages):
         ck = out.with_suffix(f".stage{i + 1}.pt")
         state = None
@@ -437,12 +462,40 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
                                         "val": final_val}
         log.info("stage %s done: %d samples in %.1f min; %s", stage.name, st.samples,
                  (time.monotonic() - t0) / 60, json.dumps(final_val))
+    if model is None and init_model is not None and args.visibility_minutes > 0:
+        model = init_model.to(device)  # the visibility head alone, on the --init weights
     if model is None:
-        print("vipose-train: error: no stage to run", file=sys.stderr)
+        print("vipose-train: error: no stage to run (give --stage1-epochs / --stage2-epochs, "
+              "or --init with --visibility-minutes)", file=sys.stderr)
         return 2
+    if args.visibility_minutes > 0:
+        model = netm.add_visibility_head(model, args.seed).to(device)
+        stream = PairStream(objects, recordings, (net_cfg.in_h, net_cfg.in_w), args.batch,
+                            s1.synthetic_fraction, args.seed + 17 * 3, net_cfg.imu_len,
+                            pair_opts, rec_opts)
+        loader = DataLoader(stream, batch_size=None, num_workers=args.workers,
+                            multiprocessing_context="spawn" if args.workers else None,
+                            prefetch_factor=4 if args.workers else None,
+                            persistent_workers=False)
+        bar = tqdm(total=None, unit="pair", desc="visibility head", disable=args.quiet,
+                   file=sys.stderr)
+
+        def vis_progress(done: int, rec: dict, bar=bar) -> None:
+            bar.update(done - bar.n)
+            bar.set_postfix(loss=f"{rec['loss']:.3f}")
+
+        vrep = tr.train_visibility(model, iter(loader), device, args.visibility_minutes,
+                                   lr=1e-3 * args.lr_scale, validate=validate_visibility,
+                                   val_every=args.val_every, progress=vis_progress)
+        bar.close()
+        model.eval()
+        vrep["val"] = validate_visibility(model)
+        report["visibility"] = vrep
+        log.info("visibility head: %d samples in %.1f min; %s", vrep["samples"],
+                 vrep["minutes"], json.dumps(vrep["val"]))
     report["minutes"] = round((time.monotonic() - t_all) / 60, 2)
     meta["metrics"] = report
-    meta["stage"] = stages[-1].name
+    meta["stage"] = "visibility" if args.visibility_minutes > 0 else stages[-1].name
     netm.save_checkpoint(out, model, meta, dtype=torch.float16 if args.fp16 else torch.float32)
     log.info("wrote %s (%.1f MB)", out, out.stat().st_size / 1e6)
     write_json(report, args.json)

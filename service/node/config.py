@@ -37,6 +37,7 @@ from vipose.service.vision.imu_propagation import (
     DEFAULT_PRIOR_ROTATION_GAIN,
     DEFAULT_PRIOR_TRANSLATION_GAIN,
     DEFAULT_PRIOR_VELOCITY,
+    DEFAULT_VISIBILITY_GATE,
 )
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
@@ -279,6 +280,11 @@ class TrackingConfig:
             velocity (from its last estimates) added to the prior's position: a
             constant-velocity model for the translation the gyro cannot see.
             0 = off.
+        visibility_gate_lo, visibility_gate_hi: visible shares (0-1) for a
+            network with a visibility head: from the prior, its residual is not
+            applied where it sees less than ``_lo`` of the object, in full from
+            ``_hi`` up, ramped between; a hidden object is then carried by the
+            prior alone. 0, 0 = off (and any network without the head).
         loss_min_frames: frames the loss criterion's window must hold before it
             may declare a loss (1 = the paper's: right after an init the first
             residuals alone judge it).
@@ -310,6 +316,8 @@ class TrackingConfig:
     prior_max_step_deg: float = 0.0 if DEFAULT_PRIOR_MAX_STEP is None else DEFAULT_PRIOR_MAX_STEP[0]
     prior_max_step_mm: float = 0.0 if DEFAULT_PRIOR_MAX_STEP is None else DEFAULT_PRIOR_MAX_STEP[1]
     prior_velocity: float = DEFAULT_PRIOR_VELOCITY
+    visibility_gate_lo: float = DEFAULT_VISIBILITY_GATE[0]
+    visibility_gate_hi: float = DEFAULT_VISIBILITY_GATE[1]
 
 
 @dataclass(frozen=True)
@@ -607,6 +615,9 @@ def _validate(cfg: ServiceConfig) -> None:
     if not 0.0 <= tr.prior_velocity <= 1.0:
         raise ConfigError(f"tracking.prior_velocity: expected a fraction in [0, 1], got "
                           f"{tr.prior_velocity}")
+    if not 0.0 <= tr.visibility_gate_lo <= tr.visibility_gate_hi <= 1.0:
+        raise ConfigError(f"tracking.visibility_gate_lo / _hi: expected 0 <= lo <= hi <= 1, "
+                          f"got {tr.visibility_gate_lo}, {tr.visibility_gate_hi}")
     if tr.loss_min_frames > LOSS_WINDOW:
         raise ConfigError(f"tracking.loss_min_frames: at most the loss window's "
                           f"{LOSS_WINDOW} frames, got {tr.loss_min_frames} (a loss could "
@@ -868,6 +879,8 @@ prior_translation_gain = 1.0  # the same for translation (1 = the network alone)
 prior_max_step_deg = 0.0   # longest residual rotation per frame from the prior (0 = no limit)
 prior_max_step_mm = 0.0    # longest residual translation per frame from the prior (0 = no limit)
 prior_velocity = 0.5       # share of the object's camera-frame velocity in the prior (0 = off)
+visibility_gate_lo = 0.0   # visibility head: no residual from the prior under this visible share
+visibility_gate_hi = 0.0   # ... and all of it from this share up (0, 0 = off)
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

@@ -371,7 +371,9 @@ class RigWorker(threading.Thread):
                                                 trk.prior_translation_gain,
                                                 trk.prior_max_step_deg,
                                                 trk.prior_max_step_mm,
-                                                trk.prior_velocity)))
+                                                trk.prior_velocity,
+                                                (trk.visibility_gate_lo,
+                                                 trk.visibility_gate_hi))))
             self._trackers[net.path] = tracker
         return tracker
 

@@ -26,8 +26,8 @@ from .geometry import invert, make_pose
 
 __all__ = ["DEFAULT_FUSED_HEAD", "DEFAULT_GYRO_PRIOR", "DEFAULT_PRIOR_MAX_STEP",
            "DEFAULT_PRIOR_ROTATION_GAIN", "DEFAULT_PRIOR_TRANSLATION_GAIN",
-           "DEFAULT_PRIOR_VELOCITY", "camera_rotation", "gyro_camera_rotation", "integrate_gyro",
-           "propagate_pose", "rotation_prior"]
+           "DEFAULT_PRIOR_VELOCITY", "DEFAULT_VISIBILITY_GATE", "camera_rotation",
+           "gyro_camera_rotation", "integrate_gyro", "propagate_pose", "rotation_prior"]
 
 
 #: Whether the tracker starts each step from the gyro prior by default (the
@@ -55,6 +55,10 @@ DEFAULT_PRIOR_MAX_STEP: tuple[float, float] | None = None
 #: position (``tracking.prior_velocity``): a constant-velocity model for the
 #: translation the gyro cannot see. 0 = off.
 DEFAULT_PRIOR_VELOCITY = 0.5
+#: Visible shares (lo, hi) between which the network's residual from the prior is
+#: ramped in, by a network's visibility head (``tracking.visibility_gate_lo`` /
+#: ``_hi``; the tracker's ``visibility_gate``). (0, 0) = off: always applied.
+DEFAULT_VISIBILITY_GATE: tuple[float, float] = (0.0, 0.0)
 
 
 def integrate_gyro(stamps_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: int

@@ -57,6 +57,7 @@ __all__ = [
     "VISUAL_LAYERS",
     "VIPoseNet",
     "VisualBranch",
+    "add_visibility_head",
     "correlation",
     "correlation_reference",
     "count_parameters",
@@ -68,6 +69,7 @@ __all__ = [
     "pose_loss",
     "pseudo_exp_torch",
     "save_checkpoint",
+    "split_visibility",
 ]
 
 # Order of NetConfig.visual_widths (output channels of each FlowNetC layer).
@@ -119,6 +121,9 @@ class NetConfig:
             gravity-aligned frame. Defaults: a
             resting accelerometer with z up reads +9.81; overwrite them from
             data with :func:`imu_stats` (e.g. when the frame is z down).
+        visibility_head: a small head on the visual features that predicts the
+            share of the object visible in the camera crop (beyond the paper; see
+            :meth:`VIPoseNet.forward`). Off in the paper and in older weights.
     """
 
     preset: str = "paper"
@@ -136,6 +141,7 @@ class NetConfig:
     t_scale: float = 0.02
     imu_mean: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, 9.81)
     imu_std: tuple[float, ...] = (1.0, 1.0, 1.0, 2.0, 2.0, 2.0)
+    visibility_head: bool = False
 
     def __post_init__(self) -> None:
         # JSON round trips give lists; keep the dataclass hashable and frozen-safe.
@@ -503,13 +509,19 @@ class PoseHead(nn.Module):
         return torch.cat([self.fc_t(h), self.fc_w(h)], dim=1)
 
 
+#: Hidden width of the visibility head (:attr:`NetConfig.visibility_head`).
+VISIBILITY_FC = 64
+
+
 class VIPoseNet(nn.Module):
     """VIPose: visual branch + inertial branch + output heads.
 
     Submodules: ``visual`` (:class:`VisualBranch`), ``inertial``
     (:class:`InertialBranch`), ``head_visual`` (the stage-1 pseudo output
-    branch on visual features only) and ``head_fused`` (the stage-2 output
-    branch on ``[visual, inertial]`` features, trained from its random init).
+    branch on visual features only), ``head_fused`` (the stage-2 output
+    branch on ``[visual, inertial]`` features, trained from its random init)
+    and, with ``cfg.visibility_head``, ``head_vis`` (FC 64 -> ReLU -> FC 1 on
+    the visual features: the logit of the visible share of the object).
     """
 
     def __init__(self, cfg: NetConfig | None = None) -> None:
@@ -522,6 +534,9 @@ class VIPoseNet(nn.Module):
         self.head_fused = PoseHead(
             self.cfg.visual_dim + self.cfg.inertial_dim, self.cfg.fc, self.cfg.dropout
         )
+        if self.cfg.visibility_head:
+            self.head_vis = nn.Sequential(nn.Linear(self.cfg.visual_dim, VISIBILITY_FC),
+                                          nn.ReLU(inplace=True), nn.Linear(VISIBILITY_FC, 1))
         self.register_buffer(
             "out_scale",
             torch.tensor([self.cfg.t_scale] * 3 + [self.cfg.w_scale] * 3).view(1, 6),
@@ -529,7 +544,9 @@ class VIPoseNet(nn.Module):
         )
 
     def forward(self, img_t: Tensor, img_r: Tensor, imu: Tensor | None = None) -> Tensor:
-        """Relative pose ``(B, 6)`` = ``[t (m, camera axes), w (rad, camera axes)]``.
+        """Relative pose ``(B, 6)`` = ``[t (m, camera axes), w (rad, camera axes)]``;
+        with ``cfg.visibility_head``, ``(B, 7)``: a last column with the predicted
+        visible share of the object in ``img_t`` (0-1; :func:`split_visibility`).
 
         Args:
             img_t: ``(B, 3, in_h, in_w)`` camera crop ``I_t``, RGB float in [0, 255].
@@ -554,7 +571,15 @@ class VIPoseNet(nn.Module):
                 f"imu must be (B, 6, {cfg.imu_len}) with B={img_t.shape[0]}, or "
                 f"(1, 6, {cfg.imu_len}) shared, got {tuple(imu.shape)}"
             )
-        return self.from_features(self.visual(img_t, img_r), imu)
+        feat = self.visual(img_t, img_r)
+        return self.with_visibility(self.from_features(feat, imu), feat)
+
+    def with_visibility(self, pose: Tensor, feat: Tensor) -> Tensor:
+        """``pose`` (B, 6) with the visibility head's probability appended as a
+        seventh column when the model has that head; else ``pose`` unchanged."""
+        if not self.cfg.visibility_head:
+            return pose
+        return torch.cat([pose, torch.sigmoid(self.head_vis(feat))], dim=1)
 
     def from_features(self, feat: Tensor, imu: Tensor | None = None) -> Tensor:
         """The rest of :meth:`forward` after the visual branch: ``feat`` is its
@@ -570,6 +595,29 @@ class VIPoseNet(nn.Module):
             inertial = self.inertial(imu).expand(feat.shape[0], -1)
             out = self.head_fused(torch.cat([feat, inertial], dim=1))
         return out * self.out_scale
+
+
+def split_visibility(out: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """A forward's output (B, 6) or (B, 7) -> the poses (B, 6) and the predicted
+    visible shares (B,), or None without the visibility head."""
+    out = np.asarray(out)
+    if out.ndim != 2 or out.shape[1] not in (6, 7):
+        raise ValueError(f"network output must be (B, 6) or (B, 7), got {out.shape}")
+    return (out, None) if out.shape[1] == 6 else (out[:, :6], out[:, 6])
+
+
+def add_visibility_head(model: VIPoseNet, seed: int = 0) -> VIPoseNet:
+    """A copy of ``model`` with a freshly initialised visibility head (weights
+    otherwise the same); ``model`` itself when it has one already."""
+    if model.cfg.visibility_head:
+        return model
+    torch.manual_seed(seed)
+    new = VIPoseNet(dataclasses.replace(model.cfg, visibility_head=True))
+    missing, unexpected = new.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("head_vis.") for k in missing):
+        raise ValueError(f"state dict does not fit: missing {missing}, unexpected {unexpected}")
+    dev = next(model.parameters()).device
+    return new.to(dev).train(model.training)
 
 
 # --------------------------------------------------------------------------- loss, pose map

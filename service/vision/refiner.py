@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import torch
 
-from .network import VIPoseNet
+from .network import VIPoseNet, split_visibility
 from .precision import resolve_precision
 from .runtime import DEFAULT_RUNTIME, OnnxHead, resolve_runtime
 
@@ -41,7 +41,8 @@ class _Autocast(torch.nn.Module):
                 imu: torch.Tensor | None = None) -> torch.Tensor:
         with torch.autocast(self.device_type, dtype=torch.bfloat16):
             feat = self.model.visual(img_t, img_r)
-        return self.model.from_features(feat.float(), imu)
+        feat = feat.float()
+        return self.model.with_visibility(self.model.from_features(feat, imu), feat)
 
 
 class NetworkPredictor:
@@ -68,6 +69,10 @@ class NetworkPredictor:
     cannot (:func:`.runtime.resolve_runtime`). None: :data:`.runtime.DEFAULT_RUNTIME`.
     ``onnx_cache``: a directory keeping the exports for the next load (a cached
     head is checked the same way, and exported again if it fails).
+
+    A model with the visibility head (``cfg.visibility_head``) runs it in the
+    same graph: :attr:`last_visibility` then holds the (B,) visible shares the
+    last call predicted (None without the head).
     """
 
     def __init__(self, model: VIPoseNet, use_imu: bool = True,
@@ -88,6 +93,7 @@ class NetworkPredictor:
         self.runtime = resolve_runtime(runtime or DEFAULT_RUNTIME, self.precision, self.device)
         self._onnx: dict[bool, OnnxHead] = {}
         self.onnx_cache = onnx_cache
+        self.last_visibility: np.ndarray | None = None
 
     @property
     def traced(self) -> bool:
@@ -221,11 +227,15 @@ class NetworkPredictor:
                 raise ValueError(f"imu must be (B, 6, {cfg.imu_len}) with B={img_t.shape[0]}, "
                                  f"or (1, 6, {cfg.imu_len}) shared, got {shape}")
         m = imu if self.use_imu and imu is not None else None
+        out = None
         if self.runtime == "onnxruntime":
             head = self._onnx_head(m is not None)
             if head is not None:
-                return head(img_t, img_r, m).astype(np.float64)
-        return self._torch_call(img_t, img_r, m)
+                out = head(img_t, img_r, m).astype(np.float64)
+        if out is None:
+            out = self._torch_call(img_t, img_r, m)
+        pose, self.last_visibility = split_visibility(out)
+        return pose
 
     def _torch_call(self, img_t: np.ndarray, img_r: np.ndarray, imu: np.ndarray | None,
                     eager: bool = False) -> np.ndarray:

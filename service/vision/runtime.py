@@ -115,8 +115,9 @@ class OnnxHead:
     """One head of a :class:`~.network.VIPoseNet` as an ONNX Runtime session.
 
     ``(B, H, W, 3)`` uint8 crops (and, with ``with_imu``, a ``(B or 1, 6, K)``
-    float32 window) in, ``(B, 6)`` float32 out, as the predictor's numpy call:
-    the NHWC-to-NCHW permute and the float conversion are part of the graph.
+    float32 window) in, ``(B, 6)`` float32 out (``(B, 7)`` with the visibility
+    head), as the predictor's numpy call: the NHWC-to-NCHW permute and the float
+    conversion are part of the graph.
     Exported in memory (batch dynamic) from ``model`` as it is, so fold its
     BatchNorm first. ``threads``: ONNX Runtime's intra-op threads (the service
     passes torch's).

@@ -15,7 +15,9 @@ For each new frame I_t and each tracked object (pose xi_{t-1}):
    ending at the frame's stamp, one for the whole rig, so the inertial branch
    runs once; or without it for the visual-only model);
 5. xi_t = Delta (x) start pose (:func:`geometry.apply_relative`): the network
-   predicts the residual from where the gyro already put the object; with
+   predicts the residual from where the gyro already put the object (from the
+   prior, a network with a visibility head gates that residual by how much of
+   the object it sees, ``visibility_gate``: beyond the paper); with
    ``iterations`` > 1 (beyond the paper) the object is rendered again at xi_t
    and the visual head's correction composed on top, each pass;
 6. the paper's loss criterion: the mean predicted relative pose over the last
@@ -35,7 +37,8 @@ Rendering the previous *estimate* (not the previous frame) is the method's
 point: drift does not compound through mismatched observations.
 
 The network is any ``predict(img_t, img_r, imu) -> (B, 6)`` callable (see
-:mod:`.refiner`), so baselines and tests plug in here too.
+:mod:`.refiner`), so baselines and tests plug in here too; one that also
+predicts visibility sets ``last_visibility`` ((B,) visible shares) on itself.
 """
 
 from __future__ import annotations
@@ -63,6 +66,7 @@ from .imu_propagation import (
     DEFAULT_PRIOR_ROTATION_GAIN,
     DEFAULT_PRIOR_TRANSLATION_GAIN,
     DEFAULT_PRIOR_VELOCITY,
+    DEFAULT_VISIBILITY_GATE,
     rotation_prior,
 )
 from .meshes import ObjectModel
@@ -71,7 +75,7 @@ from .renderer import Light, Renderer
 __all__ = ["DEFAULT_LOSS_MIN_FRAMES", "VELOCITY_MAX_PERIODS", "VELOCITY_SMOOTHING",
            "CameraRotation", "Predictor", "StepTimings", "Track", "TrackStatus", "Tracker",
            "TrackerConfig", "clamp_step", "frame_decode_reduction", "prior_gain",
-           "prior_settings", "smoothed_velocity", "velocity_step"]
+           "prior_settings", "smoothed_velocity", "velocity_step", "visibility_share"]
 
 #: img_t (B,H,W,3) uint8 RGB, img_r (B,H,W,3) uint8, imu (1,6,K) float32 (the rig's
 #: window, shared by all B objects) or None -> (B, 6) float64 relative poses
@@ -139,6 +143,13 @@ class TrackerConfig:
     # estimates) added to the gyro prior's position (beyond the paper): a
     # constant-velocity model for translation, which the gyro cannot see. 0 = off.
     prior_velocity: float = DEFAULT_PRIOR_VELOCITY
+    # (lo, hi) visible shares (0-1, beyond the paper): from the prior, the
+    # network's residual is scaled by 0 where its visibility head sees less than
+    # lo of the object, by 1 from hi up, linearly between (lo == hi: a threshold),
+    # so that a hidden object is carried by the prior alone instead of by a
+    # correction the network cannot see to make. (0, 0), or a network without
+    # the head: the residual is applied as it comes.
+    visibility_gate: tuple[float, float] = DEFAULT_VISIBILITY_GATE
     light: Light = field(default_factory=Light)
     # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
     # (camera.decode_reduction); beyond the paper, for speed.
@@ -163,6 +174,9 @@ class Track:
     recoveries: int = 0
     # smoothed camera-frame velocity of the object (m/s), from successive estimates
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # visible share of the object the network predicted at the last step (0-1;
+    # None: no visibility head)
+    visibility: float | None = None
 
 
 #: Weight of the newest frame-to-frame velocity in :attr:`Track.velocity` (EMA).
@@ -344,14 +358,19 @@ class Tracker:
         # One window for the whole rig: the network's inertial branch runs once.
         imu_1 = None if imu is None else np.asarray(imu, np.float32)[None]
         deltas = np.asarray(self.predict(img_t, img_r, imu_1), dtype=np.float64)
+        vis = getattr(self.predict, "last_visibility", None)
+        vis = None if vis is None or len(vis) != len(ok) else np.asarray(vis, np.float64)
         tm.network_s = time.perf_counter() - t0
         if self.config.iterations > 1:
             deltas = self._refine(image, ok, starts, deltas, image_scale, tm)
         t1 = time.perf_counter()
-        for tr, d in zip(ok, deltas, strict=True):
+        for i, (tr, d) in enumerate(zip(ok, deltas, strict=True)):
+            tr.visibility = None if vis is None else float(vis[i])
             if starts[tr.id] is not tr.T_co:  # from the gyro prior
                 cfg = self.config
                 d = prior_gain(d, cfg.prior_translation_gain, cfg.prior_rotation_gain)
+                if tr.visibility is not None and cfg.visibility_gate[1] > 0:
+                    d = d * visibility_share(tr.visibility, *cfg.visibility_gate)
                 if cfg.prior_max_step is not None:
                     periods = max(1.0, (int(stamp_ns) - tr.stamp_ns) * 1e-9 / self.period_s)
                     d = clamp_step(d, cfg.prior_max_step[0] * periods,
@@ -445,6 +464,20 @@ def velocity_step(velocity: np.ndarray, dt: float, gain: float) -> np.ndarray:
     return float(gain) * max(float(dt), 0.0) * np.asarray(velocity, np.float64)
 
 
+def visibility_share(visibility: float, lo: float, hi: float) -> float:
+    """The share (0-1) of the residual applied at a predicted ``visibility``: 0 below
+    ``lo``, 1 at or above ``hi``, linear between (a step at ``lo == hi``); a
+    non-finite visibility applies it in full (nothing known)."""
+    v = float(visibility)
+    if not np.isfinite(v):
+        return 1.0
+    if v >= hi:
+        return 1.0
+    if v < lo or hi <= lo:
+        return 0.0
+    return (v - lo) / (hi - lo)
+
+
 def prior_gain(delta: np.ndarray, translation_gain: float, rotation_gain: float
                ) -> np.ndarray:
     """``delta`` (``[t, w]``, m / rad) with its translation and rotation scaled by
@@ -458,16 +491,18 @@ def prior_gain(delta: np.ndarray, translation_gain: float, rotation_gain: float
 
 
 def prior_settings(rotation_gain: float, translation_gain: float, max_step_deg: float,
-                   max_step_mm: float, velocity: float = DEFAULT_PRIOR_VELOCITY) -> dict:
+                   max_step_mm: float, velocity: float = DEFAULT_PRIOR_VELOCITY,
+                   visibility_gate: tuple[float, float] = DEFAULT_VISIBILITY_GATE) -> dict:
     """:class:`TrackerConfig` keyword arguments of the prior's filter from the units
     a user writes (the service's ``tracking.prior_*``, ``vipose-eval --prior-*``):
     gains as fractions, the step limit in degrees and mm (0 or less = no limit),
-    the velocity fraction."""
+    the velocity fraction, the visibility gate's (lo, hi) shares."""
     limit = None if max_step_deg <= 0 or max_step_mm <= 0 else \
         (float(np.deg2rad(max_step_deg)), float(max_step_mm) * 1e-3)
     return {"prior_rotation_gain": float(rotation_gain),
             "prior_translation_gain": float(translation_gain), "prior_max_step": limit,
-            "prior_velocity": float(velocity)}
+            "prior_velocity": float(velocity),
+            "visibility_gate": (float(visibility_gate[0]), float(visibility_gate[1]))}
 
 
 def clamp_step(delta: np.ndarray, max_rotation: float, max_translation: float) -> np.ndarray:

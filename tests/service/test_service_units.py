@@ -63,6 +63,8 @@ def test_config_file_paths_are_relative_to_the_file(tmp_path):
     ("[tracking]\nprior_translation_gain = 1.5", "tracking.prior_translation_gain"),
     ("[tracking]\nprior_max_step_mm = -1.0", "tracking.prior_max_step_mm"),
     ("[tracking]\nprior_velocity = 1.5", "tracking.prior_velocity"),
+    ("[tracking]\nvisibility_gate_lo = 0.5\nvisibility_gate_hi = 0.2", "visibility_gate_lo"),
+    ("[tracking]\nvisibility_gate_hi = 1.5", "visibility_gate_lo"),
     ("[tracking]\nloss_min_frames = 0", "tracking.loss_min_frames"),
     ("[tracking]\nloss_min_frames = 11", "tracking.loss_min_frames"),
     ("[threads]\ntorch = true", "threads.torch"),
@@ -245,7 +247,9 @@ def test_tracking_defaults_are_the_trackers():
         (trk.recover_s, trk.iterations, trk.loss_min_frames, trk.loss_window)
     assert TrackerConfig(**prior_settings(svc.prior_rotation_gain, svc.prior_translation_gain,
                                           svc.prior_max_step_deg, svc.prior_max_step_mm,
-                                          svc.prior_velocity)) == trk
+                                          svc.prior_velocity,
+                                          (svc.visibility_gate_lo,
+                                           svc.visibility_gate_hi))) == trk
 
 
 def test_default_config_is_valid():

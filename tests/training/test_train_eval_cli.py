@@ -151,3 +151,35 @@ def test_train_starts_recorded_pairs_from_rollouts(trained, rec, rollouts, tmp_p
     bad[bad.index("--rollout-prob") + 1] = "2"
     assert train_main(bad) == 2
     assert train_main([a if a != str(poses) else str(tmp_path / "none.npz") for a in args]) == 2
+
+
+def test_train_a_visibility_head_alone_then_gate_with_it(trained, rec, tmp_path):
+    """--visibility-minutes from --init with no stage: the head is added and trained,
+    every other weight stays as it was; vipose-eval gates with it and says so."""
+    import torch
+
+    init, _ = trained
+    out = tmp_path / "vis.pt"
+    args = ["--out", str(out), "--init", str(init), "--objects", "sugar_box",
+            "--recordings", str(rec), "--stage1-epochs", "0", "--stage2-epochs", "0",
+            "--visibility-minutes", "0.03", "--batch", "4", "--workers", "0", "--val-pairs",
+            "4", "--val-every", "2", "--quiet", "--json", str(tmp_path / "vis.json")]
+    assert train_main(args) == 0
+    base, _ = load_checkpoint(init)
+    model, meta = load_checkpoint(out)
+    assert model.cfg.visibility_head and meta["stage"] == "visibility"
+    for (k, a), b in zip(base.state_dict().items(), model.state_dict().values(), strict=False):
+        assert torch.equal(a, b), k  # the pose network untouched
+    rep = json.loads((tmp_path / "vis.json").read_text())
+    assert rep["visibility"]["steps"] >= 1
+    assert "recorded_vis_mae" in rep["visibility"]["val"]
+    js = tmp_path / "e.json"
+    assert eval_main([str(rec), "--model", str(out), "--methods", "vipose", "--protocol",
+                      "tracking", "--visibility-gate", "0.1", "0.3", "--json", str(js),
+                      "--quiet"]) == 0
+    assert json.loads(js.read_text())["tracker"]["visibility_gate"] == [0.1, 0.3]
+    with pytest.raises(SystemExit):
+        eval_main([str(rec), "--visibility-gate", "0.5", "0.2", "--quiet"])
+    assert train_main(["--out", str(tmp_path / "x.pt"), "--objects", "sugar_box",
+                       "--recordings", str(rec), "--stage1-epochs", "0", "--stage2-epochs",
+                       "0", "--quiet"]) == 2  # nothing to run

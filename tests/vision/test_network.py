@@ -463,3 +463,41 @@ def test_cuda_forward_matches_cpu(tmp_path):
     net.save_checkpoint(path, model)
     loaded, _ = net.load_checkpoint(path, map_location="cuda")
     assert next(loaded.parameters()).is_cuda
+
+
+# --------------------------------------------------------------------------- visibility head
+
+
+def test_a_visibility_head_adds_a_column_and_changes_no_pose(tmp_path):
+    cfg = tiny_config()
+    torch.manual_seed(0)
+    model = net.VIPoseNet(cfg).eval()
+    with_head = net.add_visibility_head(model).eval()
+    assert with_head.cfg.visibility_head and not model.cfg.visibility_head
+    assert net.add_visibility_head(with_head) is with_head
+    img_t, img_r = images(cfg, 3)
+    imu = raw_imu(cfg, 3)
+    with torch.inference_mode():
+        for arg in (None, imu):
+            plain, out = model(img_t, img_r, arg), with_head(img_t, img_r, arg)
+            assert plain.shape == (3, 6) and out.shape == (3, 7)
+            torch.testing.assert_close(out[:, :6], plain)
+            assert torch.all((out[:, 6] > 0) & (out[:, 6] < 1))  # a probability
+    pose, vis = net.split_visibility(out.numpy())
+    assert pose.shape == (3, 6) and vis.shape == (3,)
+    assert net.split_visibility(plain.numpy())[1] is None
+    with pytest.raises(ValueError, match=r"\(B, 6\) or \(B, 7\)"):
+        net.split_visibility(np.zeros((3, 5)))
+    # the head survives a checkpoint; a config without the field loads without it
+    net.save_checkpoint(tmp_path / "v.pt", with_head)
+    back, meta = net.load_checkpoint(tmp_path / "v.pt")
+    assert back.cfg.visibility_head and meta["config"]["visibility_head"] is True
+    with torch.inference_mode():
+        torch.testing.assert_close(back(img_t, img_r, None), with_head(img_t, img_r, None))
+    d = cfg.to_dict()
+    d.pop("visibility_head")
+    assert net.NetConfig.from_dict(d).visibility_head is False  # older weights
+    folded = net.fold_batchnorm(with_head)
+    with torch.inference_mode():
+        torch.testing.assert_close(folded(img_t, img_r, None), with_head(img_t, img_r, None),
+                                   atol=1e-5, rtol=1e-4)

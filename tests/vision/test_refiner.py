@@ -107,3 +107,29 @@ def test_the_evaluator_defaults_to_the_service_precision():
     assert parse_config({"models": {"precision": "auto"}}).models.precision == "auto"
     with pytest.raises(ConfigError, match="models.precision"):
         parse_config({"models": {"precision": "fp8"}})
+
+
+@pytest.mark.parametrize("runtime", ["torch", "onnxruntime"])
+def test_a_visibility_head_runs_in_the_same_graph(runtime):
+    """With the visibility head the predictor still returns (B, 6) poses (the same
+    as without the head) and keeps the visible shares the eager model predicts."""
+    torch.manual_seed(0)
+    cfg = network.lite_config(in_h=48, in_w=64, imu_len=50)
+    base = network.VIPoseNet(cfg).eval()
+    head = network.fold_batchnorm(network.add_visibility_head(base, seed=3).eval())
+    plain = _Predictor(network.fold_batchnorm(base), use_imu=True, runtime="torch")
+    pred = _Predictor(head, use_imu=True, runtime=runtime)
+    pred.prepare()
+    assert pred.runtime == runtime and pred.traced
+    for b in (1, 3):
+        img, ren, imu = _inputs(cfg, b, seed=b)
+        out = pred(img, ren, imu[:1])
+        assert out.shape == (b, 6)
+        np.testing.assert_allclose(out, plain(img, ren, imu[:1]), atol=1e-4)
+        assert plain.last_visibility is None
+        with torch.inference_mode():
+            a = torch.from_numpy(img).permute(0, 3, 1, 2).float()
+            r = torch.from_numpy(ren).permute(0, 3, 1, 2).float()
+            want = torch.sigmoid(head.head_vis(head.visual(a, r))).squeeze(1).numpy()
+        assert pred.last_visibility.shape == (b,)
+        np.testing.assert_allclose(pred.last_visibility, want, atol=1e-4)

@@ -18,6 +18,7 @@ from vipose.service.vision.tracker import (
     prior_settings,
     smoothed_velocity,
     velocity_step,
+    visibility_share,
 )
 
 pytestmark = pytest.mark.render
@@ -220,3 +221,59 @@ def test_loss_min_frames_waits_for_a_fuller_window(renderer):
     # 5 cm then nothing: the mean over 3 frames is 1.7 cm, still over 1 cm at the 3rd
     assert _run(patient, 4) == [TrackStatus.TRACKING, TrackStatus.TRACKING,
                                 TrackStatus.LOST, TrackStatus.LOST]
+
+
+def test_visibility_share_by_hand():
+    assert visibility_share(0.05, 0.1, 0.3) == 0.0
+    assert visibility_share(0.2, 0.1, 0.3) == pytest.approx(0.5)
+    assert visibility_share(0.3, 0.1, 0.3) == 1.0
+    assert visibility_share(0.9, 0.1, 0.3) == 1.0
+    assert visibility_share(0.19, 0.2, 0.2) == 0.0 and visibility_share(0.2, 0.2, 0.2) == 1.0
+    assert visibility_share(float("nan"), 0.1, 0.3) == 1.0  # nothing known: applied
+    assert visibility_share(0.0, 0.0, 0.0) == 1.0  # (0, 0): off
+
+
+class SeesPart:
+    """A predictor of a fixed residual that also reports a visible share per call."""
+
+    def __init__(self, d: np.ndarray, shares: list[float]) -> None:
+        self.d, self.shares, self.last_visibility = d, shares, None
+
+    def __call__(self, img_t, img_r, imu):
+        self.last_visibility = np.full(len(img_t), self.shares.pop(0))
+        return np.tile(self.d, (len(img_t), 1))
+
+
+def test_the_visibility_gate_holds_the_prior_for_a_hidden_object(renderer):
+    """From the prior, a residual is applied as the gate says for the visible share
+    the network reported: none under lo, half midway, all above hi; from the
+    previous pose (no gyro) the gate does not apply."""
+    d = np.array([0.004, 0.0, 0.0, 0.0, 0.0, 0.0])
+    T = make_pose(np.eye(3), [0.0, 0.0, 0.6])
+    R = np.eye(3)
+    img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    cfg = TrackerConfig(prior_velocity=0.0, prior_rotation_gain=1.0, visibility_gate=(0.1, 0.3))
+    predict = SeesPart(d, [0.05, 0.2, 0.8])
+    tracker = Tracker(predict, renderer, INTR, cfg)
+    tracker.init("box", builtin_model("sugar_box"), T, 0)
+    xs = []
+    for f in (1, 2, 3):
+        tracker.step(img, f * PERIOD, camera_rotation=lambda t0, t1: R)
+        xs.append(tracker.tracks["box"].T_co[0, 3])
+    np.testing.assert_allclose(xs, [0.0, 0.002, 0.006], atol=1e-12)
+    assert tracker.tracks["box"].visibility == pytest.approx(0.8)
+    plain = Tracker(SeesPart(d, [0.0]), renderer, INTR, cfg)
+    plain.init("box", builtin_model("sugar_box"), T, 0)
+    plain.step(img, PERIOD)  # no gyro: the visual head's whole prediction
+    np.testing.assert_allclose(plain.tracks["box"].T_co[0, 3], 0.004, atol=1e-12)
+    off = Tracker(SeesPart(d, [0.0]), renderer, INTR, TrackerConfig(prior_velocity=0.0))
+    off.init("box", builtin_model("sugar_box"), T, 0)
+    off.step(img, PERIOD, camera_rotation=lambda t0, t1: R)  # the default gate is off
+    np.testing.assert_allclose(off.tracks["box"].T_co[0, 3], 0.004, atol=1e-12)
+
+
+def test_prior_settings_carry_the_visibility_gate():
+    got = prior_settings(0.25, 1.0, 0.0, 0.0, 0.5, (0.1, 0.3))
+    assert got["visibility_gate"] == (0.1, 0.3)
+    assert TrackerConfig(**got).visibility_gate == (0.1, 0.3)
+    assert prior_settings(0.25, 1.0, 0.0, 0.0)["visibility_gate"] == (0.0, 0.0)
