@@ -111,7 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "residual where it sees under LO of the object, all of it from HI up, "
                    "ramped between, as the service's tracking.visibility_gate_lo / _hi "
                    f"(default: the service's, {DEFAULT_VISIBILITY_GATE[0]:g} "
-                   f"{DEFAULT_VISIBILITY_GATE[1]:g}: off)")
+                   f"{DEFAULT_VISIBILITY_GATE[1]:g}; 0 0 = off; weights without the head "
+                   "are never gated)")
     p.add_argument("--loss-min-frames", type=int, default=DEFAULT_LOSS_MIN_FRAMES, metavar="N",
                    help="frames the loss criterion's window must hold before it may declare "
                    "a loss, as the service's tracking.loss_min_frames (default: the service's, "

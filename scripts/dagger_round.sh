@@ -13,12 +13,14 @@
 dagger_rollouts() {
   local out=$1 base=$2 jobs=$3
   shift 3
-  mkdir -p "$out/rollouts"
+  mkdir -p "$out/rollouts/partial"
   printf '%s\n' "$@" | xargs -P "$jobs" -I{} sh -c '
     n=$(basename "$1" .mcap)
-    [ -f "$2/rollouts/$n.npz" ] || .venv/bin/vipose-eval "$1" --model "$3" \
+    # written in partial/ first: a killed run leaves nothing a resume or training takes
+    [ -f "$2/rollouts/$n.npz" ] || { .venv/bin/vipose-eval "$1" --model "$3" \
       --protocol tracking --methods vipose --threads 1 --quiet --max-frames 250 \
-      --poses "$2/rollouts/$n.npz" --json "$2/rollouts/$n.json" > "$2/rollouts/$n.txt"
+      --poses "$2/rollouts/partial/$n.npz" --json "$2/rollouts/$n.json" \
+      > "$2/rollouts/$n.txt" && mv "$2/rollouts/partial/$n.npz" "$2/rollouts/$n.npz"; }
   ' _ {} "$out" "$base"
 }
 

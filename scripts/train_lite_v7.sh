@@ -10,7 +10,8 @@
 # scanned meshes of scripts/eval.sh, and every test / validation seed (< 1000).
 #
 #   OUT=out/train_v7 bash scripts/train_lite_v7.sh   # then copy the weights the
-#                                                     # validation set chose to
+#                                                     # validation set chose
+#                                                     # (soup_vis.pt) to
 #                                                     # service/weights/lite.pt
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -61,3 +62,12 @@ dagger_train "$OUT" lite_v7 "$BASE" --stage1-epochs 6 --stage1-minutes "${MINUTE
   --seed 7
 # 4. the mean with the base
 dagger_average "$BASE" "$OUT/lite_v7.pt" "$OUT/soup.pt"
+# 5. the visibility head on the mean (its pose outputs unchanged): half synthetic pairs
+#    with occluders, half recorded pairs from the prior, 10 wall-clock minutes
+[ -f "$OUT/soup_vis.pt" ] || .venv/bin/vipose-train --out "$OUT/soup_vis.pt" \
+  --init "$OUT/soup.pt" --stage1-epochs 0 --stage2-epochs 0 --visibility-minutes 10 \
+  --objects cracker_box sugar_box tomato_soup_can mustard_bottle large_clamp procedural:0-399 \
+  --recordings "${RECS[@]}" --prior --recorded-perturb tracking --min-visible 0 \
+  --stage1-recorded-fraction 0.5 --perturb tracking --occluder-prob 0.5 --batch 32 \
+  --threads 1 --workers 1 --val-pairs 256 --val-every 100 --fp16 --seed 11 \
+  --json "$OUT/soup_vis.train.json" --quiet

@@ -281,7 +281,8 @@ def train_visibility(model: VIPoseNet, batches: Iterator[dict[str, np.ndarray]],
             opt.step()
             samples += len(target)
             steps += 1
-            rec: dict[str, Any] = {"step": steps, "samples": samples, "loss": float(loss),
+            rec: dict[str, Any] = {"step": steps, "samples": samples,
+                                   "loss": float(loss.detach()),
                                    "t": round(time.monotonic() - t0, 1)}
             if validate is not None and steps % val_every == 0:
                 rec["val"] = validate(model)

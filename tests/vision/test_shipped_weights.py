@@ -30,5 +30,10 @@ def test_shipped_checkpoint(name: str, trained_on: str) -> None:
     rng = np.random.default_rng(0)
     img = rng.integers(0, 256, (2, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
     imu = rng.standard_normal((2, 6, cfg.imu_len)).astype(np.float32)
-    out = NetworkPredictor(model, trace=False)(img, img, imu)
+    predict = NetworkPredictor(model, trace=False)
+    out = predict(img, img, imu)
     assert out.shape == (2, 6) and np.all(np.isfinite(out))
+    if name == "lite.pt":  # the default tracker's visibility gate reads this head
+        assert cfg.visibility_head and meta["stage"] == "visibility"
+        assert predict.last_visibility.shape == (2,)
+        assert np.all((predict.last_visibility >= 0) & (predict.last_visibility <= 1))

@@ -8,7 +8,7 @@ import pytest
 from vipose.datagen.models import builtin_model
 from vipose.service.vision.camera import Intrinsics
 from vipose.service.vision.geometry import apply_relative, axis_angle_to_matrix, make_pose
-from vipose.service.vision.imu_propagation import rotation_prior
+from vipose.service.vision.imu_propagation import DEFAULT_VISIBILITY_GATE, rotation_prior
 from vipose.service.vision.tracker import (
     Tracker,
     TrackerConfig,
@@ -266,9 +266,10 @@ def test_the_visibility_gate_holds_the_prior_for_a_hidden_object(renderer):
     plain.init("box", builtin_model("sugar_box"), T, 0)
     plain.step(img, PERIOD)  # no gyro: the visual head's whole prediction
     np.testing.assert_allclose(plain.tracks["box"].T_co[0, 3], 0.004, atol=1e-12)
-    off = Tracker(SeesPart(d, [0.0]), renderer, INTR, TrackerConfig(prior_velocity=0.0))
+    off = Tracker(SeesPart(d, [0.0]), renderer, INTR,
+                  TrackerConfig(prior_velocity=0.0, visibility_gate=(0.0, 0.0)))
     off.init("box", builtin_model("sugar_box"), T, 0)
-    off.step(img, PERIOD, camera_rotation=lambda t0, t1: R)  # the default gate is off
+    off.step(img, PERIOD, camera_rotation=lambda t0, t1: R)  # (0, 0): off
     np.testing.assert_allclose(off.tracks["box"].T_co[0, 3], 0.004, atol=1e-12)
 
 
@@ -276,4 +277,4 @@ def test_prior_settings_carry_the_visibility_gate():
     got = prior_settings(0.25, 1.0, 0.0, 0.0, 0.5, (0.1, 0.3))
     assert got["visibility_gate"] == (0.1, 0.3)
     assert TrackerConfig(**got).visibility_gate == (0.1, 0.3)
-    assert prior_settings(0.25, 1.0, 0.0, 0.0)["visibility_gate"] == (0.0, 0.0)
+    assert prior_settings(0.25, 1.0, 0.0, 0.0)["visibility_gate"] == DEFAULT_VISIBILITY_GATE
