@@ -7,7 +7,8 @@ optionally BatchNorm-folded, and wrapped in a
 :class:`~vipose.service.vision.refiner.NetworkPredictor` (ONNX exports cached in
 ``onnx_cache``: the service's ``<state_dir>/onnx``). Inference on one
 predictor from several rig threads at once is safe: the eval-mode network has
-no state that a forward pass mutates.
+no state that a forward pass mutates, and the visible shares a visibility head
+predicts are kept per calling thread.
 """
 
 from __future__ import annotations

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import warnings
 
 import numpy as np
@@ -72,7 +73,8 @@ class NetworkPredictor:
 
     A model with the visibility head (``cfg.visibility_head``) runs it in the
     same graph: :attr:`last_visibility` then holds the (B,) visible shares the
-    last call predicted (None without the head).
+    calling thread's last call predicted (None without the head). It is kept per
+    thread, so rig threads sharing one predictor each read their own.
     """
 
     def __init__(self, model: VIPoseNet, use_imu: bool = True,
@@ -93,7 +95,7 @@ class NetworkPredictor:
         self.runtime = resolve_runtime(runtime or DEFAULT_RUNTIME, self.precision, self.device)
         self._onnx: dict[bool, OnnxHead] = {}
         self.onnx_cache = onnx_cache
-        self.last_visibility: np.ndarray | None = None
+        self._local = threading.local()
 
     @property
     def traced(self) -> bool:
@@ -108,6 +110,12 @@ class NetworkPredictor:
         """Whether the ONNX Runtime session in use came from ``onnx_cache``."""
         head = self._onnx.get(self.use_imu) if self.runtime == "onnxruntime" else None
         return head is not None and head.cached
+
+    @property
+    def last_visibility(self) -> np.ndarray | None:
+        """(B,) visible shares (0-1) of this thread's last call; None without the
+        visibility head or before a call."""
+        return getattr(self._local, "visibility", None)
 
     @property
     def module(self) -> torch.nn.Module:
@@ -234,7 +242,7 @@ class NetworkPredictor:
                 out = head(img_t, img_r, m).astype(np.float64)
         if out is None:
             out = self._torch_call(img_t, img_r, m)
-        pose, self.last_visibility = split_visibility(out)
+        pose, self._local.visibility = split_visibility(out)
         return pose
 
     def _torch_call(self, img_t: np.ndarray, img_r: np.ndarray, imu: np.ndarray | None,

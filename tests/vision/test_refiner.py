@@ -133,3 +133,35 @@ def test_a_visibility_head_runs_in_the_same_graph(runtime):
             want = torch.sigmoid(head.head_vis(head.visual(a, r))).squeeze(1).numpy()
         assert pred.last_visibility.shape == (b,)
         np.testing.assert_allclose(pred.last_visibility, want, atol=1e-4)
+
+
+def test_visible_shares_are_kept_per_thread():
+    """Rig threads share one predictor: each reads the shares of its own call."""
+    import threading
+
+    torch.manual_seed(0)
+    cfg = network.lite_config(in_h=48, in_w=64, imu_len=50)
+    head = network.fold_batchnorm(network.add_visibility_head(
+        network.VIPoseNet(cfg).eval(), seed=3).eval())
+    pred = _Predictor(head, use_imu=False, runtime="torch")
+    seen, want = {}, {}
+    for b in (1, 2, 3):
+        img, ren, _ = _inputs(cfg, b, seed=b)
+        pred(img, ren, None)
+        want[b] = pred.last_visibility.copy()
+    start = threading.Barrier(3)
+
+    def run(b: int) -> None:
+        img, ren, _ = _inputs(cfg, b, seed=b)
+        start.wait()
+        for _ in range(5):
+            pred(img, ren, None)
+        seen[b] = pred.last_visibility.copy()
+
+    threads = [threading.Thread(target=run, args=(b,)) for b in (1, 2, 3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for b in (1, 2, 3):
+        np.testing.assert_allclose(seen[b], want[b], atol=1e-6)
