@@ -1,7 +1,9 @@
-# Shared steps of one DAgger-style round (scripts/train_lite_v4.sh, v5, v6): source
-# this file, then call the three functions. Every step is skipped when its output
+# Shared steps of one DAgger-style round (scripts/train_lite_v4.sh to v7): source
+# this file, then call the functions. Every step is skipped when its output
 # exists, so a round resumes where it stopped.
 #
+#   dagger_recordings DIR JOBS SPEC...      new 12 s training recordings in DIR, one per
+#                                           SPEC "seed objects occlusion motion held"
 #   dagger_rollouts OUT BASE JOBS REC...    the BASE tracker's own estimates (tracking
 #                                           protocol, first 10 s) on each recording
 #   dagger_train OUT NAME BASE ARG...       the visual branch and head from BASE on
@@ -9,6 +11,21 @@
 #                                           from those estimates; ARG: round-specific
 #                                           vipose-train options
 #   dagger_average BASE NEW OUT             the mean of the two weights (a model soup)
+
+dagger_recordings() {
+  local dir=$1 jobs=$2
+  shift 2
+  mkdir -p "$dir"
+  # xargs appends a SPEC's words: $0 seed, $1 objects, $2 occlusion, $3 motion, $4 held
+  printf '%s\n' "$@" | DIR="$dir" xargs -P "$jobs" -L1 sh -c '
+    f=$DIR/train_$0_$2_$3_m$4.mcap
+    if [ ! -f "$f" ]; then
+      .venv/bin/vipose-synth --out "$DIR/partial_$0.mcap" --objects "$1" \
+        --seconds 12 --seed "$0" --occlusion "$2" --motion "$3" --moving "$4" --quiet
+      mv "$DIR/partial_$0.mcap" "$f"
+    fi
+  '
+}
 
 dagger_rollouts() {
   local out=$1 base=$2 jobs=$3

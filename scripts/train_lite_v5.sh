@@ -29,6 +29,8 @@ if ! ls data/train_v2/train_10*.mcap >/dev/null 2>&1 || [ ! -f "$R3" ]; then
        "scripts/train_lite_v3.sh first (they make them)" >&2
   exit 2
 fi
+# shellcheck source=scripts/dagger_round.sh
+source scripts/dagger_round.sh
 # 1. eight more recordings, 12 s (seed, objects, occlusion, motion, held objects)
 new=(
   "1011 procedural:305-309 heavy calm 1"
@@ -40,17 +42,8 @@ new=(
   "1017 procedural:335-339 heavy calm 0"
   "1018 procedural:340-344 heavy aggressive 0"
 )
-printf '%s\n' "${new[@]}" | xargs -P "$JOBS" -L1 sh -c '
-  f=data/train_v5/train_$0_$2_$3_m$4.mcap
-  if [ ! -f "$f" ]; then
-    .venv/bin/vipose-synth --out "data/train_v5/partial_$0.mcap" --objects "$1" \
-      --seconds 12 --seed "$0" --occlusion "$2" --motion "$3" --moving "$4" --quiet
-    mv "data/train_v5/partial_$0.mcap" "$f"
-  fi
-'
+dagger_recordings data/train_v5 "$JOBS" "${new[@]}"
 RECS=(data/train_v2/train_10*.mcap "$R3" data/train_v5/train_10*.mcap)
-# shellcheck source=scripts/dagger_round.sh
-source scripts/dagger_round.sh
 # 2. the tracker's own estimates, tracking protocol (first 10 s of each recording)
 dagger_rollouts "$OUT" "$BASE" "$JOBS" "${RECS[@]}"
 # 3. the visual branch and head, as in train_lite_v4.sh, without --appearance-prob

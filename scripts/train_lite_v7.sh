@@ -29,6 +29,8 @@ if ! ls data/train_v2/train_10*.mcap data/train_v5/train_10*.mcap >/dev/null 2>&
        "first (they make them)" >&2
   exit 2
 fi
+# shellcheck source=scripts/dagger_round.sh
+source scripts/dagger_round.sh
 # 1. eleven more recordings, 12 s (seed, objects, occlusion, motion, held objects)
 new=(
   "1019 procedural:345-349 heavy aggressive 1"
@@ -43,18 +45,9 @@ new=(
   "1028 procedural:390-394 medium aggressive 1"
   "1029 procedural:395-399 heavy aggressive 0"
 )
-printf '%s\n' "${new[@]}" | xargs -P "$JOBS" -L1 sh -c '
-  f=data/train_v7/train_$0_$2_$3_m$4.mcap
-  if [ ! -f "$f" ]; then
-    .venv/bin/vipose-synth --out "data/train_v7/partial_$0.mcap" --objects "$1" \
-      --seconds 12 --seed "$0" --occlusion "$2" --motion "$3" --moving "$4" --quiet
-    mv "data/train_v7/partial_$0.mcap" "$f"
-  fi
-'
+dagger_recordings data/train_v7 "$JOBS" "${new[@]}"
 RECS=(data/train_v2/train_10*.mcap "$R3" data/train_v5/train_10*.mcap
       data/train_v7/train_10*.mcap)
-# shellcheck source=scripts/dagger_round.sh
-source scripts/dagger_round.sh
 # 2. the tracker's own estimates, tracking protocol (first 10 s of each recording)
 dagger_rollouts "$OUT" "$BASE" "$JOBS" "${RECS[@]}"
 # 3. the visual branch and head, as in train_lite_v6.sh

@@ -266,8 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="after the stages (or alone, from --init), train a visibility head "
                         "for M wall-clock minutes on the frozen network: it predicts the "
                         "share of the object the camera crop shows, which the tracker "
-                        "uses to gate the network's correction (tracking.visibility_gate)"
-                        "; 0 = none (default)")
+                        "uses to gate the network's correction (tracking.visibility_gate_lo "
+                        "/ _hi); 0 = none (default)")
     p.add_argument("--imu-pretrain-minutes", type=float, default=2.0,
                    help="RoNIN-like pre-training of the inertial branch (0 = off)")
     p.add_argument("--batch", type=int, default=64)
