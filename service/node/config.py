@@ -879,8 +879,8 @@ prior_translation_gain = 1.0  # the same for translation (1 = the network alone)
 prior_max_step_deg = 0.0   # longest residual rotation per frame from the prior (0 = no limit)
 prior_max_step_mm = 0.0    # longest residual translation per frame from the prior (0 = no limit)
 prior_velocity = 0.5       # share of the object's camera-frame velocity in the prior (0 = off)
-visibility_gate_lo = 0.35  # visibility head: no residual from the prior under this visible share
-visibility_gate_hi = 0.65  # ... and all of it from this share up (0, 0 = off)
+visibility_gate_lo = 0.0   # visibility head: no residual from the prior under this visible share
+visibility_gate_hi = 0.0   # ... and all of it from this share up (0, 0 = off; try 0.35, 0.65)
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

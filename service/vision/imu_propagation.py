@@ -57,10 +57,10 @@ DEFAULT_PRIOR_MAX_STEP: tuple[float, float] | None = None
 DEFAULT_PRIOR_VELOCITY = 0.5
 #: Visible shares (lo, hi) between which the network's residual from the prior is
 #: ramped in, by a network's visibility head (``tracking.visibility_gate_lo`` /
-#: ``_hi``; the tracker's ``visibility_gate``; chosen on validation recordings,
-#: docs/accuracy.md). (0, 0) = off: always applied. Weights without the head
-#: are never gated.
-DEFAULT_VISIBILITY_GATE: tuple[float, float] = (0.35, 0.65)
+#: ``_hi``; the tracker's ``visibility_gate``). (0, 0) = off: always applied, the
+#: default (0.35, 0.65 gained on the procedural validation recordings and lost on
+#: scanned objects: docs/accuracy.md). Weights without the head are never gated.
+DEFAULT_VISIBILITY_GATE: tuple[float, float] = (0.0, 0.0)
 
 
 def integrate_gyro(stamps_ns: np.ndarray, gyro: np.ndarray, t0_ns: int, t1_ns: int

@@ -552,7 +552,10 @@ def test_sigkill_mid_stream_then_restart(tmp_path, still_model, random_model):
             assert ok and rep.ok, rep
             wait_for(lambda: any(isinstance(e, ObjectEvent) and e.event == "lost"
                                  for e in events.messages()), 15, "lossy lost")
-            assert list_statuses(s, "rig0") == {"box": "tracking", "lossy": "lost"}
+            # polled: on a loaded host the box may lag a frame period past stale_after_s
+            # and read "stale" until its next frame is processed
+            wait_for(lambda: list_statuses(s, "rig0") == {"box": "tracking", "lossy": "lost"},
+                     10, "box tracking, lossy lost", step=0.1)
 
             def saved() -> dict[str, dict]:
                 doc = json.loads((state / "objects.json").read_bytes())  # whole, every time
