@@ -228,23 +228,24 @@ def run_stage(
 
 
 def visibility_metrics(prob: np.ndarray, target: np.ndarray, threshold: float = 0.25
-                       ) -> dict[str, float]:
+                       ) -> dict[str, float | None]:
     """How well predicted visible shares ``prob`` match the true ones ``target``
     (both (N,), 0-1): mean absolute error, and the recall / precision of "under
-    ``threshold`` visible" (the frames a gate would hold; NaN where undefined)."""
+    ``threshold`` visible" (the frames a gate would hold). None where undefined
+    (no such pairs), so that the reports stay valid JSON."""
     prob = np.asarray(prob, np.float64)
     target = np.asarray(target, np.float64)
     low_t, low_p = target < threshold, prob < threshold
     hits = float(np.sum(low_t & low_p))
-    return {"mae": float(np.mean(np.abs(prob - target))) if len(prob) else float("nan"),
-            "low_recall": hits / low_t.sum() if low_t.any() else float("nan"),
-            "low_precision": hits / low_p.sum() if low_p.any() else float("nan"),
-            "low_share": float(low_t.mean()) if len(prob) else float("nan")}
+    return {"mae": float(np.mean(np.abs(prob - target))) if len(prob) else None,
+            "low_recall": hits / low_t.sum() if low_t.any() else None,
+            "low_precision": hits / low_p.sum() if low_p.any() else None,
+            "low_share": float(low_t.mean()) if len(prob) else None}
 
 
 def train_visibility(model: VIPoseNet, batches: Iterator[dict[str, np.ndarray]],
                      device: torch.device, minutes: float, lr: float = 1e-3,
-                     validate: Callable[[VIPoseNet], dict[str, float]] | None = None,
+                     validate: Callable[[VIPoseNet], dict[str, float | None]] | None = None,
                      val_every: int = 100, max_samples: int | None = None,
                      progress: Callable[[int, dict], None] | None = None) -> dict[str, Any]:
     """Train only the visibility head (``model.head_vis``) for ``minutes`` of wall

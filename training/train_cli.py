@@ -155,6 +155,13 @@ def _recorded_pairs(recordings: list[str], out_hw: tuple[int, int], imu_len: int
                          **options)
 
 
+def _loader(stream: PairStream, workers: int) -> DataLoader:
+    """``stream``'s batches rendered in ``workers`` spawned processes (0: in this one)."""
+    return DataLoader(stream, batch_size=None, num_workers=workers,
+                      multiprocessing_context="spawn" if workers else None,
+                      prefetch_factor=4 if workers else None, persistent_workers=False)
+
+
 def _validation(objects: list[str], recordings: list[str], out_hw, imu_len: int, seed: int,
                 n: int, device: torch.device, rec_options: dict | None = None):
     """Fixed held-out pairs and two functions scoring a model on them: ``score(model,
@@ -168,7 +175,7 @@ def _validation(objects: list[str], recordings: list[str], out_hw, imu_len: int,
     if rec is not None:
         sets["recorded"] = rec.sample_batch(n)
 
-    def score_visibility(model) -> dict[str, float]:
+    def score_visibility(model) -> dict[str, float | None]:
         out = {}
         for name, b in sets.items():
             img_t, img_r, _, _ = batch_to_torch(b, device)
@@ -437,10 +444,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         stream = PairStream(objects, recordings, (net_cfg.in_h, net_cfg.in_w), args.batch,
                             stage.synthetic_fraction, args.seed + 17 * (i + 1), net_cfg.imu_len,
                             pair_opts, rec_opts)
-        loader = DataLoader(stream, batch_size=None, num_workers=args.workers,
-                            multiprocessing_context="spawn" if args.workers else None,
-                            prefetch_factor=4 if args.workers else None,
-                            persistent_workers=False)
+        loader = _loader(stream, args.workers)
         total = stage.epochs * args.epoch_samples
         bar = tqdm(total=total, unit="pair", desc=f"stage {i + 1} ({stage.name})",
                    disable=args.quiet, file=sys.stderr, initial=state.samples if state else 0)
@@ -473,10 +477,7 @@ def _train(args: argparse.Namespace, argv: list[str]) -> int:
         stream = PairStream(objects, recordings, (net_cfg.in_h, net_cfg.in_w), args.batch,
                             s1.synthetic_fraction, args.seed + 17 * 3, net_cfg.imu_len,
                             pair_opts, rec_opts)
-        loader = DataLoader(stream, batch_size=None, num_workers=args.workers,
-                            multiprocessing_context="spawn" if args.workers else None,
-                            prefetch_factor=4 if args.workers else None,
-                            persistent_workers=False)
+        loader = _loader(stream, args.workers)
         bar = tqdm(total=None, unit="pair", desc="visibility head", disable=args.quiet,
                    file=sys.stderr)
 

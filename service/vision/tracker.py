@@ -369,7 +369,7 @@ class Tracker:
             if starts[tr.id] is not tr.T_co:  # from the gyro prior
                 cfg = self.config
                 d = prior_gain(d, cfg.prior_translation_gain, cfg.prior_rotation_gain)
-                if tr.visibility is not None and cfg.visibility_gate[1] > 0:
+                if tr.visibility is not None:  # (0, 0): a share of 1, off
                     d = d * visibility_share(tr.visibility, *cfg.visibility_gate)
                 if cfg.prior_max_step is not None:
                     periods = max(1.0, (int(stamp_ns) - tr.stamp_ns) * 1e-9 / self.period_s)

@@ -17,7 +17,7 @@ def test_visibility_metrics_by_hand():
     assert got["low_recall"] == pytest.approx(0.5) and got["low_precision"] == pytest.approx(0.5)
     assert got["low_share"] == pytest.approx(0.5)
     none_low = visibility_metrics(np.array([0.9]), np.array([0.8]))
-    assert np.isnan(none_low["low_recall"]) and np.isnan(none_low["low_precision"])
+    assert none_low["low_recall"] is None and none_low["low_precision"] is None  # undefined
 
 
 def _batches(cfg: network.NetConfig, n: int = 8):
