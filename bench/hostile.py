@@ -313,17 +313,21 @@ def _init(session: Any, rig: str, timeout_s: float) -> float | None:
 
 class _Newcomer(threading.Thread):
     """A second legitimate rig started during the churn, asking for its init (on a
-    session of its own) until accepted; ``init_s``: how long that took."""
+    session of its own) until accepted; ``init_s``: how long that took;
+    ``posed`` is set at its first pose (a loaded host may take seconds more)."""
 
     def __init__(self, endpoint: str, timeout_s: float) -> None:
         super().__init__(daemon=True, name="newcomer")
         self.endpoint, self.timeout_s = endpoint, timeout_s
         self.init_s: float | None = None
         self.done = threading.Event()
+        self.posed = threading.Event()
         self.stop_rig = threading.Event()
 
     def run(self) -> None:
         session = _session(self.endpoint)
+        sub = session.declare_subscriber(f"vipose/{NEWCOMER}/objects/*/pose",
+                                         lambda _s: self.posed.set())
         rig = _LegitRig(session, NEWCOMER)
         rig.start()
         try:
@@ -333,6 +337,7 @@ class _Newcomer(threading.Thread):
         finally:
             self.done.set()
             rig.stop()
+            sub.undeclare()
             session.close()
 
 
@@ -380,11 +385,14 @@ def _attack(endpoint: str, phases: Sequence[str], cases_per_phase: int, seed: in
                     if phase == "bombs":
                         time.sleep(0.01)  # a bomb per 10 ms at most: a flood is "random"
             if newcomer is not None and phase == "churn":
-                # tracked for 2 s, then stopped: the later phases measure one rig again
+                # tracked for 2 s from its first pose, then stopped: the later phases
+                # measure one rig again
                 extra["newcomer_init_during_churn"] = newcomer.init_s is not None
                 newcomer.done.wait(35.0)
                 extra["newcomer_init_s"] = (None if newcomer.init_s is None
                                             else round(newcomer.init_s, 2))
+                if newcomer.init_s is not None:
+                    newcomer.posed.wait(20.0)
                 time.sleep(2.0)
                 newcomer.stop_rig.set()
                 newcomer.join(5)
