@@ -12,14 +12,17 @@ import functools
 
 from vipose.objects.builtin import BUILTIN_OBJECTS, builtin_glb
 from vipose.objects.procedural import (
+    PLAIN_PREFIX,
     PROCEDURAL_PREFIX,
+    is_plain,
     is_procedural,
+    plain_glb,
     procedural_glb,
     procedural_seed,
 )
 from vipose.service.vision.meshes import ObjectModel, load_mesh
 
-__all__ = ["builtin_model", "named_model", "procedural_model"]
+__all__ = ["builtin_model", "named_model", "plain_model", "procedural_model"]
 
 
 @functools.lru_cache(maxsize=32)
@@ -35,15 +38,26 @@ def procedural_model(seed: int, face_budget: int = 4000) -> ObjectModel:
                      name=f"{PROCEDURAL_PREFIX}{seed}", face_budget=face_budget)
 
 
+@functools.lru_cache(maxsize=256)
+def plain_model(seed: int, face_budget: int = 4000) -> ObjectModel:
+    """The object ``plain:<seed>`` (cached per seed and budget): the procedural
+    geometry in the procedural vertex colours any uncoloured mesh gets; no
+    "no colour" warning, since none is wanted."""
+    return load_mesh(plain_glb(seed), file_type="glb", name=f"{PLAIN_PREFIX}{seed}",
+                     face_budget=face_budget, warn_uncoloured=False)
+
+
 def named_model(name: str) -> ObjectModel:
-    """The model of a built-in or procedural object name.
+    """The model of a built-in, procedural or plain object name.
 
     Raises:
-        KeyError: neither a built-in name nor ``procedural:<seed>``.
+        KeyError: neither a built-in name, ``procedural:<seed>`` nor ``plain:<seed>``.
     """
     if name in BUILTIN_OBJECTS:
         return builtin_model(name)
     if is_procedural(name):
         return procedural_model(procedural_seed(name))
-    raise KeyError(f"unknown object {name!r}: not a built-in ({', '.join(BUILTIN_OBJECTS)}) "
-                   f"nor procedural:<seed>")
+    if is_plain(name):
+        return plain_model(procedural_seed(name))
+    raise KeyError(f"unknown object {name!r}: not a built-in ({', '.join(BUILTIN_OBJECTS)}), "
+                   f"procedural:<seed> nor plain:<seed>")

@@ -1,7 +1,10 @@
 """Procedural objects: an endless, seeded family of textured meshes for a generic model.
 
 ``procedural:<seed>`` names one object; ``procedural:<a>-<b>`` (inclusive) names a
-range, expanded by :func:`expand_object_names`. The same seed always gives the
+range, expanded by :func:`expand_object_names`. ``plain:<seed>`` (and
+``plain:<a>-<b>``) is the same geometry without any colour: what an untextured
+CAD mesh gives, which the service colours procedurally by its content (for
+training and validating on such meshes). The same seed always gives the
 same mesh and texture, byte-identical GLB and therefore the same content hash,
 so a recording, a training run and the service agree on what an object is.
 
@@ -43,7 +46,9 @@ __all__ = [
     "expand_object_names",
     "is_named_object",
     "is_procedural",
+    "is_plain",
     "named_glb",
+    "plain_glb",
     "procedural_family",
     "procedural_glb",
     "procedural_mesh",
@@ -51,10 +56,12 @@ __all__ = [
 ]
 
 PROCEDURAL_PREFIX = "procedural:"
+PLAIN_PREFIX = "plain:"
 PROCEDURAL_FAMILIES = ("box", "revolved", "assembly")
 
 _NAME = re.compile(r"^procedural:(\d{1,9})$")
-_RANGE = re.compile(r"^procedural:(\d{1,9})-(\d{1,9})$")
+_PLAIN = re.compile(r"^plain:(\d{1,9})$")
+_RANGE = re.compile(r"^(procedural|plain):(\d{1,9})-(\d{1,9})$")
 # Texels per metre: coarser than the built-ins' 4000 (a training run holds dozens
 # of these at once); still about one texel per pixel at 0.25 m with fx = 600.
 _PX_PER_M = 2500.0
@@ -66,16 +73,24 @@ def is_procedural(name: str) -> bool:
     return bool(_NAME.match(name))
 
 
+def is_plain(name: str) -> bool:
+    """True for ``plain:<seed>``."""
+    return bool(_PLAIN.match(name))
+
+
 def procedural_seed(name: str) -> int:
-    """The seed of ``procedural:<seed>``; ValueError for anything else."""
-    m = _NAME.match(name)
+    """The seed of ``procedural:<seed>`` or ``plain:<seed>``; ValueError for anything
+    else."""
+    m = _NAME.match(name) or _PLAIN.match(name)
     if not m:
-        raise ValueError(f"{name!r} is not a procedural object name (procedural:<seed>)")
+        raise ValueError(f"{name!r} is not a procedural object name (procedural:<seed> "
+                         "or plain:<seed>)")
     return int(m.group(1))
 
 
 def expand_object_names(names: list[str] | tuple[str, ...]) -> list[str]:
-    """Expand ``procedural:<a>-<b>`` ranges (inclusive); other names pass through.
+    """Expand ``procedural:<a>-<b>`` and ``plain:<a>-<b>`` ranges (inclusive); other
+    names pass through.
 
     Raises:
         ValueError: an empty, reversed or over-long range.
@@ -86,11 +101,11 @@ def expand_object_names(names: list[str] | tuple[str, ...]) -> list[str]:
         if not m:
             out.append(name)
             continue
-        a, b = int(m.group(1)), int(m.group(2))
+        prefix, a, b = m.group(1) + ":", int(m.group(2)), int(m.group(3))
         if b < a or b - a + 1 > _MAX_RANGE:
             raise ValueError(f"bad procedural range {name!r}: need a <= b and at most "
                              f"{_MAX_RANGE} objects")
-        out += [f"{PROCEDURAL_PREFIX}{s}" for s in range(a, b + 1)]
+        out += [f"{prefix}{s}" for s in range(a, b + 1)]
     return out
 
 
@@ -121,6 +136,13 @@ def procedural_mesh(seed: int) -> trimesh.Trimesh:
 def procedural_glb(seed: int) -> bytes:
     """The object as GLB bytes (texture embedded): how it travels as a mesh."""
     return procedural_mesh(seed).export(file_type="glb")
+
+
+@functools.lru_cache(maxsize=256)
+def plain_glb(seed: int) -> bytes:
+    """``plain:<seed>`` as GLB bytes: the procedural geometry, no texture or colour."""
+    mesh = procedural_mesh(seed)
+    return trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(file_type="glb")
 
 
 # --------------------------------------------------------------------------- painting
@@ -248,19 +270,22 @@ def _assembly(rng: np.random.Generator) -> trimesh.Trimesh:
 
 
 def is_named_object(name: str) -> bool:
-    """True for a built-in name or ``procedural:<seed>``: objects that need no file."""
-    return name in kit.BUILTIN_OBJECTS or is_procedural(name)
+    """True for a built-in name, ``procedural:<seed>`` or ``plain:<seed>``: objects
+    that need no file."""
+    return name in kit.BUILTIN_OBJECTS or is_procedural(name) or is_plain(name)
 
 
 def named_glb(name: str) -> bytes:
     """GLB bytes of a built-in or procedural object name.
 
     Raises:
-        KeyError: neither a built-in name nor ``procedural:<seed>``.
+        KeyError: neither a built-in name, ``procedural:<seed>`` nor ``plain:<seed>``.
     """
     if name in kit.BUILTIN_OBJECTS:
         return kit.builtin_glb(name)
     if is_procedural(name):
         return procedural_glb(procedural_seed(name))
-    raise KeyError(f"unknown object {name!r}: not a built-in ({', '.join(kit.BUILTIN_OBJECTS)}) "
-                   f"nor procedural:<seed>")
+    if is_plain(name):
+        return plain_glb(procedural_seed(name))
+    raise KeyError(f"unknown object {name!r}: not a built-in ({', '.join(kit.BUILTIN_OBJECTS)}), "
+                   f"procedural:<seed> nor plain:<seed>")

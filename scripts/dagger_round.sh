@@ -9,7 +9,8 @@
 #   dagger_train OUT NAME BASE ARG...       the visual branch and head from BASE on
 #                                           synthetic pairs and the recordings (RECS)
 #                                           from those estimates; ARG: round-specific
-#                                           vipose-train options
+#                                           vipose-train options; OBJECTS_EXTRA (an
+#                                           array, optional): more --objects
 #   dagger_average BASE NEW OUT             the mean of the two weights (a model soup)
 
 dagger_recordings() {
@@ -46,6 +47,7 @@ dagger_train() {
   shift 3
   [ -f "$out/$name.pt" ] || .venv/bin/vipose-train --out "$out/$name.pt" --init "$base" \
     --objects cracker_box sugar_box tomato_soup_can mustard_bottle large_clamp procedural:0-399 \
+    ${OBJECTS_EXTRA[@]+"${OBJECTS_EXTRA[@]}"} \
     --recordings "${RECS[@]}" --rollouts "$out"/rollouts/*.npz --rollout-prob 0.5 \
     --prior --recorded-perturb tracking --min-visible 0 --stage1-recorded-fraction 0.5 \
     --perturb tracking --occluder-prob 0.5 --stage2-epochs 0 "$@" \

@@ -140,6 +140,7 @@ def load_mesh(
     scale: float = 1.0,
     max_faces: int = 2_000_000,
     colour: tuple[float, float, float] | None = None,
+    warn_uncoloured: bool = True,
 ) -> ObjectModel:
     """Load, validate and prepare a mesh (see the module docstring for formats).
 
@@ -156,6 +157,8 @@ def load_mesh(
         colour: sRGB (r, g, b), each in [0, 1]: render the mesh in this one colour,
             replacing its texture or colours (both meshes of the model get it);
             None keeps the mesh's colours. It joins ``render_key``.
+        warn_uncoloured: log a warning when the mesh has no colour (False for
+            meshes made uncoloured on purpose, e.g. ``plain:<seed>``).
 
     Raises:
         MeshError: unreadable data, unsupported type, no faces, non-finite or
@@ -180,6 +183,7 @@ def load_mesh(
         n_points=n_points,
         seed=seed,
         key_extra=f"scale={scale!r}",
+        warn_uncoloured=warn_uncoloured,
         colour=colour,
     )
 

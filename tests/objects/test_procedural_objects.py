@@ -6,13 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vipose.datagen.models import builtin_model, named_model, procedural_model
+from vipose.datagen.models import builtin_model, named_model, plain_model, procedural_model
 from vipose.objects.procedural import (
     PROCEDURAL_FAMILIES,
     expand_object_names,
     is_named_object,
+    is_plain,
     is_procedural,
     named_glb,
+    plain_glb,
     procedural_family,
     procedural_glb,
     procedural_mesh,
@@ -80,9 +82,12 @@ def test_printed_and_the_pose_is_observable(renderer: Renderer, seed: int) -> No
 def test_names_and_ranges() -> None:
     assert is_procedural("procedural:12") and procedural_seed("procedural:12") == 12
     assert not is_procedural("procedural:x") and not is_procedural("procedural:1-3")
-    assert expand_object_names(["sugar_box", "procedural:3-5", "a.ply"]) == [
-        "sugar_box", "procedural:3", "procedural:4", "procedural:5", "a.ply"]
-    for bad in ("procedural:5-2", "procedural:0-20000"):
+    assert is_plain("plain:7") and procedural_seed("plain:7") == 7
+    assert not is_plain("procedural:7") and not is_procedural("plain:7")
+    assert expand_object_names(["sugar_box", "procedural:3-5", "a.ply", "plain:8-9"]) == [
+        "sugar_box", "procedural:3", "procedural:4", "procedural:5", "a.ply",
+        "plain:8", "plain:9"]
+    for bad in ("procedural:5-2", "procedural:0-20000", "plain:3-1"):
         with pytest.raises(ValueError, match="bad procedural range"):
             expand_object_names([bad])
     with pytest.raises(ValueError):
@@ -95,8 +100,30 @@ def test_named_objects_cover_built_ins_and_procedural() -> None:
     assert named_model("cracker_box") is builtin_model("cracker_box")
     assert named_model("procedural:4") is procedural_model(4)
     assert named_glb("procedural:4") == procedural_glb(4)
+    assert is_named_object("plain:4") and named_model("plain:4") is plain_model(4)
+    assert named_glb("plain:4") == plain_glb(4)
     with pytest.raises(KeyError, match="unknown object"):
         named_model("banana")
+
+
+def test_plain_is_the_procedural_geometry_without_colour(caplog) -> None:
+    """plain:<seed>: the same vertices and faces as procedural:<seed>, no texture or
+    colour in its GLB, so it gets the procedural vertex colours of any uncoloured
+    mesh (keyed by its content, so the same every time), and no warning."""
+    import trimesh
+
+    mesh = trimesh.load(trimesh.util.wrap_as_stream(plain_glb(6)), file_type="glb",
+                        force="mesh", process=False)
+    ref = procedural_mesh(6)
+    assert np.allclose(mesh.vertices, ref.vertices) and np.array_equal(mesh.faces, ref.faces)
+    assert mesh.visual.kind is None
+    with caplog.at_level("WARNING"):
+        model = plain_model.__wrapped__(6)
+    assert model.colouring == "procedural" and "no colour" not in caplog.text
+    again = load_mesh(plain_glb(6), file_type="glb")  # what a recording's reader gets
+    assert again.content_hash == model.content_hash and again.colouring == "procedural"
+    assert "no colour" in caplog.text  # a user's uncoloured mesh is still warned about
+    assert plain_glb(6) != plain_glb(7)
 
 
 def test_training_scenes_go_round_all_objects() -> None:
@@ -115,8 +142,10 @@ def test_synth_and_train_take_procedural_names(tmp_path) -> None:
     from vipose.datagen.sequences import load_sequences
     from vipose.datagen.synth import SynthConfig, resolve_objects, synthesize
 
-    objs = resolve_objects(["procedural:2-3", "procedural:2"])
-    assert [o.id for o in objs] == ["procedural_2", "procedural_3", "procedural_2_2"]
+    objs = resolve_objects(["procedural:2-3", "procedural:2", "plain:2"])
+    assert [o.id for o in objs] == ["procedural_2", "procedural_3", "procedural_2_2",
+                                    "plain_2"]
+    assert objs[3].glb == plain_glb(2) and objs[3].model.colouring == "procedural"
     rec = tmp_path / "p.mcap"
     synthesize(SynthConfig(seconds=0.3, objects=("procedural:2-3",), seed=9), rec)
     seq = load_sequences([str(rec)])[0]
