@@ -7,7 +7,9 @@
 # procedural geometry without colour), 38 in all; that tracker run on the eight
 # (vipose-eval --poses; the other 30 keep the rollouts of train_lite_v7.sh);
 # the visual branch and head trained again beside synthetic pairs of textured and
-# plain objects; averaged with the base; a visibility head on the mean.
+# plain objects; averaged with the base; a visibility head on the mean. On the
+# validation recordings it did not beat its base, so it is not what
+# service/weights/lite.pt holds (docs/accuracy.md, "Uncoloured meshes").
 #
 # Never in training: procedural:800+ and plain:800+ (validation 850-899, held-out
 # 900-909), the scanned meshes of scripts/eval.sh, and every test / validation seed
