@@ -2,8 +2,8 @@
 # The sixth DAgger-style round, on top of the weights of scripts/train_lite_v7.sh
 # (its mean): uncoloured meshes. An untextured CAD mesh (or scan) gets the
 # procedural vertex colours the service gives any uncoloured mesh, a look no earlier
-# round trained on; validation recordings of such meshes tracked far worse than
-# textured ones. So: eight more training recordings of plain:400-439 (the
+# round trained on; the first validation pair of such meshes (val5_*) tracked far
+# worse than the textured ones. So: eight more training recordings of plain:400-439 (the
 # procedural geometry without colour), 38 in all; that tracker run on the eight
 # (vipose-eval --poses; the other 30 keep the rollouts of train_lite_v7.sh);
 # the visual branch and head trained again beside synthetic pairs of textured and
