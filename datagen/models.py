@@ -14,15 +14,18 @@ from vipose.objects.builtin import BUILTIN_OBJECTS, builtin_glb
 from vipose.objects.procedural import (
     PLAIN_PREFIX,
     PROCEDURAL_PREFIX,
+    THIN_PREFIX,
     is_plain,
     is_procedural,
+    is_thin,
     plain_glb,
     procedural_glb,
     procedural_seed,
+    thin_glb,
 )
 from vipose.service.vision.meshes import ObjectModel, load_mesh
 
-__all__ = ["builtin_model", "named_model", "plain_model", "procedural_model"]
+__all__ = ["builtin_model", "named_model", "plain_model", "procedural_model", "thin_model"]
 
 
 @functools.lru_cache(maxsize=32)
@@ -47,11 +50,19 @@ def plain_model(seed: int, face_budget: int = 4000) -> ObjectModel:
                      face_budget=face_budget, warn_uncoloured=False)
 
 
+@functools.lru_cache(maxsize=256)
+def thin_model(seed: int, face_budget: int = 4000) -> ObjectModel:
+    """The object ``thin:<seed>`` (cached per seed and budget)."""
+    return load_mesh(thin_glb(seed), file_type="glb", name=f"{THIN_PREFIX}{seed}",
+                     face_budget=face_budget)
+
+
 def named_model(name: str) -> ObjectModel:
-    """The model of a built-in, procedural or plain object name.
+    """The model of a built-in, procedural, plain or thin object name.
 
     Raises:
-        KeyError: neither a built-in name, ``procedural:<seed>`` nor ``plain:<seed>``.
+        KeyError: neither a built-in name, ``procedural:<seed>``, ``plain:<seed>`` nor
+            ``thin:<seed>``.
     """
     if name in BUILTIN_OBJECTS:
         return builtin_model(name)
@@ -59,5 +70,7 @@ def named_model(name: str) -> ObjectModel:
         return procedural_model(procedural_seed(name))
     if is_plain(name):
         return plain_model(procedural_seed(name))
+    if is_thin(name):
+        return thin_model(procedural_seed(name))
     raise KeyError(f"unknown object {name!r}: not a built-in ({', '.join(BUILTIN_OBJECTS)}), "
-                   f"procedural:<seed> nor plain:<seed>")
+                   f"procedural:<seed>, plain:<seed> nor thin:<seed>")

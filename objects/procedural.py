@@ -4,9 +4,13 @@
 range, expanded by :func:`expand_object_names`. ``plain:<seed>`` (and
 ``plain:<a>-<b>``) is the same geometry without any colour: what an untextured
 CAD mesh gives, which the service colours procedurally by its content (for
-training and validating on such meshes). The same seed always gives the
-same mesh and texture, byte-identical GLB and therefore the same content hash,
-so a recording, a training run and the service agree on what an object is.
+training and validating on such meshes). ``thin:<seed>`` (and ``thin:<a>-<b>``)
+is a fourth family, kept apart so that no procedural seed changes: flat,
+elongated, printed objects 4-15 mm thick (a spatula, scissors, a remote), their
+origin off the bounding-box centre by up to 3 cm, as a scan's often is. The same
+seed always gives the same mesh and texture, byte-identical GLB and therefore
+the same content hash, so a recording, a training run and the service agree on
+what an object is.
 
 Three families, chosen by the seed, sized like hand-held objects (largest extent
 5-22 cm):
@@ -47,8 +51,11 @@ __all__ = [
     "is_named_object",
     "is_procedural",
     "is_plain",
+    "is_thin",
     "named_glb",
     "plain_glb",
+    "thin_glb",
+    "thin_mesh",
     "procedural_family",
     "procedural_glb",
     "procedural_mesh",
@@ -57,11 +64,13 @@ __all__ = [
 
 PROCEDURAL_PREFIX = "procedural:"
 PLAIN_PREFIX = "plain:"
+THIN_PREFIX = "thin:"
 PROCEDURAL_FAMILIES = ("box", "revolved", "assembly")
 
 _NAME = re.compile(r"^procedural:(\d{1,9})$")
 _PLAIN = re.compile(r"^plain:(\d{1,9})$")
-_RANGE = re.compile(r"^(procedural|plain):(\d{1,9})-(\d{1,9})$")
+_THIN = re.compile(r"^thin:(\d{1,9})$")
+_RANGE = re.compile(r"^(procedural|plain|thin):(\d{1,9})-(\d{1,9})$")
 # Texels per metre: coarser than the built-ins' 4000 (a training run holds dozens
 # of these at once); still about one texel per pixel at 0.25 m with fx = 600.
 _PX_PER_M = 2500.0
@@ -78,19 +87,24 @@ def is_plain(name: str) -> bool:
     return bool(_PLAIN.match(name))
 
 
+def is_thin(name: str) -> bool:
+    """True for ``thin:<seed>``."""
+    return bool(_THIN.match(name))
+
+
 def procedural_seed(name: str) -> int:
-    """The seed of ``procedural:<seed>`` or ``plain:<seed>``; ValueError for anything
-    else."""
-    m = _NAME.match(name) or _PLAIN.match(name)
+    """The seed of ``procedural:<seed>``, ``plain:<seed>`` or ``thin:<seed>``;
+    ValueError for anything else."""
+    m = _NAME.match(name) or _PLAIN.match(name) or _THIN.match(name)
     if not m:
-        raise ValueError(f"{name!r} is not a procedural object name (procedural:<seed> "
-                         "or plain:<seed>)")
+        raise ValueError(f"{name!r} is not a procedural object name (procedural:<seed>, "
+                         "plain:<seed> or thin:<seed>)")
     return int(m.group(1))
 
 
 def expand_object_names(names: list[str] | tuple[str, ...]) -> list[str]:
-    """Expand ``procedural:<a>-<b>`` and ``plain:<a>-<b>`` ranges (inclusive); other
-    names pass through.
+    """Expand ``procedural:<a>-<b>``, ``plain:<a>-<b>`` and ``thin:<a>-<b>`` ranges
+    (inclusive); other names pass through.
 
     Raises:
         ValueError: an empty, reversed or over-long range.
@@ -143,6 +157,58 @@ def plain_glb(seed: int) -> bytes:
     """``plain:<seed>`` as GLB bytes: the procedural geometry, no texture or colour."""
     mesh = procedural_mesh(seed)
     return trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(file_type="glb")
+
+
+def thin_mesh(seed: int) -> trimesh.Trimesh:
+    """``thin:<seed>``: a flat, elongated, printed object (metres), 4-15 mm thick
+    along y, 7-27 cm long along x; its outline a random star-shaped polygon; its
+    origin up to 3 cm off the bounding-box centre on each axis."""
+    if not 0 <= seed < 10**9:
+        raise ValueError(f"thin seed must be in [0, 1e9), got {seed}")
+    rng = np.random.default_rng([seed, 13])
+    half_length = float(rng.uniform(0.04, 0.11))
+    half_width = half_length * float(rng.uniform(0.12, 0.45))
+    thickness = float(rng.uniform(0.004, 0.015))  # at most half the width, below
+    n = 64
+    theta = 2 * np.pi * np.arange(n) / n
+    radius = np.ones(n)
+    for k in range(2, 7):  # a lumpy outline: low harmonics, random phases
+        radius += rng.uniform(0.0, 0.4 / k) * np.cos(k * theta + rng.uniform(0, 2 * np.pi))
+    radius = np.clip(radius, 0.35, None)
+    # Points (x, z) counter-clockwise seen from +y from +z, as kit._superellipse.
+    ring = np.stack([half_length * radius * np.sin(theta),
+                     half_width * radius * np.cos(theta)], axis=1)
+    span = ring.max(axis=0) - ring.min(axis=0)
+    thickness = max(0.004, min(thickness, float(span[1]) / 2))
+    sections = [(-thickness / 2, ring), (thickness / 2, ring)]
+    perimeter = float(np.linalg.norm(np.diff(np.vstack([ring, ring[:1]]), axis=0),
+                                      axis=1).sum())
+    side_w, side_h = _px(perimeter), _px(thickness)
+    face_w, face_h = _px(float(span[0])), _px(float(span[1]))
+    atlas = Image.new("RGB", (max(side_w, 2 * face_w), side_h + face_h), (0, 0, 0))
+    atlas.paste(_tile((side_w, side_h), rng), (0, 0))
+    atlas.paste(_tile((face_w, face_h), rng), (0, side_h))
+    atlas.paste(_tile((face_w, face_h), rng), (face_w, side_h))
+    aw, ah = atlas.size
+    side = kit._ring_mesh(sections, (1 - side_h / ah, 1.0), (0.0, side_w / aw))
+    half = float(max(span) / 2)
+    # The caps' texture: the outline's extent over its tile, 0.9 of it so that a fan
+    # centred on the outline's mean (not its box centre) stays inside the tile.
+    uv_radius = (0.45 * face_w / aw * half / (span[0] / 2),
+                 0.45 * face_h / ah * half / (span[1] / 2))
+    v_face = 1 - (side_h + face_h / 2) / ah
+    top = kit._cap(thickness / 2, ring, True, (0.5 * face_w / aw, v_face), uv_radius, half)
+    bottom = kit._cap(-thickness / 2, ring, False, (1.5 * face_w / aw, v_face), uv_radius, half)
+    mesh = kit._textured(*kit._merge([side, top, bottom]), atlas)
+    lo, hi = mesh.bounds
+    mesh.apply_translation(-(lo + hi) / 2 + rng.uniform(-0.03, 0.03, 3))
+    return mesh
+
+
+@functools.lru_cache(maxsize=256)
+def thin_glb(seed: int) -> bytes:
+    """``thin:<seed>`` as GLB bytes (texture embedded)."""
+    return thin_mesh(seed).export(file_type="glb")
 
 
 # --------------------------------------------------------------------------- painting
@@ -270,16 +336,18 @@ def _assembly(rng: np.random.Generator) -> trimesh.Trimesh:
 
 
 def is_named_object(name: str) -> bool:
-    """True for a built-in name, ``procedural:<seed>`` or ``plain:<seed>``: objects
-    that need no file."""
-    return name in kit.BUILTIN_OBJECTS or is_procedural(name) or is_plain(name)
+    """True for a built-in name, ``procedural:<seed>``, ``plain:<seed>`` or
+    ``thin:<seed>``: objects that need no file."""
+    return (name in kit.BUILTIN_OBJECTS or is_procedural(name) or is_plain(name)
+            or is_thin(name))
 
 
 def named_glb(name: str) -> bytes:
     """GLB bytes of a built-in or procedural object name.
 
     Raises:
-        KeyError: neither a built-in name, ``procedural:<seed>`` nor ``plain:<seed>``.
+        KeyError: neither a built-in name, ``procedural:<seed>``, ``plain:<seed>`` nor
+            ``thin:<seed>``.
     """
     if name in kit.BUILTIN_OBJECTS:
         return kit.builtin_glb(name)
@@ -287,5 +355,7 @@ def named_glb(name: str) -> bytes:
         return procedural_glb(procedural_seed(name))
     if is_plain(name):
         return plain_glb(procedural_seed(name))
+    if is_thin(name):
+        return thin_glb(procedural_seed(name))
     raise KeyError(f"unknown object {name!r}: not a built-in ({', '.join(kit.BUILTIN_OBJECTS)}), "
-                   f"procedural:<seed> nor plain:<seed>")
+                   f"procedural:<seed>, plain:<seed> nor thin:<seed>")

@@ -6,19 +6,28 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vipose.datagen.models import builtin_model, named_model, plain_model, procedural_model
+from vipose.datagen.models import (
+    builtin_model,
+    named_model,
+    plain_model,
+    procedural_model,
+    thin_model,
+)
 from vipose.objects.procedural import (
     PROCEDURAL_FAMILIES,
     expand_object_names,
     is_named_object,
     is_plain,
     is_procedural,
+    is_thin,
     named_glb,
     plain_glb,
     procedural_family,
     procedural_glb,
     procedural_mesh,
     procedural_seed,
+    thin_glb,
+    thin_mesh,
 )
 from vipose.service.vision.geometry import axis_angle_to_matrix, make_pose
 from vipose.service.vision.meshes import load_mesh
@@ -102,8 +111,27 @@ def test_named_objects_cover_built_ins_and_procedural() -> None:
     assert named_glb("procedural:4") == procedural_glb(4)
     assert is_named_object("plain:4") and named_model("plain:4") is plain_model(4)
     assert named_glb("plain:4") == plain_glb(4)
+    assert is_named_object("thin:4") and named_model("thin:4") is thin_model(4)
+    assert named_glb("thin:4") == thin_glb(4) and is_thin("thin:4") and not is_thin("plain:4")
+    assert expand_object_names(["thin:1-2"]) == ["thin:1", "thin:2"]
     with pytest.raises(KeyError, match="unknown object"):
         named_model("banana")
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_thin_objects_are_flat_elongated_printed_and_off_centre(seed: int) -> None:
+    """thin:<seed>: 4-15 mm along y, the longest side x (7-27 cm), wider than thick;
+    textured; origin within 3 cm of the box centre on each axis, off it;
+    deterministic bytes; consistent outward winding (positive volume)."""
+    mesh = thin_mesh(seed)
+    ext = mesh.extents
+    assert 0.004 <= ext[1] <= 0.015 and 0.07 <= ext[0] <= 0.27
+    assert ext[0] > ext[2] > ext[1]
+    centre = mesh.bounds.mean(axis=0)
+    assert np.all(np.abs(centre) <= 0.03 + 1e-9) and np.linalg.norm(centre) > 1e-4
+    assert mesh.visual.kind == "texture" and mesh.is_winding_consistent and mesh.volume > 0
+    assert thin_glb(seed) == thin_mesh(seed).export(file_type="glb")
+    assert thin_model(seed).colouring == "texture"
 
 
 def test_plain_is_the_procedural_geometry_without_colour(caplog) -> None:
