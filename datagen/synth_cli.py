@@ -44,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="NAME_OR_MESH_PATH",
                    help=f"built-in names ({', '.join(BUILTIN_OBJECTS)}), procedural objects "
                    "(procedural:<seed>, or a range procedural:<a>-<b>; plain:<seed> is that "
-                   "geometry without colour, as an untextured CAD mesh) or mesh files "
+                   "geometry without colour, as an untextured CAD mesh; thin:<seed> a flat, "
+                   "elongated printed object) or mesh files "
                    "(OBJ, PLY, GLB/GLTF, STL in metres; ID=PATH names the object ID, else it "
                    "is named after the file); default: the five built-ins")
     p.add_argument("--seconds", type=float, default=10.0, help="camera seconds (default 10)")

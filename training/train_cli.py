@@ -258,7 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--objects", nargs="+", default=None, metavar="NAME_OR_MESH",
                    help="built-in names, procedural objects (procedural:<seed> or a range "
                    "procedural:<a>-<b>; plain:<seed> is that geometry without colour, as an "
-                   "untextured CAD mesh) or mesh files (default: the five built-ins = a model "
+                   "untextured CAD mesh; thin:<seed> a flat, elongated printed object) or "
+                   "mesh files (default: the five built-ins = a model "
                    "generic over them); one object = a per-object model as the paper")
     p.add_argument("--recordings", nargs="*", default=[], help="vipose MCAP recordings")
     p.add_argument("--synth-recordings", type=int, default=0,
