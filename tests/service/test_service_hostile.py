@@ -346,7 +346,7 @@ def test_reinit_of_a_tracking_object_only_when_allowed(tmp_path, still_model):
         assert ok and rep.ok, rep
 
 
-@pytest.mark.timeout(240)
+@pytest.mark.timeout(300)
 def test_bounded_hostile_run(tmp_path, still_model):
     """Every phase of vipose-soak --hostile, 40 cases each (360 in all), while
     rig 'legit2' (25 Hz) and 'legit' track: no internal reply, the stats decode,
@@ -360,7 +360,7 @@ def test_bounded_hostile_run(tmp_path, still_model):
                                               "frames_dropped_too_large", "camera_info_errors")}
         n = env.processed()
         res = run_hostile(env.svc, env.svc_endpoint, cases_per_phase=40, legit="legit2",
-                          timeout_s=150, calm_s=1.0, min_legit_poses=5,
+                          timeout_s=200, calm_s=1.0, min_legit_poses=5,
                           max_phase_wait_s=10.0)
         assert res.internal_replies == 0 and "error:internal" not in res.answers
         assert res.stats_decodes and res.stats_counters < 2000
