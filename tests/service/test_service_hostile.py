@@ -37,7 +37,6 @@ from tests.support.service import (
 from vipose.bench.hostile import PHASES, run_hostile
 from vipose.clients.pose_client import PoseClient
 from vipose.protocol import codec
-from vipose.protocol.errors import ProtocolError
 from vipose.protocol.keys import (
     camera_image_key,
     camera_info_key,
@@ -491,10 +490,7 @@ def test_a_flood_on_one_rigs_keys_is_throttled_without_starving_others(tmp_path,
             if time.monotonic() > t_end:
                 break
             # (naming another object than its key: a cheap bad_request when let through)
-            try:
-                answers += get(s, init_key("flooder", f"o{i}"), init_request(OBJ, 1))
-            except ProtocolError:  # Zenoh's own timeout reply on a loaded host: no answer
-                continue
+            answers += get(s, init_key("flooder", f"o{i}"), init_request(OBJ, 1))
         for kind in ("frames_dropped_throttled", "imu_dropped_throttled",
                      "camera_info_dropped_throttled", "queries_throttled"):
             wait_for(lambda k=kind: env.counter(k) > 0, 10, kind)

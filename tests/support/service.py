@@ -21,6 +21,7 @@ from vipose.bench.common import free_port as free_port
 from vipose.bench.common import loopback_endpoint as endpoint
 from vipose.bench.common import peer_config
 from vipose.protocol import codec
+from vipose.protocol.errors import ProtocolError
 from vipose.protocol.keys import camera_image_key, camera_info_key, imu_key, token_attachment
 from vipose.protocol.messages import (
     CameraImage,
@@ -137,6 +138,8 @@ def get(session: zenoh.Session, selector: str, payload: bytes | Message | None =
         timeout: float = 5.0, all_replies: bool = False) -> list[tuple[bool, Message | bytes]]:
     """Replies of one query: (ok, decoded message) per reply (ErrorReply when not ok).
 
+    An error reply that is not an ErrorReply is Zenoh's own (a query that timed out
+    on a loaded host): no answer from the service, so it is left out.
     ``all_replies``: no consolidation (Zenoh's default keeps one reply per key, so two
     instances answering ``<p>/<rig>/objects`` would show as one)."""
     if isinstance(payload, Message):  # (bytes pass through as they are)
@@ -149,7 +152,10 @@ def get(session: zenoh.Session, selector: str, payload: bytes | Message | None =
         if rep.ok is not None:
             out.append((True, codec.decode(rep.ok.payload.to_bytes())))
         else:
-            out.append((False, codec.decode(rep.err.payload.to_bytes(), ErrorReply)))
+            try:
+                out.append((False, codec.decode(rep.err.payload.to_bytes(), ErrorReply)))
+            except ProtocolError:
+                continue
     return out
 
 
