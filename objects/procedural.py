@@ -185,10 +185,7 @@ def thin_mesh(seed: int) -> trimesh.Trimesh:
                                       axis=1).sum())
     side_w, side_h = _px(perimeter), _px(thickness)
     face_w, face_h = _px(float(span[0])), _px(float(span[1]))
-    atlas = Image.new("RGB", (max(side_w, 2 * face_w), side_h + face_h), (0, 0, 0))
-    atlas.paste(_tile((side_w, side_h), rng), (0, 0))
-    atlas.paste(_tile((face_w, face_h), rng), (0, side_h))
-    atlas.paste(_tile((face_w, face_h), rng), (face_w, side_h))
+    atlas = _side_and_caps_atlas((side_w, side_h), (face_w, face_h), rng)
     aw, ah = atlas.size
     side = kit._ring_mesh(sections, (1 - side_h / ah, 1.0), (0.0, side_w / aw))
     half = float(max(span) / 2)
@@ -257,6 +254,17 @@ def _tile(size: tuple[int, int], rng: np.random.Generator) -> Image.Image:
     return img
 
 
+def _side_and_caps_atlas(side: tuple[int, int], cap: tuple[int, int],
+                         rng: np.random.Generator) -> Image.Image:
+    """A printed atlas for an extruded or revolved object: the side strip (w, h px)
+    on top, the two caps' tiles (w, h px each) side by side below it."""
+    atlas = Image.new("RGB", (max(side[0], 2 * cap[0]), side[1] + cap[1]), (0, 0, 0))
+    atlas.paste(_tile(side, rng), (0, 0))
+    atlas.paste(_tile(cap, rng), (0, side[1]))
+    atlas.paste(_tile(cap, rng), (cap[0], side[1]))
+    return atlas
+
+
 # --------------------------------------------------------------------------- families
 
 
@@ -286,10 +294,7 @@ def _revolved(rng: np.random.Generator) -> trimesh.Trimesh:
                 for ti, si in zip(t_fine, s_fine, strict=True)]
     circumference = 2 * np.pi * np.sqrt((a ** 2 + b ** 2) / 2) * float(s_fine.max())
     side_w, side_h, lid = _px(circumference), _px(height), _px(2 * max(a, b))
-    atlas = Image.new("RGB", (max(side_w, 2 * lid), side_h + lid), (0, 0, 0))
-    atlas.paste(_tile((side_w, side_h), rng), (0, 0))
-    atlas.paste(_tile((lid, lid), rng), (0, side_h))
-    atlas.paste(_tile((lid, lid), rng), (lid, side_h))
+    atlas = _side_and_caps_atlas((side_w, side_h), (lid, lid), rng)
     aw, ah = atlas.size
     side = kit._ring_mesh(sections, (1 - side_h / ah, 1.0), (0.0, side_w / aw))
     lid_r = (0.5 * lid / aw, 0.5 * lid / ah)

@@ -6,6 +6,8 @@
 #                                           SPEC "seed objects occlusion motion held"
 #   dagger_rollouts OUT BASE JOBS REC...    the BASE tracker's own estimates (tracking
 #                                           protocol, first 10 s) on each recording
+#   dagger_link_rollouts OUT DIR            an earlier round's rollouts (DIR/*.npz)
+#                                           into OUT/rollouts, as symbolic links
 #   dagger_train OUT NAME BASE ARG...       the visual branch and head from BASE on
 #                                           synthetic pairs and the recordings (RECS)
 #                                           from those estimates; ARG: round-specific
@@ -40,6 +42,13 @@ dagger_rollouts() {
       --poses "$2/rollouts/partial/$n.npz" --json "$2/rollouts/$n.json" \
       > "$2/rollouts/$n.txt" && mv "$2/rollouts/partial/$n.npz" "$2/rollouts/$n.npz"; }
   ' _ {} "$out" "$base"
+}
+
+dagger_link_rollouts() {
+  local out=$1 dir=$2 f
+  for f in "$dir"/*.npz; do
+    [ -e "$out/rollouts/$(basename "$f")" ] || ln -s "$(realpath "$f")" "$out/rollouts/"
+  done
 }
 
 dagger_train() {

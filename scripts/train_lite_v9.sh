@@ -52,9 +52,7 @@ RECS=(data/train_v2/train_10*.mcap "$R3" data/train_v5/train_10*.mcap
       data/train_v7/train_10*.mcap data/train_v9/train_10*.mcap)
 # 2. the base tracker's own estimates on the eight (tracking protocol, first 10 s)
 dagger_rollouts "$OUT" "$BASE" "$JOBS" data/train_v9/train_10*.mcap
-for f in "$BASE_ROLLOUTS"/*.npz; do
-  [ -e "$OUT/rollouts/$(basename "$f")" ] || ln -s "$(realpath "$f")" "$OUT/rollouts/"
-done
+dagger_link_rollouts "$OUT" "$BASE_ROLLOUTS"
 # 3. the visual branch and head, as in train_lite_v7.sh, with thin objects in a
 #    third of the synthetic pairs
 OBJECTS_EXTRA=(thin:0-199)
