@@ -27,6 +27,7 @@ from vipose.service.vision.imu_propagation import (
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
 from vipose.service.vision.tracker import DEFAULT_LOSS_MIN_FRAMES, TrackerConfig
+from vipose.service.vision.translation_filter import TranslationFilter
 
 log = logging.getLogger("vipose.eval")
 
@@ -113,6 +114,18 @@ def build_parser() -> argparse.ArgumentParser:
                    f"(default: the service's, {DEFAULT_VISIBILITY_GATE[0]:g} "
                    f"{DEFAULT_VISIBILITY_GATE[1]:g}; 0 0 = off; weights without the head "
                    "are never gated)")
+    p.add_argument("--translation-filter", type=float, nargs=3, default=None,
+                   metavar=("ACCEL", "LATERAL_MM", "DEPTH_MM"),
+                   help="the inertial position filter (accelerometer-driven Kalman filter, "
+                   "replacing --prior-velocity), as the service's tracking.translation_filter: "
+                   "white acceleration the model misses (m/s^2/sqrt(Hz)) and one visual "
+                   "estimate's lateral and depth error (mm); default: off")
+    p.add_argument("--filter-gate", type=float, default=TranslationFilter().gate, metavar="NIS",
+                   help="normalised innovation (3 dof) above which the filter down-weights "
+                   f"a visual estimate (default {TranslationFilter().gate:g}; inf = never)")
+    p.add_argument("--filter-output", choices=("filtered", "visual"), default="filtered",
+                   help="report the filter's position (default) or the visual estimate's, "
+                   "the filter then only predicting the next prior")
     p.add_argument("--loss-min-frames", type=int, default=DEFAULT_LOSS_MIN_FRAMES, metavar="N",
                    help="frames the loss criterion's window must hold before it may declare "
                    "a loss, as the service's tracking.loss_min_frames (default: the service's, "
@@ -145,6 +158,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--visibility-gate needs 0 <= LO <= HI <= 1")
     if args.prior_max_step is not None and not all(x > 0 for x in args.prior_max_step):
         parser.error("--prior-max-step values must be positive")
+    translation_filter = None
+    if args.translation_filter is not None:
+        acc, lat, dep = args.translation_filter
+        try:
+            translation_filter = TranslationFilter(acc, lat * 1e-3, dep * 1e-3,
+                                                   gate=args.filter_gate,
+                                                   filtered=args.filter_output == "filtered")
+        except ValueError as e:
+            parser.error(f"--translation-filter / --filter-gate: {e}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     import torch
@@ -212,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
         config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode,
                                iterations=args.iterations, recover_s=args.recover_s,
                                loss_min_frames=args.loss_min_frames,
+                               translation_filter=translation_filter,
                                **prior_settings(*args.prior_gain, *(args.prior_max_step
                                                                     or (0.0, 0.0)),
                                                 velocity=args.prior_velocity,
@@ -235,7 +258,13 @@ def main(argv: list[str] | None = None) -> int:
                        "prior_max_step": args.prior_max_step,
                        "prior_velocity": args.prior_velocity,
                        "visibility_gate": list(args.visibility_gate),
-                       "loss_min_frames": args.loss_min_frames},
+                       "loss_min_frames": args.loss_min_frames,
+                       "translation_filter": None if translation_filter is None else {
+                           "accel_sigma": translation_filter.accel_sigma,
+                           "lateral_mm": translation_filter.lateral_sigma * 1e3,
+                           "depth_mm": translation_filter.depth_sigma * 1e3,
+                           "gate": translation_filter.gate,
+                           "filtered": translation_filter.filtered}},
            "wall_s": round(time.perf_counter() - t0, 2), "protocols": summaries}
     for protocol in protocols:
         print(format_table(summaries[protocol], protocol))

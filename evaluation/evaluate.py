@@ -65,6 +65,7 @@ from vipose.service.vision.tracker import (
     TrackerConfig,
     TrackStatus,
 )
+from vipose.service.vision.translation_filter import imu_camera_translation
 
 from .metrics import add_error, adds_error, auc
 
@@ -206,6 +207,12 @@ def _run(seq: Sequence, spec: MethodSpec, predict: Predictor | None, renderer: R
     # offline the gyro between two frames is always there by the later one
     rotation = gyro_camera_rotation(seq.imu_stamps, seq.imu_gyro, seq.T_cam_imu) \
         if spec.prior else None
+    translation = None
+    if spec.prior and config is not None and config.translation_filter is not None:
+        q = np.asarray(seq.imu_orientation, np.float64)
+        translation = imu_camera_translation(
+            seq.imu_stamps, samples6, q / np.linalg.norm(q, axis=1, keepdims=True),
+            seq.T_cam_imu)
     ids = list(seq.models)
     for oid in ids:
         res.objects.setdefault(f"{seq.name}/{oid}", ObjectScores())
@@ -236,7 +243,7 @@ def _run(seq: Sequence, spec: MethodSpec, predict: Predictor | None, renderer: R
                     n = int(np.searchsorted(seq.imu_stamps, stamp, side="right"))
                     win, _ = imuw.imu_window(seq.imu_stamps[:n], samples6[:n], stamp, imu_len)
                 tm = tracker.step(image, stamp, win, objects=active, image_scale=scale,
-                                  camera_rotation=rotation)
+                                  camera_rotation=rotation, camera_translation=translation)
             else:
                 tm = _step_without_network(tracker, seq, spec, active, stamp, rotation)
             for k in ("crop_s", "render_s", "network_s", "update_s"):

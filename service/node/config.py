@@ -41,6 +41,7 @@ from vipose.service.vision.imu_propagation import (
 )
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
+from vipose.service.vision.translation_filter import DEFAULT_TRANSLATION_FILTER, TranslationFilter
 
 __all__ = [
     "DEFAULT_CONFIG_TOML",
@@ -285,6 +286,16 @@ class TrackingConfig:
             applied where it sees less than ``_lo`` of the object, in full from
             ``_hi`` up, ramped between; a hidden object is then carried by the
             prior alone. 0, 0 = off (and any network without the head).
+        translation_filter: predict each prior's position with the inertial
+            Kalman filter (the accelerometer's double integral between frames,
+            corrected by every visual estimate, which it also smooths) instead
+            of ``prior_velocity``; rigs without IMU never use it.
+        filter_accel_sigma: the filter's white acceleration (m/s^2/sqrt(Hz)) for
+            what the model misses: an object moved by hand, accelerometer error.
+        filter_lateral_mm, filter_depth_mm: one visual estimate's position error
+            across and along the line of sight, mm.
+        filter_gate: normalised innovation (3 dof) above which a visual estimate
+            is down-weighted in proportion (inf = never).
         loss_min_frames: frames the loss criterion's window must hold before it
             may declare a loss (1 = the paper's: right after an init the first
             residuals alone judge it).
@@ -318,6 +329,11 @@ class TrackingConfig:
     prior_velocity: float = DEFAULT_PRIOR_VELOCITY
     visibility_gate_lo: float = DEFAULT_VISIBILITY_GATE[0]
     visibility_gate_hi: float = DEFAULT_VISIBILITY_GATE[1]
+    translation_filter: bool = DEFAULT_TRANSLATION_FILTER
+    filter_accel_sigma: float = TranslationFilter().accel_sigma
+    filter_lateral_mm: float = TranslationFilter().lateral_sigma * 1e3
+    filter_depth_mm: float = TranslationFilter().depth_sigma * 1e3
+    filter_gate: float = TranslationFilter().gate
 
 
 @dataclass(frozen=True)
@@ -615,6 +631,8 @@ def _validate(cfg: ServiceConfig) -> None:
     if not 0.0 <= tr.prior_velocity <= 1.0:
         raise ConfigError(f"tracking.prior_velocity: expected a fraction in [0, 1], got "
                           f"{tr.prior_velocity}")
+    _positive("tracking", tr, ("filter_accel_sigma", "filter_lateral_mm", "filter_depth_mm",
+                               "filter_gate"))
     if not 0.0 <= tr.visibility_gate_lo <= tr.visibility_gate_hi <= 1.0:
         raise ConfigError(f"tracking.visibility_gate_lo / _hi: expected 0 <= lo <= hi <= 1, "
                           f"got {tr.visibility_gate_lo}, {tr.visibility_gate_hi}")

@@ -54,6 +54,7 @@ from vipose.service.vision.tracker import (
     frame_decode_reduction,
     prior_settings,
 )
+from vipose.service.vision.translation_filter import imu_camera_translation
 from vipose.service.vision.undistort import undistort_image
 
 from .budgets import pose_problem
@@ -225,6 +226,7 @@ class RigWorker(threading.Thread):
             snaps = [_Snap(e, e.generation, e.net, e.T_co.copy(), e.stamp_ns, e.state,
                            e.confidence, e.restored) for e in self.rig.objects.values()]
             imu_st, imu_six = self.rig.imu.stamps_ns, self.rig.imu.samples
+            imu_q = self.rig.imu.orientations
             # raw body-frame gyro from the oldest object's last pose to this frame:
             # the gyro prior's camera rotation (tracking.gyro_prior)
             t_from = min((s.stamp_ns for s in snaps), default=stamp)
@@ -313,6 +315,8 @@ class RigWorker(threading.Thread):
                         "visual-inertial tracking", rig_id, stamp)
         rotation = None if camera_only or not trk.gyro_prior or not len(gyro_st) else \
             gyro_camera_rotation(gyro_st, gyro_g, T_cam_imu, trk.imu_max_gap_s)
+        translation = None if rotation is None or not trk.translation_filter else \
+            imu_camera_translation(imu_st, imu_six, imu_q, T_cam_imu, trk.imu_max_gap_s)
         self.stats.observe("imu_window", time.perf_counter() - t1)
 
         # Tracks that go on across a gap (frames missed, a clock step) are reported
@@ -329,7 +333,8 @@ class RigWorker(threading.Thread):
             if not active:
                 continue
             tm = tracker.step(image, stamp, None if camera_only else window, objects=active,
-                              image_scale=scale, camera_rotation=rotation)
+                              image_scale=scale, camera_rotation=rotation,
+                              camera_translation=translation)
             for stage in ("crop_s", "render_s", "network_s", "update_s"):
                 self.stats.observe(stage[:-2], getattr(tm, stage))
             self.stats.observe("track", tm.total())
@@ -373,7 +378,10 @@ class RigWorker(threading.Thread):
                                                 trk.prior_max_step_mm,
                                                 trk.prior_velocity,
                                                 (trk.visibility_gate_lo,
-                                                 trk.visibility_gate_hi))))
+                                                 trk.visibility_gate_hi),
+                                                (trk.filter_accel_sigma, trk.filter_lateral_mm,
+                                                 trk.filter_depth_mm, trk.filter_gate)
+                                                if trk.translation_filter else None)))
             self._trackers[net.path] = tracker
         return tracker
 

@@ -360,6 +360,13 @@ class ImuBuffer:
         return v
 
     @property
+    def orientations(self) -> np.ndarray:
+        """(N, 4) float64 unit ``q_wb`` (xyzw) of the buffered samples (read-only view)."""
+        v = self._quat.view()
+        v.flags.writeable = False
+        return v
+
+    @property
     def newest_ns(self) -> int | None:
         """Stamp of the newest sample, or None."""
         return int(self._stamps[-1]) if len(self._stamps) else None

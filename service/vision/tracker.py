@@ -71,6 +71,14 @@ from .imu_propagation import (
 )
 from .meshes import ObjectModel
 from .renderer import Light, Renderer
+from .translation_filter import (
+    CameraTranslation,
+    FilterState,
+    TranslationFilter,
+    filter_init,
+    filter_predict,
+    filter_update,
+)
 
 __all__ = ["DEFAULT_LOSS_MIN_FRAMES", "VELOCITY_MAX_PERIODS", "VELOCITY_SMOOTHING",
            "CameraRotation", "Predictor", "StepTimings", "Track", "TrackStatus", "Tracker",
@@ -150,6 +158,11 @@ class TrackerConfig:
     # correction the network cannot see to make. (0, 0), or a network without
     # the head: the residual is applied as it comes.
     visibility_gate: tuple[float, float] = DEFAULT_VISIBILITY_GATE
+    # The inertial Kalman filter for the position (beyond the paper,
+    # :mod:`.translation_filter`): with the accelerometer's terms passed to
+    # :meth:`Tracker.step` it predicts the prior's position (instead of
+    # ``prior_velocity``) and fuses each visual estimate. None: off.
+    translation_filter: TranslationFilter | None = None
     light: Light = field(default_factory=Light)
     # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
     # (camera.decode_reduction); beyond the paper, for speed.
@@ -177,6 +190,9 @@ class Track:
     # visible share of the object the network predicted at the last step (0-1;
     # None: no visibility head)
     visibility: float | None = None
+    # the inertial position filter's state after the last step (None: not started,
+    # or restarted after a loss or an IMU gap)
+    position_filter: FilterState | None = None
 
 
 #: Weight of the newest frame-to-frame velocity in :attr:`Track.velocity` (EMA).
@@ -271,24 +287,42 @@ class Tracker:
                 if i in self.tracks and self.steppable(self.tracks[i], stamp_ns)]
 
     def start_pose(self, tr: Track, stamp_ns: int,
-                   camera_rotation: CameraRotation | None) -> np.ndarray:
+                   camera_rotation: CameraRotation | None,
+                   camera_translation: CameraTranslation | None = None) -> np.ndarray:
         """Where the step starts for ``tr`` at ``stamp_ns``: the gyro prior
         (:func:`imu_propagation.rotation_prior`) when ``camera_rotation`` is given,
-        its position moved on by ``config.prior_velocity`` of the track's velocity
-        (:func:`velocity_step`), else the previous estimate."""
+        its position predicted by the inertial filter (``config.translation_filter``
+        with ``camera_translation``) or else moved on by ``config.prior_velocity`` of
+        the track's velocity (:func:`velocity_step`); without a rotation, the
+        previous estimate."""
+        return self._start(tr, stamp_ns, camera_rotation, camera_translation)[0]
+
+    def _start(self, tr: Track, stamp_ns: int, camera_rotation: CameraRotation | None,
+               camera_translation: CameraTranslation | None
+               ) -> tuple[np.ndarray, FilterState | None]:
+        """:meth:`start_pose` and the filter's predicted state (None: no filter
+        this step, so none to update)."""
         if camera_rotation is None:
-            return tr.T_co
+            return tr.T_co, None
         R = camera_rotation(tr.stamp_ns, int(stamp_ns))
         if R is None:
-            return tr.T_co
+            return tr.T_co, None
         R = np.asarray(R, np.float64)
         if R.shape != (3, 3) or not np.all(np.isfinite(R)):
-            return tr.T_co
+            return tr.T_co, None
         T = rotation_prior(tr.T_co, R)
+        fcfg = self.config.translation_filter
+        terms = None if fcfg is None or camera_translation is None else \
+            camera_translation(tr.stamp_ns, int(stamp_ns))
+        if terms is not None and all(np.all(np.isfinite(v)) for v in terms):
+            state = tr.position_filter or filter_init(tr.T_co[:3, 3], fcfg)
+            pred = filter_predict(state, (int(stamp_ns) - tr.stamp_ns) * 1e-9, R, *terms, fcfg)
+            T[:3, 3] = pred.x[:3]
+            return T, pred
         if self.config.prior_velocity > 0 and tr.status is TrackStatus.TRACKING:
             dt = min((int(stamp_ns) - tr.stamp_ns) * 1e-9, VELOCITY_MAX_PERIODS * self.period_s)
             T[:3, 3] += velocity_step(tr.velocity, dt, self.config.prior_velocity)
-        return T
+        return T, None
 
     def crops(self, image: np.ndarray, tracks: Iterable[Track], image_scale: float = 1.0,
               poses: Iterable[np.ndarray] | None = None, lose_uncroppable: bool = True,
@@ -339,17 +373,22 @@ class Tracker:
 
     def step(self, image: np.ndarray, stamp_ns: int, imu: np.ndarray | None = None,
              objects: Iterable[str] | None = None, image_scale: float = 1.0,
-             camera_rotation: CameraRotation | None = None) -> StepTimings:
+             camera_rotation: CameraRotation | None = None,
+             camera_translation: CameraTranslation | None = None) -> StepTimings:
         """Track every (or the named) *tracking* object into the frame ``image``.
 
         ``imu`` is the (6, K) gravity-aligned IMU window ending at ``stamp_ns``
         (shared by all objects of the rig), or None for the visual-only model.
         ``camera_rotation`` gives the gyro prior (see the module docstring); None
-        starts from the previous estimates.
+        starts from the previous estimates. ``camera_translation`` gives the
+        accelerometer's terms for ``config.translation_filter`` (ignored without
+        it or without a rotation).
         """
         self._observe_stamp(int(stamp_ns))
         active = self._active(objects, int(stamp_ns))
-        starts = {tr.id: self.start_pose(tr, stamp_ns, camera_rotation) for tr in active}
+        begun = {tr.id: self._start(tr, stamp_ns, camera_rotation, camera_translation)
+                 for tr in active}
+        starts = {k: v[0] for k, v in begun.items()}
         ok, img_t, img_r, _, tm = self.crops(image, active, image_scale,
                                              [starts[tr.id] for tr in active])
         if not ok:
@@ -375,7 +414,7 @@ class Tracker:
                     periods = max(1.0, (int(stamp_ns) - tr.stamp_ns) * 1e-9 / self.period_s)
                     d = clamp_step(d, cfg.prior_max_step[0] * periods,
                                    cfg.prior_max_step[1] * periods)
-            self._update(tr, d, stamp_ns, starts[tr.id])
+            self._update(tr, d, stamp_ns, starts[tr.id], begun[tr.id][1])
         tm.update_s = time.perf_counter() - t1
         return tm
 
@@ -403,15 +442,26 @@ class Tracker:
                          for tr, T in zip(tracks, poses, strict=True)])
 
     def _update(self, tr: Track, delta: np.ndarray, stamp_ns: int,
-                start: np.ndarray | None = None) -> None:
+                start: np.ndarray | None = None, predicted: FilterState | None = None
+                ) -> None:
         """Apply ``delta`` to ``start`` (default the previous estimate) and judge it
-        by the loss criterion (see the module docstring)."""
+        by the loss criterion (see the module docstring). With the inertial filter's
+        ``predicted`` state the new position is fused into it (and, with
+        ``filtered``, the filter's position is the estimate's)."""
         if not np.all(np.isfinite(delta)):
             self._lose(tr, "network produced a non-finite pose")
             return
         dt = (int(stamp_ns) - tr.stamp_ns) * 1e-9
         periods = max(1.0, dt / self.period_s)
         T_new = apply_relative(tr.T_co if start is None else start, delta)
+        fcfg = self.config.translation_filter
+        if fcfg is not None:
+            if predicted is None:  # no accelerometer this step: start afresh next time
+                tr.position_filter = None
+            else:
+                tr.position_filter, _ = filter_update(predicted, T_new[:3, 3], fcfg)
+                if fcfg.filtered:
+                    T_new[:3, 3] = tr.position_filter.position
         tr.velocity = smoothed_velocity(tr.velocity, tr.T_co[:3, 3], T_new[:3, 3], dt,
                                         VELOCITY_SMOOTHING)
         tr.T_co = T_new
@@ -444,6 +494,7 @@ class Tracker:
         tr.lost_reason = reason
         tr.lost_at_ns = None if recover_from_ns is None else int(recover_from_ns)
         tr.velocity = np.zeros(3)
+        tr.position_filter = None  # its velocity came from the estimates that failed
         if recover_from_ns is not None:
             tr.deltas.clear()
 
@@ -492,17 +543,23 @@ def prior_gain(delta: np.ndarray, translation_gain: float, rotation_gain: float
 
 def prior_settings(rotation_gain: float, translation_gain: float, max_step_deg: float,
                    max_step_mm: float, velocity: float = DEFAULT_PRIOR_VELOCITY,
-                   visibility_gate: tuple[float, float] = DEFAULT_VISIBILITY_GATE) -> dict:
+                   visibility_gate: tuple[float, float] = DEFAULT_VISIBILITY_GATE,
+                   translation_filter: tuple[float, float, float, float] | None = None) -> dict:
     """:class:`TrackerConfig` keyword arguments of the prior's filter from the units
     a user writes (the service's ``tracking.prior_*``, ``vipose-eval --prior-*``):
     gains as fractions, the step limit in degrees and mm (0 or less = no limit),
-    the velocity fraction, the visibility gate's (lo, hi) shares."""
+    the velocity fraction, the visibility gate's (lo, hi) shares, and the
+    inertial position filter's (acceleration m/s^2/sqrt(Hz), lateral mm, depth mm,
+    gate) or None (off)."""
     limit = None if max_step_deg <= 0 or max_step_mm <= 0 else \
         (float(np.deg2rad(max_step_deg)), float(max_step_mm) * 1e-3)
     return {"prior_rotation_gain": float(rotation_gain),
             "prior_translation_gain": float(translation_gain), "prior_max_step": limit,
             "prior_velocity": float(velocity),
-            "visibility_gate": (float(visibility_gate[0]), float(visibility_gate[1]))}
+            "visibility_gate": (float(visibility_gate[0]), float(visibility_gate[1])),
+            "translation_filter": None if translation_filter is None else TranslationFilter(
+                float(translation_filter[0]), float(translation_filter[1]) * 1e-3,
+                float(translation_filter[2]) * 1e-3, gate=float(translation_filter[3]))}
 
 
 def clamp_step(delta: np.ndarray, max_rotation: float, max_translation: float) -> np.ndarray:

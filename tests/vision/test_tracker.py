@@ -278,3 +278,45 @@ def test_prior_settings_carry_the_visibility_gate():
     assert got["visibility_gate"] == (0.1, 0.3)
     assert TrackerConfig(**got).visibility_gate == (0.1, 0.3)
     assert prior_settings(0.25, 1.0, 0.0, 0.0)["visibility_gate"] == DEFAULT_VISIBILITY_GATE
+
+
+def test_the_inertial_filter_predicts_the_prior_position(renderer):
+    """With ``translation_filter`` and the accelerometer's terms, the prior's
+    position is the filter's prediction (``p + w dt - D``, turned by the camera
+    rotation), a zero residual leaves the object there, and the filter's state
+    follows; without the terms the step falls back to the velocity model and the
+    filter starts afresh; a loss forgets it."""
+    from vipose.service.vision.translation_filter import TranslationFilter
+
+    T = make_pose(np.eye(3), [0.0, 0.0, 0.6])
+    img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    R = axis_angle_to_matrix([0.0, 0.1, 0.0])
+    D = np.array([0.002, -0.001, 0.003])  # the camera moved on by D beyond v0 dt
+
+    def terms(t0, t1):
+        return np.zeros(3), D
+
+    trk = Tracker(lambda a, b, c: np.zeros((len(a), 6)), renderer, INTR,
+                  TrackerConfig(translation_filter=TranslationFilter()))
+    tr = trk.init("box", builtin_model("sugar_box"), T, 0)
+    start = trk.start_pose(tr, PERIOD, lambda t0, t1: R, terms)
+    np.testing.assert_allclose(start[:3, 3], R @ (T[:3, 3] - D), atol=1e-12)
+    np.testing.assert_allclose(start[:3, :3], R, atol=1e-12)
+    trk.step(img, PERIOD, camera_rotation=lambda t0, t1: R, camera_translation=terms)
+    np.testing.assert_allclose(tr.T_co, start, atol=1e-12)
+    assert tr.position_filter is not None
+    np.testing.assert_allclose(tr.position_filter.position, start[:3, 3], atol=1e-12)
+    trk.step(img, 2 * PERIOD, camera_rotation=lambda t0, t1: np.eye(3),
+             camera_translation=lambda t0, t1: None)  # no accelerometer this frame
+    assert tr.position_filter is None
+    trk.step(img, 3 * PERIOD, camera_rotation=lambda t0, t1: np.eye(3), camera_translation=terms)
+    assert tr.position_filter is not None
+    trk._lose(tr, "test")
+    assert tr.position_filter is None
+
+
+def test_prior_settings_carry_the_translation_filter():
+    kw = prior_settings(0.25, 1.0, 0, 0, 0.5, (0.0, 0.0), (0.5, 4.0, 10.0, 16.0))
+    f = kw["translation_filter"]
+    assert (f.accel_sigma, f.lateral_sigma, f.depth_sigma, f.gate) == (0.5, 0.004, 0.01, 16.0)
+    assert prior_settings(0.25, 1.0, 0, 0)["translation_filter"] is None
