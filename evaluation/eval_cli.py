@@ -234,11 +234,11 @@ def main(argv: list[str] | None = None) -> int:
         config = TrackerConfig(net_hw=net_hw, reduced_decode=not args.full_decode,
                                iterations=args.iterations, recover_s=args.recover_s,
                                loss_min_frames=args.loss_min_frames,
-                               translation_filter=translation_filter,
-                               **prior_settings(*args.prior_gain, *(args.prior_max_step
-                                                                    or (0.0, 0.0)),
-                                                velocity=args.prior_velocity,
-                                                visibility_gate=tuple(args.visibility_gate)))
+                               **{**prior_settings(*args.prior_gain,
+                                                   *(args.prior_max_step or (0.0, 0.0)),
+                                                   velocity=args.prior_velocity,
+                                                   visibility_gate=tuple(args.visibility_gate)),
+                                  "translation_filter": translation_filter})
         for protocol in protocols:
             results[protocol] = evaluate(seqs, args.methods, predictors, renderer, config,
                                          progress=bar.update,

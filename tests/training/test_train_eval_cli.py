@@ -107,6 +107,21 @@ def test_eval_refuses_bad_inputs(tmp_path, rec):
     (tmp_path / "junk.pt").write_bytes(b"junk")
     assert eval_main([str(rec), "--model", str(tmp_path / "junk.pt"), "--quiet"]) == 2
     assert eval_main([str(rec), "--methods", "constant", "imu", "--quiet"]) == 0
+    with pytest.raises(SystemExit) as e:
+        eval_main([str(rec), "--methods", "prior", "--translation-filter", "0.5", "-4", "10"])
+    assert e.value.code == 2
+
+
+def test_eval_runs_the_translation_filter_and_records_it(tmp_path, rec):
+    """--translation-filter reaches the tracker (the gyro prior's method here, no
+    weights) and the JSON report says which filter ran."""
+    js = tmp_path / "e.json"
+    assert eval_main([str(rec), "--methods", "prior", "--protocol", "tracking",
+                      "--translation-filter", "0.5", "4", "10", "--filter-gate", "9",
+                      "--json", str(js), "--quiet"]) == 0
+    f = json.loads(js.read_text())["tracker"]["translation_filter"]
+    assert f == {"accel_sigma": 0.5, "lateral_mm": pytest.approx(4.0),
+                 "depth_mm": pytest.approx(10.0), "gate": 9.0, "filtered": True}
 
 
 @pytest.fixture(scope="module")
