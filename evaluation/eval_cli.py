@@ -123,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter-gate", type=float, default=TranslationFilter().gate, metavar="NIS",
                    help="normalised innovation (3 dof) above which the filter down-weights "
                    f"a visual estimate (default {TranslationFilter().gate:g}; inf = never)")
+    p.add_argument("--filter-velocity-gain", type=float, default=TranslationFilter().velocity_gain,
+                   metavar="B",
+                   help="> 0: the alpha-beta update instead of the Kalman one (the position "
+                   "takes each visual estimate, the velocity B of its residual per second)")
     p.add_argument("--filter-output", choices=("filtered", "visual"), default="filtered",
                    help="report the filter's position (default) or the visual estimate's, "
                    "the filter then only predicting the next prior")
@@ -164,6 +168,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             translation_filter = TranslationFilter(acc, lat * 1e-3, dep * 1e-3,
                                                    gate=args.filter_gate,
+                                                   velocity_gain=args.filter_velocity_gain,
                                                    filtered=args.filter_output == "filtered")
         except ValueError as e:
             parser.error(f"--translation-filter / --filter-gate: {e}")
@@ -264,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
                            "lateral_mm": translation_filter.lateral_sigma * 1e3,
                            "depth_mm": translation_filter.depth_sigma * 1e3,
                            "gate": translation_filter.gate,
-                           "filtered": translation_filter.filtered}},
+                           "filtered": translation_filter.filtered,
+                           "velocity_gain": translation_filter.velocity_gain}},
            "wall_s": round(time.perf_counter() - t0, 2), "protocols": summaries}
     for protocol in protocols:
         print(format_table(summaries[protocol], protocol))

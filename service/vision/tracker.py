@@ -78,6 +78,7 @@ from .translation_filter import (
     filter_init,
     filter_predict,
     filter_update,
+    in_view_velocity,
 )
 
 __all__ = ["DEFAULT_LOSS_MIN_FRAMES", "VELOCITY_MAX_PERIODS", "VELOCITY_SMOOTHING",
@@ -314,14 +315,22 @@ class Tracker:
         fcfg = self.config.translation_filter
         terms = None if fcfg is None or camera_translation is None else \
             camera_translation(tr.stamp_ns, int(stamp_ns))
-        if terms is not None and all(np.all(np.isfinite(v)) for v in terms):
-            state = tr.position_filter or filter_init(tr.T_co[:3, 3], fcfg)
-            pred = filter_predict(state, (int(stamp_ns) - tr.stamp_ns) * 1e-9, R, *terms, fcfg)
-            T[:3, 3] = pred.x[:3]
-            return T, pred
+        v = None
         if self.config.prior_velocity > 0 and tr.status is TrackStatus.TRACKING:
             dt = min((int(stamp_ns) - tr.stamp_ns) * 1e-9, VELOCITY_MAX_PERIODS * self.period_s)
-            T[:3, 3] += velocity_step(tr.velocity, dt, self.config.prior_velocity)
+            v = velocity_step(tr.velocity, dt, self.config.prior_velocity)
+        if terms is not None and all(np.all(np.isfinite(t)) for t in terms):
+            dt = (int(stamp_ns) - tr.stamp_ns) * 1e-9
+            state = tr.position_filter
+            if state is None:  # starts as the prior without it would: kept in view
+                state = filter_init(tr.T_co[:3, 3], fcfg, in_view_velocity(
+                    tr.T_co[:3, 3], dt, R, terms[1],
+                    None if v is None else v / max(dt, 1e-3)))
+            pred = filter_predict(state, dt, R, *terms, fcfg)
+            T[:3, 3] = pred.x[:3]
+            return T, pred
+        if v is not None:
+            T[:3, 3] += v
         return T, None
 
     def crops(self, image: np.ndarray, tracks: Iterable[Track], image_scale: float = 1.0,
@@ -459,7 +468,7 @@ class Tracker:
             if predicted is None:  # no accelerometer this step: start afresh next time
                 tr.position_filter = None
             else:
-                tr.position_filter, _ = filter_update(predicted, T_new[:3, 3], fcfg)
+                tr.position_filter, _ = filter_update(predicted, T_new[:3, 3], fcfg, dt=dt)
                 if fcfg.filtered:
                     T_new[:3, 3] = tr.position_filter.position
         tr.velocity = smoothed_velocity(tr.velocity, tr.T_co[:3, 3], T_new[:3, 3], dt,

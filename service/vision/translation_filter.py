@@ -42,7 +42,7 @@ from .imu_propagation import integrate_gyro
 
 __all__ = ["DEFAULT_TRANSLATION_FILTER", "GRAVITY_M_S2", "CameraTranslation", "FilterState",
            "TranslationFilter", "camera_translation_terms", "filter_init", "filter_predict",
-           "filter_update", "imu_camera_translation", "process_noise"]
+           "filter_update", "imu_camera_translation", "in_view_velocity", "process_noise"]
 
 #: Gravity's magnitude (m/s^2) removed from the gravity-aligned accelerometer,
 #: whose z axis points up: a still IMU reads ``[0, 0, +GRAVITY_M_S2]``.
@@ -70,6 +70,9 @@ class TranslationFilter:
     above which a measurement's noise is scaled up by ``nis / gate``
     (``inf``: never). ``filtered``: report the filter's estimate (True) or the
     visual one, the filter then serving only the next prior (False).
+    ``velocity_gain`` (> 0): instead of the Kalman update, the position takes each
+    visual estimate as it is and the velocity that fraction of its residual from
+    the prediction per second elapsed (an alpha-beta update, alpha = 1).
     """
 
     accel_sigma: float = 0.5
@@ -78,12 +81,16 @@ class TranslationFilter:
     velocity_sigma: float = 0.5
     gate: float = 16.0
     filtered: bool = True
+    velocity_gain: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("accel_sigma", "lateral_sigma", "depth_sigma", "velocity_sigma", "gate"):
             v = getattr(self, name)
             if not v > 0:  # NaN fails too
                 raise ValueError(f"translation filter {name}: expected > 0, got {v}")
+        if not 0.0 <= self.velocity_gain <= 2.0:
+            raise ValueError("translation filter velocity_gain: expected in [0, 2], got "
+                             f"{self.velocity_gain}")
 
 
 @dataclass(frozen=True)
@@ -99,14 +106,38 @@ class FilterState:
         return self.x[:3].copy()
 
 
-def filter_init(position: np.ndarray, cfg: TranslationFilter) -> FilterState:
-    """A state at ``position`` (m, camera frame) with one estimate's spread and an
-    unknown relative velocity (zero, ``velocity_sigma`` spread)."""
+def filter_init(position: np.ndarray, cfg: TranslationFilter,
+                velocity: np.ndarray | None = None) -> FilterState:
+    """A state at ``position`` (m, camera frame) with one estimate's spread and a
+    relative velocity ``velocity`` (m/s, default zero) of ``velocity_sigma`` spread
+    (:func:`in_view_velocity` gives the one a hand-held camera implies)."""
     x = np.zeros(6)
     x[:3] = np.asarray(position, np.float64).reshape(3)
+    if velocity is not None:
+        x[3:] = np.asarray(velocity, np.float64).reshape(3)
     P = np.diag([cfg.lateral_sigma ** 2, cfg.lateral_sigma ** 2, cfg.depth_sigma ** 2]
                 + [cfg.velocity_sigma ** 2] * 3)
     return FilterState(x, P)
+
+
+def in_view_velocity(position: np.ndarray, dt: float, R_c1c0: np.ndarray | None,
+                     D: np.ndarray | None = None,
+                     image_velocity: np.ndarray | None = None) -> np.ndarray:
+    """The relative velocity ``w`` (m/s, camera-0 axes) for which
+    :func:`filter_predict` moves ``position`` by ``image_velocity * dt`` in the
+    camera frame (default: not at all) over the next ``dt`` s, while the camera
+    turns by ``R_c1c0`` and its acceleration adds ``D``.
+
+    The velocity a new state starts with: the camera's own velocity is unknown at
+    an init or after a loss, and zero (``w = 0``) would sweep the object across
+    the image as the camera turns, where a hand-held camera that keeps an object
+    in view translates as it turns (the gyro prior's own assumption)."""
+    p0 = np.asarray(position, np.float64).reshape(3)
+    v = np.zeros(3) if image_velocity is None else np.asarray(image_velocity, np.float64)
+    R = np.eye(3) if R_c1c0 is None else np.asarray(R_c1c0, np.float64)
+    D = np.zeros(3) if D is None else np.asarray(D, np.float64)
+    dt = max(float(dt), 1e-3)
+    return (R.T @ (p0 + v * dt) - p0 + D) / dt
 
 
 def process_noise(dt: float, accel_sigma: float) -> np.ndarray:
@@ -140,15 +171,20 @@ def filter_predict(state: FilterState, dt: float, R_c1c0: np.ndarray | None,
 
 
 def filter_update(state: FilterState, measured: np.ndarray, cfg: TranslationFilter,
-                  noise_scale: float = 1.0) -> tuple[FilterState, float]:
+                  noise_scale: float = 1.0, dt: float = 0.0) -> tuple[FilterState, float]:
     """Fuse one visual estimate of the position (m, camera frame).
 
     Its noise is ``lateral_sigma`` across the line of sight through the predicted
     position and ``depth_sigma`` along it, times ``noise_scale``; scaled up by
     ``nis / gate`` where the normalised innovation squared exceeds ``gate``.
-    Returns the new state and that NIS (before any down-weighting)."""
+    Returns the new state and that NIS (before any down-weighting). With
+    ``cfg.velocity_gain`` the alpha-beta update instead, over ``dt`` s since the
+    last one (NIS 0)."""
     z = np.asarray(measured, np.float64).reshape(3)
     p = state.x[:3]
+    if cfg.velocity_gain > 0:
+        w = state.x[3:] + cfg.velocity_gain * (z - p) / max(float(dt), 1e-3)
+        return FilterState(np.concatenate([z, w]), state.P), 0.0
     ray = p / max(float(np.linalg.norm(p)), 1e-9)
     Rm = (cfg.lateral_sigma ** 2 * (np.eye(3) - np.outer(ray, ray))
           + cfg.depth_sigma ** 2 * np.outer(ray, ray)) * float(noise_scale) ** 2

@@ -281,12 +281,13 @@ def test_prior_settings_carry_the_visibility_gate():
 
 
 def test_the_inertial_filter_predicts_the_prior_position(renderer):
-    """With ``translation_filter`` and the accelerometer's terms, the prior's
-    position is the filter's prediction (``p + w dt - D``, turned by the camera
-    rotation), a zero residual leaves the object there, and the filter's state
-    follows; without the terms the step falls back to the velocity model and the
-    filter starts afresh; a loss forgets it."""
-    from vipose.service.vision.translation_filter import TranslationFilter
+    """With ``translation_filter`` and the accelerometer's terms, a new track's
+    filter starts with the velocity that keeps the object in view (the first prior
+    is the plain gyro prior), later priors are the filter's prediction (``p + w dt
+    - D``, turned by the camera rotation), and the filter's state follows; without
+    the terms the step falls back to the velocity model and the filter starts
+    afresh; a loss forgets it."""
+    from vipose.service.vision.translation_filter import TranslationFilter, filter_predict
 
     T = make_pose(np.eye(3), [0.0, 0.0, 0.6])
     img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
@@ -296,16 +297,21 @@ def test_the_inertial_filter_predicts_the_prior_position(renderer):
     def terms(t0, t1):
         return np.zeros(3), D
 
+    cfg = TranslationFilter()
     trk = Tracker(lambda a, b, c: np.zeros((len(a), 6)), renderer, INTR,
-                  TrackerConfig(translation_filter=TranslationFilter()))
+                  TrackerConfig(translation_filter=cfg))
     tr = trk.init("box", builtin_model("sugar_box"), T, 0)
     start = trk.start_pose(tr, PERIOD, lambda t0, t1: R, terms)
-    np.testing.assert_allclose(start[:3, 3], R @ (T[:3, 3] - D), atol=1e-12)
+    np.testing.assert_allclose(start[:3, 3], T[:3, 3], atol=1e-12)  # kept in view
     np.testing.assert_allclose(start[:3, :3], R, atol=1e-12)
     trk.step(img, PERIOD, camera_rotation=lambda t0, t1: R, camera_translation=terms)
     np.testing.assert_allclose(tr.T_co, start, atol=1e-12)
     assert tr.position_filter is not None
     np.testing.assert_allclose(tr.position_filter.position, start[:3, 3], atol=1e-12)
+    expected = filter_predict(tr.position_filter, PERIOD * 1e-9, R, np.zeros(3), D, cfg)
+    second = trk.start_pose(tr, 2 * PERIOD, lambda t0, t1: R, terms)
+    np.testing.assert_allclose(second[:3, 3], expected.position, atol=1e-12)
+    assert np.linalg.norm(second[:3, 3] - start[:3, 3]) > 1e-3  # the filter moved it
     trk.step(img, 2 * PERIOD, camera_rotation=lambda t0, t1: np.eye(3),
              camera_translation=lambda t0, t1: None)  # no accelerometer this frame
     assert tr.position_filter is None

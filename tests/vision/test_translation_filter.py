@@ -17,6 +17,7 @@ from vipose.service.vision.translation_filter import (
     filter_predict,
     filter_update,
     imu_camera_translation,
+    in_view_velocity,
     process_noise,
 )
 
@@ -164,11 +165,55 @@ def test_filter_beats_its_measurements_on_a_moving_camera():
     assert np.mean(err_f[20:]) < 0.7 * np.mean(err_z[20:])
 
 
+def test_in_view_velocity_keeps_the_object_where_the_image_says():
+    """A state started with in_view_velocity predicts the object at ``p + v dt``
+    in the camera frame whatever the camera's turn and acceleration."""
+    cfg = TranslationFilter()
+    p, dt = np.array([0.05, -0.02, 0.7]), 0.04
+    R, D = axis_angle_to_matrix([0.02, -0.05, 0.01]), np.array([0.001, 0.0, -0.002])
+    for v in (None, np.array([0.1, 0.0, -0.05])):
+        w = in_view_velocity(p, dt, R, D, v)
+        pred = filter_predict(filter_init(p, cfg, w), dt, R, np.zeros(3), D, cfg)
+        np.testing.assert_allclose(pred.position, p + (0 if v is None else v * dt), atol=1e-12)
+    # no turn, no acceleration: a still object needs no relative velocity
+    assert np.allclose(in_view_velocity(p, dt, None), 0.0)
+
+
+def test_alpha_beta_update_by_hand():
+    """velocity_gain: the position is the measurement, the velocity moves by the
+    gain times the residual per second."""
+    cfg = TranslationFilter(velocity_gain=0.5)
+    s = FilterState(np.array([0.0, 0.0, 0.5, 0.1, 0.0, 0.0]), np.eye(6))
+    new, nis = filter_update(s, np.array([0.001, 0.0, 0.502]), cfg, dt=0.04)
+    assert np.allclose(new.x, [0.001, 0.0, 0.502, 0.1 + 0.5 * 0.001 / 0.04, 0.0,
+                               0.5 * 0.002 / 0.04])
+    assert nis == 0.0 and np.array_equal(new.P, s.P)
+
+
+def test_alpha_beta_learns_the_velocity_from_a_shrunk_residual():
+    """Property: a measurement that sees only 60 % of the prediction's error (as
+    the network sees a render off by one frame's motion) still teaches the filter
+    the relative velocity it started without; the accelerometer carries its
+    changes."""
+    cfg = TranslationFilter(velocity_gain=0.5)
+    dt, a = 0.04, np.array([0.3, -0.2, 0.1])
+    p, w = np.array([0.0, 0.0, 0.6]), np.array([0.15, -0.05, 0.1])
+    state = filter_init(p, cfg)
+    for _ in range(40):
+        A, D = a * dt, 0.5 * a * dt ** 2
+        p, w = p + w * dt - D, w - A
+        pred = filter_predict(state, dt, None, A, D, cfg)
+        state, _ = filter_update(pred, pred.position + 0.6 * (p - pred.position), cfg, dt=dt)
+    assert np.linalg.norm(state.x[3:] - w) < 0.01 * np.linalg.norm(w)
+
+
 def test_config_rejects_what_is_not_positive():
     with pytest.raises(ValueError, match="depth_sigma"):
         TranslationFilter(depth_sigma=0.0)
     with pytest.raises(ValueError, match="gate"):
         TranslationFilter(gate=float("nan"))
+    with pytest.raises(ValueError, match="velocity_gain"):
+        TranslationFilter(velocity_gain=-0.1)
 
 
 def test_gravity_aligned_samples_feed_the_terms():
