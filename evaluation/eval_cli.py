@@ -27,11 +27,15 @@ from vipose.service.vision.imu_propagation import (
 from vipose.service.vision.precision import PRECISIONS
 from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
 from vipose.service.vision.tracker import DEFAULT_LOSS_MIN_FRAMES, TrackerConfig
-from vipose.service.vision.translation_filter import TranslationFilter
+from vipose.service.vision.translation_filter import DEFAULT_FILTER, TranslationFilter
 
 log = logging.getLogger("vipose.eval")
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "service" / "weights" / "lite.pt"
+
+#: The filter's default noise in the units of --translation-filter.
+_FILTER_NOISE = (TranslationFilter().accel_sigma, TranslationFilter().lateral_sigma * 1e3,
+                 TranslationFilter().depth_sigma * 1e3)
 
 #: The methods run when ``--methods`` is not given (every one is in --help).
 DEFAULT_METHODS = ("vipose", "visual", "prior", "imu", "constant")
@@ -119,7 +123,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the inertial position filter (accelerometer-driven Kalman filter, "
                    "replacing --prior-velocity), as the service's tracking.translation_filter: "
                    "white acceleration the model misses (m/s^2/sqrt(Hz)) and one visual "
-                   "estimate's lateral and depth error (mm); default: off")
+                   "estimate's lateral and depth error (mm); default: "
+                   + ("on, " + " ".join(f"{v:g}" for v in _FILTER_NOISE) if DEFAULT_FILTER
+                      else "off"))
+    p.add_argument("--no-translation-filter", action="store_true",
+                   help="the constant-velocity prior (--prior-velocity) instead of the filter")
     p.add_argument("--filter-gate", type=float, default=TranslationFilter().gate, metavar="NIS",
                    help="normalised innovation (3 dof) above which the filter down-weights "
                    f"a visual estimate (default {TranslationFilter().gate:g}; inf = never)")
@@ -127,6 +135,17 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="B",
                    help="> 0: the alpha-beta update instead of the Kalman one (the position "
                    "takes each visual estimate, the velocity B of its residual per second)")
+    p.add_argument("--filter-visibility", type=float, nargs=2,
+                   default=TranslationFilter().visibility_ramp, metavar=("LO", "HI"),
+                   help="with a visibility head: weigh each visual estimate in the filter "
+                   "by 0 under LO visible, 1 from HI up (default "
+                   f"{' '.join(f'{v:g}' for v in TranslationFilter().visibility_ramp)}; "
+                   "0 0: off)")
+    p.add_argument("--filter-in-view-tau", type=float, default=TranslationFilter().in_view_tau_s,
+                   metavar="S",
+                   help="time constant (s) of the decay of the object's camera-frame velocity "
+                   f"toward keeping it in view (default {TranslationFilter().in_view_tau_s:g}; "
+                   "inf: none)")
     p.add_argument("--filter-output", choices=("filtered", "visual"), default="filtered",
                    help="report the filter's position (default) or the visual estimate's, "
                    "the filter then only predicting the next prior")
@@ -163,12 +182,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.prior_max_step is not None and not all(x > 0 for x in args.prior_max_step):
         parser.error("--prior-max-step values must be positive")
     translation_filter = None
-    if args.translation_filter is not None:
-        acc, lat, dep = args.translation_filter
+    if args.translation_filter is not None and args.no_translation_filter:
+        parser.error("--translation-filter and --no-translation-filter contradict each other")
+    if args.translation_filter is not None or (DEFAULT_FILTER and not args.no_translation_filter):
+        acc, lat, dep = args.translation_filter or _FILTER_NOISE
         try:
             translation_filter = TranslationFilter(acc, lat * 1e-3, dep * 1e-3,
                                                    gate=args.filter_gate,
                                                    velocity_gain=args.filter_velocity_gain,
+                                                   visibility_ramp=tuple(
+                                                       args.filter_visibility),
+                                                   in_view_tau_s=args.filter_in_view_tau,
                                                    filtered=args.filter_output == "filtered")
         except ValueError as e:
             parser.error(f"--translation-filter / --filter-gate: {e}")
@@ -270,7 +294,9 @@ def main(argv: list[str] | None = None) -> int:
                            "depth_mm": translation_filter.depth_sigma * 1e3,
                            "gate": translation_filter.gate,
                            "filtered": translation_filter.filtered,
-                           "velocity_gain": translation_filter.velocity_gain}},
+                           "velocity_gain": translation_filter.velocity_gain,
+                           "visibility_ramp": list(translation_filter.visibility_ramp),
+                           "in_view_tau_s": translation_filter.in_view_tau_s}},
            "wall_s": round(time.perf_counter() - t0, 2), "protocols": summaries}
     for protocol in protocols:
         print(format_table(summaries[protocol], protocol))

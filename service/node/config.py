@@ -296,6 +296,14 @@ class TrackingConfig:
             across and along the line of sight, mm.
         filter_gate: normalised innovation (3 dof) above which a visual estimate
             is down-weighted in proportion (inf = never).
+        filter_velocity_gain: above 0, the alpha-beta update instead of the
+            Kalman one: the position takes each visual estimate, the velocity
+            this fraction of its residual per second.
+        filter_visibility_lo, filter_visibility_hi: with a visibility head, a
+            visual estimate counts for nothing in the filter under ``_lo``
+            visible, in full from ``_hi`` up (0, 0 = off).
+        filter_in_view_tau_s: time constant (s) with which the object's
+            camera-frame velocity decays toward keeping it in view (inf = none).
         loss_min_frames: frames the loss criterion's window must hold before it
             may declare a loss (1 = the paper's: right after an init the first
             residuals alone judge it).
@@ -334,6 +342,20 @@ class TrackingConfig:
     filter_lateral_mm: float = TranslationFilter().lateral_sigma * 1e3
     filter_depth_mm: float = TranslationFilter().depth_sigma * 1e3
     filter_gate: float = TranslationFilter().gate
+    filter_velocity_gain: float = TranslationFilter().velocity_gain
+    filter_visibility_lo: float = TranslationFilter().visibility_ramp[0]
+    filter_visibility_hi: float = TranslationFilter().visibility_ramp[1]
+    filter_in_view_tau_s: float = TranslationFilter().in_view_tau_s
+
+    def position_filter(self) -> TranslationFilter | None:
+        """The tracker's inertial position filter these settings make (None: off)."""
+        if not self.translation_filter:
+            return None
+        return TranslationFilter(
+            self.filter_accel_sigma, self.filter_lateral_mm * 1e-3, self.filter_depth_mm * 1e-3,
+            gate=self.filter_gate, velocity_gain=self.filter_velocity_gain,
+            visibility_ramp=(self.filter_visibility_lo, self.filter_visibility_hi),
+            in_view_tau_s=self.filter_in_view_tau_s)
 
 
 @dataclass(frozen=True)
@@ -632,7 +654,12 @@ def _validate(cfg: ServiceConfig) -> None:
         raise ConfigError(f"tracking.prior_velocity: expected a fraction in [0, 1], got "
                           f"{tr.prior_velocity}")
     _positive("tracking", tr, ("filter_accel_sigma", "filter_lateral_mm", "filter_depth_mm",
-                               "filter_gate"))
+                               "filter_gate", "filter_in_view_tau_s"))
+    _positive("tracking", tr, ("filter_velocity_gain",), allow_zero=True)
+    try:
+        dataclasses.replace(tr, translation_filter=True).position_filter()
+    except ValueError as e:
+        raise ConfigError(f"tracking.filter_*: {e}") from None
     if not 0.0 <= tr.visibility_gate_lo <= tr.visibility_gate_hi <= 1.0:
         raise ConfigError(f"tracking.visibility_gate_lo / _hi: expected 0 <= lo <= hi <= 1, "
                           f"got {tr.visibility_gate_lo}, {tr.visibility_gate_hi}")

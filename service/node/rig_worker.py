@@ -371,6 +371,7 @@ class RigWorker(threading.Thread):
                                             recover_s=trk.recover_s,
                                             loss_min_frames=trk.loss_min_frames,
                                             iterations=trk.iterations,
+                                            translation_filter=trk.position_filter(),
                                             **prior_settings(
                                                 trk.prior_rotation_gain,
                                                 trk.prior_translation_gain,
@@ -378,10 +379,7 @@ class RigWorker(threading.Thread):
                                                 trk.prior_max_step_mm,
                                                 trk.prior_velocity,
                                                 (trk.visibility_gate_lo,
-                                                 trk.visibility_gate_hi),
-                                                (trk.filter_accel_sigma, trk.filter_lateral_mm,
-                                                 trk.filter_depth_mm, trk.filter_gate)
-                                                if trk.translation_filter else None)))
+                                                 trk.visibility_gate_hi))))
             self._trackers[net.path] = tracker
         return tracker
 

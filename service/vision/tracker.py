@@ -72,6 +72,7 @@ from .imu_propagation import (
 from .meshes import ObjectModel
 from .renderer import Light, Renderer
 from .translation_filter import (
+    DEFAULT_FILTER,
     CameraTranslation,
     FilterState,
     TranslationFilter,
@@ -159,11 +160,11 @@ class TrackerConfig:
     # correction the network cannot see to make. (0, 0), or a network without
     # the head: the residual is applied as it comes.
     visibility_gate: tuple[float, float] = DEFAULT_VISIBILITY_GATE
-    # The inertial Kalman filter for the position (beyond the paper,
+    # The inertial filter for the position (beyond the paper,
     # :mod:`.translation_filter`): with the accelerometer's terms passed to
     # :meth:`Tracker.step` it predicts the prior's position (instead of
     # ``prior_velocity``) and fuses each visual estimate. None: off.
-    translation_filter: TranslationFilter | None = None
+    translation_filter: TranslationFilter | None = DEFAULT_FILTER
     light: Light = field(default_factory=Light)
     # Decode a JPEG frame at 1/2 or 1/4 size when every crop still shrinks from it
     # (camera.decode_reduction); beyond the paper, for speed.
@@ -468,7 +469,9 @@ class Tracker:
             if predicted is None:  # no accelerometer this step: start afresh next time
                 tr.position_filter = None
             else:
-                tr.position_filter, _ = filter_update(predicted, T_new[:3, 3], fcfg, dt=dt)
+                weight = 1.0 if tr.visibility is None else \
+                    visibility_share(tr.visibility, *fcfg.visibility_ramp)
+                tr.position_filter, _ = filter_update(predicted, T_new[:3, 3], fcfg, weight, dt)
                 if fcfg.filtered:
                     T_new[:3, 3] = tr.position_filter.position
         tr.velocity = smoothed_velocity(tr.velocity, tr.T_co[:3, 3], T_new[:3, 3], dt,
@@ -552,23 +555,17 @@ def prior_gain(delta: np.ndarray, translation_gain: float, rotation_gain: float
 
 def prior_settings(rotation_gain: float, translation_gain: float, max_step_deg: float,
                    max_step_mm: float, velocity: float = DEFAULT_PRIOR_VELOCITY,
-                   visibility_gate: tuple[float, float] = DEFAULT_VISIBILITY_GATE,
-                   translation_filter: tuple[float, float, float, float] | None = None) -> dict:
+                   visibility_gate: tuple[float, float] = DEFAULT_VISIBILITY_GATE) -> dict:
     """:class:`TrackerConfig` keyword arguments of the prior's filter from the units
     a user writes (the service's ``tracking.prior_*``, ``vipose-eval --prior-*``):
     gains as fractions, the step limit in degrees and mm (0 or less = no limit),
-    the velocity fraction, the visibility gate's (lo, hi) shares, and the
-    inertial position filter's (acceleration m/s^2/sqrt(Hz), lateral mm, depth mm,
-    gate) or None (off)."""
+    the velocity fraction and the visibility gate's (lo, hi) shares."""
     limit = None if max_step_deg <= 0 or max_step_mm <= 0 else \
         (float(np.deg2rad(max_step_deg)), float(max_step_mm) * 1e-3)
     return {"prior_rotation_gain": float(rotation_gain),
             "prior_translation_gain": float(translation_gain), "prior_max_step": limit,
             "prior_velocity": float(velocity),
-            "visibility_gate": (float(visibility_gate[0]), float(visibility_gate[1])),
-            "translation_filter": None if translation_filter is None else TranslationFilter(
-                float(translation_filter[0]), float(translation_filter[1]) * 1e-3,
-                float(translation_filter[2]) * 1e-3, gate=float(translation_filter[3]))}
+            "visibility_gate": (float(visibility_gate[0]), float(visibility_gate[1]))}
 
 
 def clamp_step(delta: np.ndarray, max_rotation: float, max_translation: float) -> np.ndarray:

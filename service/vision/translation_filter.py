@@ -40,17 +40,15 @@ from vipose.protocol.poses import quat_to_matrix
 
 from .imu_propagation import integrate_gyro
 
-__all__ = ["DEFAULT_TRANSLATION_FILTER", "GRAVITY_M_S2", "CameraTranslation", "FilterState",
-           "TranslationFilter", "camera_translation_terms", "filter_init", "filter_predict",
-           "filter_update", "imu_camera_translation", "in_view_velocity", "process_noise"]
+__all__ = ["DEFAULT_FILTER", "DEFAULT_TRANSLATION_FILTER", "GRAVITY_M_S2", "CameraTranslation",
+           "FilterState", "TranslationFilter", "camera_translation_terms", "filter_init",
+           "filter_predict", "filter_update", "imu_camera_translation", "in_view_velocity",
+           "process_noise"]
 
 #: Gravity's magnitude (m/s^2) removed from the gravity-aligned accelerometer,
 #: whose z axis points up: a still IMU reads ``[0, 0, +GRAVITY_M_S2]``.
 GRAVITY_M_S2 = 9.81
 
-#: Whether the tracker predicts each prior's position with this filter by default
-#: (the service's ``tracking.translation_filter``, the evaluator's ``vipose``).
-DEFAULT_TRANSLATION_FILTER = False
 
 #: (t0_ns, t1_ns) -> (A, D): the camera's velocity change (m/s) and its
 #: displacement beyond ``v0 * dt`` (m) between two stamps, both in camera-t0 axes
@@ -73,6 +71,15 @@ class TranslationFilter:
     ``velocity_gain`` (> 0): instead of the Kalman update, the position takes each
     visual estimate as it is and the velocity that fraction of its residual from
     the prediction per second elapsed (an alpha-beta update, alpha = 1).
+    ``visibility_ramp`` (lo, hi): with a network that predicts visibility, each
+    estimate's weight is 0 below ``lo`` visible, 1 from ``hi`` up, linear between
+    (``(0, 0)``: off), so a hidden object's guesses do not teach the filter.
+    ``in_view_tau_s``: the object's velocity in the camera frame (its relative
+    velocity beyond the one that keeps it in view) decays with this time constant
+    (s) before each prediction: a hand-held or drone camera keeps its object in
+    view, so that velocity is bounded and an error in it (the camera's velocity
+    at an init, which nothing measures) must not integrate forever (``inf``: no
+    decay, the plain inertial model).
     """
 
     accel_sigma: float = 0.5
@@ -82,15 +89,31 @@ class TranslationFilter:
     gate: float = 16.0
     filtered: bool = True
     velocity_gain: float = 0.0
+    visibility_ramp: tuple[float, float] = (0.0, 0.0)
+    in_view_tau_s: float = float("inf")
 
     def __post_init__(self) -> None:
-        for name in ("accel_sigma", "lateral_sigma", "depth_sigma", "velocity_sigma", "gate"):
+        for name in ("accel_sigma", "lateral_sigma", "depth_sigma", "velocity_sigma", "gate",
+                     "in_view_tau_s"):
             v = getattr(self, name)
             if not v > 0:  # NaN fails too
                 raise ValueError(f"translation filter {name}: expected > 0, got {v}")
+        lo, hi = self.visibility_ramp
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError("translation filter visibility_ramp: expected 0 <= lo <= hi <= 1,"
+                             f" got {self.visibility_ramp}")
         if not 0.0 <= self.velocity_gain <= 2.0:
             raise ValueError("translation filter velocity_gain: expected in [0, 2], got "
                              f"{self.velocity_gain}")
+
+
+#: Whether the tracker predicts each prior's position with this filter by default
+#: (the service's ``tracking.translation_filter``, the evaluator's ``vipose``).
+DEFAULT_TRANSLATION_FILTER = False
+
+#: The tracker's filter by default (None: off).
+DEFAULT_FILTER: TranslationFilter | None = TranslationFilter() if DEFAULT_TRANSLATION_FILTER \
+    else None
 
 
 @dataclass(frozen=True)
@@ -160,6 +183,9 @@ def filter_predict(state: FilterState, dt: float, R_c1c0: np.ndarray | None,
     p, w = state.x[:3], state.x[3:]
     A = np.zeros(3) if A is None else np.asarray(A, np.float64)
     D = np.zeros(3) if D is None else np.asarray(D, np.float64)
+    if np.isfinite(cfg.in_view_tau_s) and dt > 0:
+        w_view = in_view_velocity(p, dt, R_c1c0, D)
+        w = w_view + np.exp(-dt / cfg.in_view_tau_s) * (w - w_view)
     F = np.eye(6)
     F[:3, 3:] = dt * np.eye(3)
     x = np.concatenate([p + w * dt - D, w - A])
@@ -171,23 +197,28 @@ def filter_predict(state: FilterState, dt: float, R_c1c0: np.ndarray | None,
 
 
 def filter_update(state: FilterState, measured: np.ndarray, cfg: TranslationFilter,
-                  noise_scale: float = 1.0, dt: float = 0.0) -> tuple[FilterState, float]:
+                  weight: float = 1.0, dt: float = 0.0) -> tuple[FilterState, float]:
     """Fuse one visual estimate of the position (m, camera frame).
 
     Its noise is ``lateral_sigma`` across the line of sight through the predicted
-    position and ``depth_sigma`` along it, times ``noise_scale``; scaled up by
+    position and ``depth_sigma`` along it, their variances divided by ``weight``
+    (0-1: how far to trust this estimate; 0 ignores it); scaled up by
     ``nis / gate`` where the normalised innovation squared exceeds ``gate``.
     Returns the new state and that NIS (before any down-weighting). With
     ``cfg.velocity_gain`` the alpha-beta update instead, over ``dt`` s since the
-    last one (NIS 0)."""
+    last one, its velocity gain times ``weight`` (NIS 0)."""
     z = np.asarray(measured, np.float64).reshape(3)
     p = state.x[:3]
     if cfg.velocity_gain > 0:
-        w = state.x[3:] + cfg.velocity_gain * (z - p) / max(float(dt), 1e-3)
+        gain = cfg.velocity_gain * float(np.clip(weight, 0.0, 1.0))
+        w = state.x[3:] + gain * (z - p) / max(float(dt), 1e-3)
         return FilterState(np.concatenate([z, w]), state.P), 0.0
     ray = p / max(float(np.linalg.norm(p)), 1e-9)
     Rm = (cfg.lateral_sigma ** 2 * (np.eye(3) - np.outer(ray, ray))
-          + cfg.depth_sigma ** 2 * np.outer(ray, ray)) * float(noise_scale) ** 2
+          + cfg.depth_sigma ** 2 * np.outer(ray, ray))
+    if not weight > 0:
+        return state, 0.0
+    Rm = Rm / min(float(weight), 1.0)
     H = np.hstack([np.eye(3), np.zeros((3, 3))])
     y = z - p
     S = state.P[:3, :3] + Rm

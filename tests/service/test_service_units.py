@@ -63,6 +63,9 @@ def test_config_file_paths_are_relative_to_the_file(tmp_path):
     ("[tracking]\nprior_translation_gain = 1.5", "tracking.prior_translation_gain"),
     ("[tracking]\nprior_max_step_mm = -1.0", "tracking.prior_max_step_mm"),
     ("[tracking]\nprior_velocity = 1.5", "tracking.prior_velocity"),
+    ("[tracking]\nfilter_depth_mm = 0", "tracking.filter_depth_mm"),
+    ("[tracking]\nfilter_visibility_lo = 0.7\nfilter_visibility_hi = 0.5", "tracking.filter_"),
+    ("[tracking]\nfilter_velocity_gain = 3", "tracking.filter_"),
     ("[tracking]\nvisibility_gate_lo = 0.5\nvisibility_gate_hi = 0.2", "visibility_gate_lo"),
     ("[tracking]\nvisibility_gate_hi = 1.5", "visibility_gate_lo"),
     ("[tracking]\nloss_min_frames = 0", "tracking.loss_min_frames"),
@@ -245,11 +248,26 @@ def test_tracking_defaults_are_the_trackers():
     svc, trk = TrackingConfig(), TrackerConfig()
     assert (svc.recover_s, svc.iterations, svc.loss_min_frames, LOSS_WINDOW) == \
         (trk.recover_s, trk.iterations, trk.loss_min_frames, trk.loss_window)
-    assert TrackerConfig(**prior_settings(svc.prior_rotation_gain, svc.prior_translation_gain,
+    assert TrackerConfig(translation_filter=svc.position_filter(),
+                         **prior_settings(svc.prior_rotation_gain, svc.prior_translation_gain,
                                           svc.prior_max_step_deg, svc.prior_max_step_mm,
                                           svc.prior_velocity,
                                           (svc.visibility_gate_lo,
                                            svc.visibility_gate_hi))) == trk
+
+
+def test_the_service_settings_make_the_translation_filter():
+    """tracking.filter_* in the units a user writes become the tracker's filter;
+    off, none."""
+    from vipose.service.node.config import TrackingConfig
+
+    f = TrackingConfig(translation_filter=True, filter_accel_sigma=0.5, filter_lateral_mm=4.0,
+                       filter_depth_mm=10.0, filter_gate=16.0, filter_velocity_gain=0.25,
+                       filter_visibility_lo=0.3, filter_visibility_hi=0.6,
+                       filter_in_view_tau_s=0.25).position_filter()
+    assert (f.accel_sigma, f.lateral_sigma, f.depth_sigma, f.gate) == (0.5, 0.004, 0.01, 16.0)
+    assert (f.velocity_gain, f.visibility_ramp, f.in_view_tau_s) == (0.25, (0.3, 0.6), 0.25)
+    assert TrackingConfig(translation_filter=False).position_filter() is None
 
 
 def test_default_config_is_valid():

@@ -319,10 +319,3 @@ def test_the_inertial_filter_predicts_the_prior_position(renderer):
     assert tr.position_filter is not None
     trk._lose(tr, "test")
     assert tr.position_filter is None
-
-
-def test_prior_settings_carry_the_translation_filter():
-    kw = prior_settings(0.25, 1.0, 0, 0, 0.5, (0.0, 0.0), (0.5, 4.0, 10.0, 16.0))
-    f = kw["translation_filter"]
-    assert (f.accel_sigma, f.lateral_sigma, f.depth_sigma, f.gate) == (0.5, 0.004, 0.01, 16.0)
-    assert prior_settings(0.25, 1.0, 0, 0)["translation_filter"] is None

@@ -179,6 +179,24 @@ def test_in_view_velocity_keeps_the_object_where_the_image_says():
     assert np.allclose(in_view_velocity(p, dt, None), 0.0)
 
 
+def test_in_view_decay_pulls_the_prediction_toward_keeping_the_object():
+    """in_view_tau_s: a relative velocity beyond the in-view one decays before the
+    prediction; a tiny time constant keeps the object where it was in the image,
+    an infinite one is the plain inertial model."""
+    p, dt = np.array([0.05, -0.02, 0.7]), 0.04
+    R, D = axis_angle_to_matrix([0.02, -0.05, 0.01]), np.array([0.001, 0.0, -0.002])
+    x = np.concatenate([p, [0.3, -0.1, 0.2]])
+    s = FilterState(x, np.eye(6) * 1e-4)
+    kept = filter_predict(s, dt, R, np.zeros(3), D, TranslationFilter(in_view_tau_s=1e-6))
+    plain = filter_predict(s, dt, R, np.zeros(3), D, TranslationFilter())
+    half = filter_predict(s, dt, R, np.zeros(3), D,
+                          TranslationFilter(in_view_tau_s=dt / np.log(2.0)))
+    np.testing.assert_allclose(kept.position, p, atol=1e-12)
+    np.testing.assert_allclose(plain.position, R @ (p + x[3:] * dt - D), atol=1e-12)
+    np.testing.assert_allclose(half.position, 0.5 * (kept.position + plain.position),
+                               atol=1e-12)
+
+
 def test_alpha_beta_update_by_hand():
     """velocity_gain: the position is the measurement, the velocity moves by the
     gain times the residual per second."""
