@@ -926,6 +926,15 @@ prior_max_step_mm = 0.0    # longest residual translation per frame from the pri
 prior_velocity = 0.5       # share of the object's camera-frame velocity in the prior (0 = off)
 visibility_gate_lo = 0.0   # visibility head: no residual from the prior under this visible share
 visibility_gate_hi = 0.0   # ... and all of it from this share up (0, 0 = off; try 0.35, 0.65)
+translation_filter = true   # position from the inertial filter (accelerometer + gyro), IMU rigs
+filter_accel_sigma = 0.5    # m/s^2/sqrt(Hz) the filter's motion model misses (a held object)
+filter_lateral_mm = 4.0     # one visual estimate's error across the line of sight
+filter_depth_mm = 10.0      # ... and along it
+filter_gate = 16.0          # normalised innovation above which an estimate is down-weighted
+filter_velocity_gain = 0.0  # > 0: alpha-beta update instead of the Kalman one
+filter_visibility_lo = 0.3  # visibility head: an estimate counts for nothing under this share
+filter_visibility_hi = 0.6  # ... and in full from this one up (0, 0 = off)
+filter_in_view_tau_s = 0.25 # s: the camera-frame velocity decays toward keeping the object in view
 
 [threads]
 torch = 1                  # torch.set_num_threads; 0 = torch's default

@@ -89,8 +89,8 @@ class TranslationFilter:
     gate: float = 16.0
     filtered: bool = True
     velocity_gain: float = 0.0
-    visibility_ramp: tuple[float, float] = (0.0, 0.0)
-    in_view_tau_s: float = float("inf")
+    visibility_ramp: tuple[float, float] = (0.3, 0.6)
+    in_view_tau_s: float = 0.25
 
     def __post_init__(self) -> None:
         for name in ("accel_sigma", "lateral_sigma", "depth_sigma", "velocity_sigma", "gate",
@@ -109,7 +109,7 @@ class TranslationFilter:
 
 #: Whether the tracker predicts each prior's position with this filter by default
 #: (the service's ``tracking.translation_filter``, the evaluator's ``vipose``).
-DEFAULT_TRANSLATION_FILTER = False
+DEFAULT_TRANSLATION_FILTER = True
 
 #: The tracker's filter by default (None: off).
 DEFAULT_FILTER: TranslationFilter | None = TranslationFilter() if DEFAULT_TRANSLATION_FILTER \
@@ -299,12 +299,21 @@ def imu_camera_translation(stamps_ns: np.ndarray, samples6: np.ndarray, quats: n
     more than ``max_gap_s`` before t1 or start that long after t0, or hold a gap
     longer than that inside the interval: a silent accelerometer is not
     extrapolated. Arrays are taken as they are (callers pass copies or read-only
-    views)."""
+    views). The last interval's terms are kept: the objects of one rig, stepped
+    from the same frame, ask for the same one."""
     st = np.asarray(stamps_ns, np.int64)
     gap = int(round(max_gap_s * 1e9))
+    last: dict[tuple[int, int], tuple[np.ndarray, np.ndarray] | None] = {}
 
     def terms(t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
-        t0, t1 = int(t0_ns), int(t1_ns)
+        key = (int(t0_ns), int(t1_ns))
+        if key not in last:
+            last.clear()
+            last[key] = _terms(*key)
+        out = last[key]
+        return None if out is None else (out[0].copy(), out[1].copy())
+
+    def _terms(t0: int, t1: int) -> tuple[np.ndarray, np.ndarray] | None:
         if t1 <= t0 or len(st) < 2 or st[0] > t0 + gap or st[-1] < t1 - gap:
             return None
         lo = max(int(np.searchsorted(st, t0, side="right")) - 1, 0)

@@ -105,7 +105,7 @@ def test_gaps_and_uncovered_intervals_give_no_terms():
 
 
 def test_predict_by_hand():
-    cfg = TranslationFilter()
+    cfg = TranslationFilter(in_view_tau_s=np.inf)
     s = FilterState(np.array([0.0, 0.0, 0.5, 0.1, 0.0, 0.0]), np.eye(6) * 1e-6)
     A, D = np.array([0.0, 0.02, 0.0]), np.array([0.0, 0.001, 0.0])
     p = filter_predict(s, 0.04, None, A, D, cfg)
@@ -149,7 +149,8 @@ def test_filter_beats_its_measurements_on_a_moving_camera():
     """Property: a static object, a camera moving with a known acceleration,
     noisy measurements: the filtered positions are nearer the truth."""
     rng = np.random.default_rng(3)
-    cfg = TranslationFilter(accel_sigma=0.05, lateral_sigma=0.004, depth_sigma=0.004)
+    cfg = TranslationFilter(accel_sigma=0.05, lateral_sigma=0.004, depth_sigma=0.004,
+                            in_view_tau_s=np.inf)
     dt, a = 0.04, np.array([0.5, -0.3, 0.2])
     p, w = np.array([0.0, 0.0, 0.6]), np.array([0.1, 0.0, 0.0])
     state = filter_init(p, cfg)
@@ -168,7 +169,7 @@ def test_filter_beats_its_measurements_on_a_moving_camera():
 def test_in_view_velocity_keeps_the_object_where_the_image_says():
     """A state started with in_view_velocity predicts the object at ``p + v dt``
     in the camera frame whatever the camera's turn and acceleration."""
-    cfg = TranslationFilter()
+    cfg = TranslationFilter(in_view_tau_s=np.inf)
     p, dt = np.array([0.05, -0.02, 0.7]), 0.04
     R, D = axis_angle_to_matrix([0.02, -0.05, 0.01]), np.array([0.001, 0.0, -0.002])
     for v in (None, np.array([0.1, 0.0, -0.05])):
@@ -188,7 +189,7 @@ def test_in_view_decay_pulls_the_prediction_toward_keeping_the_object():
     x = np.concatenate([p, [0.3, -0.1, 0.2]])
     s = FilterState(x, np.eye(6) * 1e-4)
     kept = filter_predict(s, dt, R, np.zeros(3), D, TranslationFilter(in_view_tau_s=1e-6))
-    plain = filter_predict(s, dt, R, np.zeros(3), D, TranslationFilter())
+    plain = filter_predict(s, dt, R, np.zeros(3), D, TranslationFilter(in_view_tau_s=np.inf))
     half = filter_predict(s, dt, R, np.zeros(3), D,
                           TranslationFilter(in_view_tau_s=dt / np.log(2.0)))
     np.testing.assert_allclose(kept.position, p, atol=1e-12)
@@ -200,7 +201,7 @@ def test_in_view_decay_pulls_the_prediction_toward_keeping_the_object():
 def test_alpha_beta_update_by_hand():
     """velocity_gain: the position is the measurement, the velocity moves by the
     gain times the residual per second."""
-    cfg = TranslationFilter(velocity_gain=0.5)
+    cfg = TranslationFilter(velocity_gain=0.5, in_view_tau_s=np.inf)
     s = FilterState(np.array([0.0, 0.0, 0.5, 0.1, 0.0, 0.0]), np.eye(6))
     new, nis = filter_update(s, np.array([0.001, 0.0, 0.502]), cfg, dt=0.04)
     assert np.allclose(new.x, [0.001, 0.0, 0.502, 0.1 + 0.5 * 0.001 / 0.04, 0.0,
@@ -213,7 +214,7 @@ def test_alpha_beta_learns_the_velocity_from_a_shrunk_residual():
     the network sees a render off by one frame's motion) still teaches the filter
     the relative velocity it started without; the accelerometer carries its
     changes."""
-    cfg = TranslationFilter(velocity_gain=0.5)
+    cfg = TranslationFilter(velocity_gain=0.5, in_view_tau_s=np.inf)
     dt, a = 0.04, np.array([0.3, -0.2, 0.1])
     p, w = np.array([0.0, 0.0, 0.6]), np.array([0.15, -0.05, 0.1])
     state = filter_init(p, cfg)
