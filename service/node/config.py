@@ -926,7 +926,7 @@ prior_max_step_mm = 0.0    # longest residual translation per frame from the pri
 prior_velocity = 0.5       # share of the object's camera-frame velocity in the prior (0 = off)
 visibility_gate_lo = 0.0   # visibility head: no residual from the prior under this visible share
 visibility_gate_hi = 0.0   # ... and all of it from this share up (0, 0 = off; try 0.35, 0.65)
-translation_filter = true   # position from the inertial filter (accelerometer + gyro), IMU rigs
+translation_filter = false  # true: the position from the inertial filter (IMU rigs; off: below)
 filter_accel_sigma = 0.5    # m/s^2/sqrt(Hz) the filter's motion model misses (a held object)
 filter_lateral_mm = 4.0     # one visual estimate's error across the line of sight
 filter_depth_mm = 10.0      # ... and along it

@@ -109,7 +109,7 @@ class TranslationFilter:
 
 #: Whether the tracker predicts each prior's position with this filter by default
 #: (the service's ``tracking.translation_filter``, the evaluator's ``vipose``).
-DEFAULT_TRANSLATION_FILTER = True
+DEFAULT_TRANSLATION_FILTER = False
 
 #: The tracker's filter by default (None: off).
 DEFAULT_FILTER: TranslationFilter | None = TranslationFilter() if DEFAULT_TRANSLATION_FILTER \
