@@ -131,10 +131,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--filter-gate", type=float, default=TranslationFilter().gate, metavar="NIS",
                    help="normalised innovation (3 dof) above which the filter down-weights "
                    f"a visual estimate (default {TranslationFilter().gate:g}; inf = never)")
-    p.add_argument("--filter-velocity-gain", type=float, default=TranslationFilter().velocity_gain,
-                   metavar="B",
-                   help="> 0: the alpha-beta update instead of the Kalman one (the position "
-                   "takes each visual estimate, the velocity B of its residual per second)")
     p.add_argument("--filter-visibility", type=float, nargs=2,
                    default=TranslationFilter().visibility_ramp, metavar=("LO", "HI"),
                    help="with a visibility head: weigh each visual estimate in the filter "
@@ -189,7 +185,6 @@ def main(argv: list[str] | None = None) -> int:
         try:
             translation_filter = TranslationFilter(acc, lat * 1e-3, dep * 1e-3,
                                                    gate=args.filter_gate,
-                                                   velocity_gain=args.filter_velocity_gain,
                                                    visibility_ramp=tuple(
                                                        args.filter_visibility),
                                                    in_view_tau_s=args.filter_in_view_tau,
@@ -294,7 +289,6 @@ def main(argv: list[str] | None = None) -> int:
                            "depth_mm": translation_filter.depth_sigma * 1e3,
                            "gate": translation_filter.gate,
                            "filtered": translation_filter.filtered,
-                           "velocity_gain": translation_filter.velocity_gain,
                            "visibility_ramp": list(translation_filter.visibility_ramp),
                            "in_view_tau_s": translation_filter.in_view_tau_s}},
            "wall_s": round(time.perf_counter() - t0, 2), "protocols": summaries}

@@ -296,9 +296,6 @@ class TrackingConfig:
             across and along the line of sight, mm.
         filter_gate: normalised innovation (3 dof) above which a visual estimate
             is down-weighted in proportion (inf = never).
-        filter_velocity_gain: above 0, the alpha-beta update instead of the
-            Kalman one: the position takes each visual estimate, the velocity
-            this fraction of its residual per second.
         filter_visibility_lo, filter_visibility_hi: with a visibility head, a
             visual estimate counts for nothing in the filter under ``_lo``
             visible, in full from ``_hi`` up (0, 0 = off).
@@ -342,7 +339,6 @@ class TrackingConfig:
     filter_lateral_mm: float = TranslationFilter().lateral_sigma * 1e3
     filter_depth_mm: float = TranslationFilter().depth_sigma * 1e3
     filter_gate: float = TranslationFilter().gate
-    filter_velocity_gain: float = TranslationFilter().velocity_gain
     filter_visibility_lo: float = TranslationFilter().visibility_ramp[0]
     filter_visibility_hi: float = TranslationFilter().visibility_ramp[1]
     filter_in_view_tau_s: float = TranslationFilter().in_view_tau_s
@@ -353,7 +349,7 @@ class TrackingConfig:
             return None
         return TranslationFilter(
             self.filter_accel_sigma, self.filter_lateral_mm * 1e-3, self.filter_depth_mm * 1e-3,
-            gate=self.filter_gate, velocity_gain=self.filter_velocity_gain,
+            gate=self.filter_gate,
             visibility_ramp=(self.filter_visibility_lo, self.filter_visibility_hi),
             in_view_tau_s=self.filter_in_view_tau_s)
 
@@ -655,7 +651,6 @@ def _validate(cfg: ServiceConfig) -> None:
                           f"{tr.prior_velocity}")
     _positive("tracking", tr, ("filter_accel_sigma", "filter_lateral_mm", "filter_depth_mm",
                                "filter_gate", "filter_in_view_tau_s"))
-    _positive("tracking", tr, ("filter_velocity_gain",), allow_zero=True)
     try:
         dataclasses.replace(tr, translation_filter=True).position_filter()
     except ValueError as e:
@@ -931,7 +926,6 @@ filter_accel_sigma = 0.5    # m/s^2/sqrt(Hz) the filter's motion model misses (a
 filter_lateral_mm = 4.0     # one visual estimate's error across the line of sight
 filter_depth_mm = 10.0      # ... and along it
 filter_gate = 16.0          # normalised innovation above which an estimate is down-weighted
-filter_velocity_gain = 0.0  # > 0: alpha-beta update instead of the Kalman one
 filter_visibility_lo = 0.3  # visibility head: an estimate counts for nothing under this share
 filter_visibility_hi = 0.6  # ... and in full from this one up (0, 0 = off)
 filter_in_view_tau_s = 0.25 # s: the camera-frame velocity decays toward keeping the object in view

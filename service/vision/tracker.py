@@ -471,7 +471,7 @@ class Tracker:
             else:
                 weight = 1.0 if tr.visibility is None else \
                     visibility_share(tr.visibility, *fcfg.visibility_ramp)
-                tr.position_filter, _ = filter_update(predicted, T_new[:3, 3], fcfg, weight, dt)
+                tr.position_filter, _ = filter_update(predicted, T_new[:3, 3], fcfg, weight)
                 if fcfg.filtered:
                     T_new[:3, 3] = tr.position_filter.position
         tr.velocity = smoothed_velocity(tr.velocity, tr.T_co[:3, 3], T_new[:3, 3], dt,

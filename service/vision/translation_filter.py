@@ -68,9 +68,6 @@ class TranslationFilter:
     above which a measurement's noise is scaled up by ``nis / gate``
     (``inf``: never). ``filtered``: report the filter's estimate (True) or the
     visual one, the filter then serving only the next prior (False).
-    ``velocity_gain`` (> 0): instead of the Kalman update, the position takes each
-    visual estimate as it is and the velocity that fraction of its residual from
-    the prediction per second elapsed (an alpha-beta update, alpha = 1).
     ``visibility_ramp`` (lo, hi): with a network that predicts visibility, each
     estimate's weight is 0 below ``lo`` visible, 1 from ``hi`` up, linear between
     (``(0, 0)``: off), so a hidden object's guesses do not teach the filter.
@@ -88,7 +85,6 @@ class TranslationFilter:
     velocity_sigma: float = 0.5
     gate: float = 16.0
     filtered: bool = True
-    velocity_gain: float = 0.0
     visibility_ramp: tuple[float, float] = (0.3, 0.6)
     in_view_tau_s: float = 0.25
 
@@ -102,9 +98,6 @@ class TranslationFilter:
         if not 0.0 <= lo <= hi <= 1.0:
             raise ValueError("translation filter visibility_ramp: expected 0 <= lo <= hi <= 1,"
                              f" got {self.visibility_ramp}")
-        if not 0.0 <= self.velocity_gain <= 2.0:
-            raise ValueError("translation filter velocity_gain: expected in [0, 2], got "
-                             f"{self.velocity_gain}")
 
 
 #: Whether the tracker predicts each prior's position with this filter by default
@@ -197,22 +190,16 @@ def filter_predict(state: FilterState, dt: float, R_c1c0: np.ndarray | None,
 
 
 def filter_update(state: FilterState, measured: np.ndarray, cfg: TranslationFilter,
-                  weight: float = 1.0, dt: float = 0.0) -> tuple[FilterState, float]:
+                  weight: float = 1.0) -> tuple[FilterState, float]:
     """Fuse one visual estimate of the position (m, camera frame).
 
     Its noise is ``lateral_sigma`` across the line of sight through the predicted
     position and ``depth_sigma`` along it, their variances divided by ``weight``
     (0-1: how far to trust this estimate; 0 ignores it); scaled up by
     ``nis / gate`` where the normalised innovation squared exceeds ``gate``.
-    Returns the new state and that NIS (before any down-weighting). With
-    ``cfg.velocity_gain`` the alpha-beta update instead, over ``dt`` s since the
-    last one, its velocity gain times ``weight`` (NIS 0)."""
+    Returns the new state and that NIS (before any down-weighting)."""
     z = np.asarray(measured, np.float64).reshape(3)
     p = state.x[:3]
-    if cfg.velocity_gain > 0:
-        gain = cfg.velocity_gain * float(np.clip(weight, 0.0, 1.0))
-        w = state.x[3:] + gain * (z - p) / max(float(dt), 1e-3)
-        return FilterState(np.concatenate([z, w]), state.P), 0.0
     ray = p / max(float(np.linalg.norm(p)), 1e-9)
     Rm = (cfg.lateral_sigma ** 2 * (np.eye(3) - np.outer(ray, ray))
           + cfg.depth_sigma ** 2 * np.outer(ray, ray))

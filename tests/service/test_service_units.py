@@ -65,7 +65,6 @@ def test_config_file_paths_are_relative_to_the_file(tmp_path):
     ("[tracking]\nprior_velocity = 1.5", "tracking.prior_velocity"),
     ("[tracking]\nfilter_depth_mm = 0", "tracking.filter_depth_mm"),
     ("[tracking]\nfilter_visibility_lo = 0.7\nfilter_visibility_hi = 0.5", "tracking.filter_"),
-    ("[tracking]\nfilter_velocity_gain = 3", "tracking.filter_"),
     ("[tracking]\nvisibility_gate_lo = 0.5\nvisibility_gate_hi = 0.2", "visibility_gate_lo"),
     ("[tracking]\nvisibility_gate_hi = 1.5", "visibility_gate_lo"),
     ("[tracking]\nloss_min_frames = 0", "tracking.loss_min_frames"),
@@ -262,11 +261,11 @@ def test_the_service_settings_make_the_translation_filter():
     from vipose.service.node.config import TrackingConfig
 
     f = TrackingConfig(translation_filter=True, filter_accel_sigma=0.5, filter_lateral_mm=4.0,
-                       filter_depth_mm=10.0, filter_gate=16.0, filter_velocity_gain=0.25,
+                       filter_depth_mm=10.0, filter_gate=16.0,
                        filter_visibility_lo=0.3, filter_visibility_hi=0.6,
                        filter_in_view_tau_s=0.25).position_filter()
     assert (f.accel_sigma, f.lateral_sigma, f.depth_sigma, f.gate) == (0.5, 0.004, 0.01, 16.0)
-    assert (f.velocity_gain, f.visibility_ramp, f.in_view_tau_s) == (0.25, (0.3, 0.6), 0.25)
+    assert (f.visibility_ramp, f.in_view_tau_s) == ((0.3, 0.6), 0.25)
     assert TrackingConfig(translation_filter=False).position_filter() is None
 
 

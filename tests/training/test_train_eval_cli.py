@@ -123,7 +123,7 @@ def test_eval_runs_the_translation_filter_and_records_it(tmp_path, rec):
     f = json.loads(js.read_text())["tracker"]["translation_filter"]
     assert f == {"accel_sigma": 0.5, "lateral_mm": pytest.approx(4.0),
                  "depth_mm": pytest.approx(10.0), "gate": 9.0, "filtered": True,
-                 "velocity_gain": 0.0, "visibility_ramp": [0.3, 0.6], "in_view_tau_s": 0.25}
+                 "visibility_ramp": [0.3, 0.6], "in_view_tau_s": 0.25}
 
 
 @pytest.fixture(scope="module")

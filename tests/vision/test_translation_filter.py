@@ -198,41 +198,11 @@ def test_in_view_decay_pulls_the_prediction_toward_keeping_the_object():
                                atol=1e-12)
 
 
-def test_alpha_beta_update_by_hand():
-    """velocity_gain: the position is the measurement, the velocity moves by the
-    gain times the residual per second."""
-    cfg = TranslationFilter(velocity_gain=0.5, in_view_tau_s=np.inf)
-    s = FilterState(np.array([0.0, 0.0, 0.5, 0.1, 0.0, 0.0]), np.eye(6))
-    new, nis = filter_update(s, np.array([0.001, 0.0, 0.502]), cfg, dt=0.04)
-    assert np.allclose(new.x, [0.001, 0.0, 0.502, 0.1 + 0.5 * 0.001 / 0.04, 0.0,
-                               0.5 * 0.002 / 0.04])
-    assert nis == 0.0 and np.array_equal(new.P, s.P)
-
-
-def test_alpha_beta_learns_the_velocity_from_a_shrunk_residual():
-    """Property: a measurement that sees only 60 % of the prediction's error (as
-    the network sees a render off by one frame's motion) still teaches the filter
-    the relative velocity it started without; the accelerometer carries its
-    changes."""
-    cfg = TranslationFilter(velocity_gain=0.5, in_view_tau_s=np.inf)
-    dt, a = 0.04, np.array([0.3, -0.2, 0.1])
-    p, w = np.array([0.0, 0.0, 0.6]), np.array([0.15, -0.05, 0.1])
-    state = filter_init(p, cfg)
-    for _ in range(40):
-        A, D = a * dt, 0.5 * a * dt ** 2
-        p, w = p + w * dt - D, w - A
-        pred = filter_predict(state, dt, None, A, D, cfg)
-        state, _ = filter_update(pred, pred.position + 0.6 * (p - pred.position), cfg, dt=dt)
-    assert np.linalg.norm(state.x[3:] - w) < 0.01 * np.linalg.norm(w)
-
-
 def test_config_rejects_what_is_not_positive():
     with pytest.raises(ValueError, match="depth_sigma"):
         TranslationFilter(depth_sigma=0.0)
     with pytest.raises(ValueError, match="gate"):
         TranslationFilter(gate=float("nan"))
-    with pytest.raises(ValueError, match="velocity_gain"):
-        TranslationFilter(velocity_gain=-0.1)
 
 
 def test_gravity_aligned_samples_feed_the_terms():
