@@ -7,11 +7,17 @@ timeout (``[tool.pytest.ini_options] timeout``, or the test's own
 will time out on a slower CPU (an AVX2-only machine runs bfloat16 ~40x slower,
 a shared host 2x slower), so it must be made smaller before that happens.
 ``VIPOSE_SLOW_FRACTION`` overrides the fraction (e.g. 1.0 to only report).
+
+A run started with SIGINT ignored (a non-interactive shell's background job,
+``cmd &``) gets Python's Ctrl-C handler back, so that the commands the tests
+start and interrupt with SIGINT see it as a user's Ctrl-C: an ignored signal
+stays ignored across ``exec``, a handled one is reset to its default.
 """
 
 from __future__ import annotations
 
 import os
+import signal
 
 import pytest
 
@@ -22,6 +28,13 @@ SLOWEST_SHOWN = 15
 
 _durations: dict[str, float] = {}
 _own_timeouts: dict[str, float] = {}  # tests with their own @pytest.mark.timeout
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Handle SIGINT as Python does by default, also when the run inherited it
+    ignored (module docstring)."""
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
