@@ -4,10 +4,12 @@ end-to-end latency through a running service, for each network preset.
 One run measures, per preset (``--preset lite|paper|both``):
 
 - **stages**, ms per frame or per object (median over ``--frames`` frames of a
-  synthetic 640x480 recording of the built-in objects): JPEG decode, IMU
-  (rotating a 40 ms batch into the gravity-aligned buffer + the K=200 window),
-  render (each object's previous pose into its crop window at network size),
-  crop (+ resize of the camera frame), network forward (one batched pass),
+  synthetic 640x480 recording of the built-in objects) of the service's default
+  tracker (``models.use_imu``: the visual head from the gyro prior): JPEG decode,
+  IMU (rotating a 40 ms batch into the gravity-aligned buffer + the K=200 window
+  + the gyro's camera rotation), render (each object's start pose into its crop
+  window at network size), crop (+ resize of the camera frame), network forward
+  (one batched pass),
   pose update, msgpack encode of each pose, Zenoh publish of each pose (a
   loopback peer with a subscriber); and, apart, undistorting one frame of a
   camera with lens distortion (the service does it once per frame);
@@ -51,7 +53,12 @@ import numpy as np
 from vipose.protocol.cli_args import add_json_option, write_json
 from vipose.service.vision.camera import JPEG_REDUCTIONS
 from vipose.service.vision.precision import PRECISIONS
-from vipose.service.vision.runtime import RUNTIMES, onnxruntime_version
+from vipose.service.vision.runtime import (
+    RUNTIMES,
+    Int8GraphError,
+    onnxruntime_version,
+    read_int8_graph,
+)
 
 from .common import loopback_endpoint, peer_config
 
@@ -82,7 +89,9 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
     for comparison)."""
     from vipose.protocol import codec
     from vipose.protocol.keys import pose_key
+    from vipose.service.node.config import TrackingConfig
     from vipose.service.node.replies import pose_message
+    from vipose.service.vision.imu_propagation import gyro_camera_rotation
     from vipose.service.vision.imu_window import ImuBuffer
     from vipose.service.vision.renderer import Renderer
     from vipose.service.vision.tracker import Tracker, TrackerConfig, TrackStatus
@@ -94,6 +103,8 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
     pubs = {o: session.declare_publisher(pose_key("bench", o)) for o, _ in objs} if session \
         else {}
     imu = ImuBuffer(capacity_s=2.0)
+    # as the service's defaults: the gyro prior where the rig has an IMU
+    gyro_prior = TrackingConfig().gyro_prior and len(seq.imu_stamps) > 0
     reinits = reduced = 0
     with Renderer(lean_shader=lean_shader) as renderer:
         tracker = Tracker(predictor, renderer, seq.intr,
@@ -114,8 +125,13 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
             imu.add(seq.imu_stamps[sel], seq.imu_accel[sel], seq.imu_gyro[sel],
                     seq.imu_orientation[sel])
             window, _ = imu.window(stamp)
+            rotation = None
+            if gyro_prior:  # the gyro since the last step, as the service's rig worker
+                lo, hi = np.searchsorted(seq.imu_stamps, [prev - 50_000_000, stamp], "right")
+                rotation = gyro_camera_rotation(seq.imu_stamps[lo:hi], seq.imu_gyro[lo:hi],
+                                                seq.T_cam_imu)
             t2 = time.perf_counter()
-            tm = tracker.step(image, stamp, window, image_scale=scale)
+            tm = tracker.step(image, stamp, window, image_scale=scale, camera_rotation=rotation)
             t3 = time.perf_counter()
             payloads = [(o, codec.encode(pose_message("bench", o, tracker.tracks[o].T_co,
                                                       stamp, "cam", "tracking", 1.0)))
@@ -164,16 +180,23 @@ def _predictor(preset: str, device: str, precision: str, runtime: str | None = N
     from vipose.service.vision.refiner import NetworkPredictor
 
     shipped = Path(ModelsConfig().default_path)
+    int8 = None
     if preset == "lite" and shipped.is_file():
         model, _ = network.load_checkpoint(shipped)
         what = f"shipped {shipped.name}"
+        if precision == "int8":
+            try:
+                int8 = read_int8_graph(shipped)
+            except Int8GraphError as e:
+                print(f"vipose-bench: {e}", file=sys.stderr)
     else:
         torch.manual_seed(0)
         cfg = network.paper_config() if preset == "paper" else network.lite_config()
         model = network.VIPoseNet(cfg).eval()
         what = "random init (no trained weights of this preset; same compute)"
-    pred = NetworkPredictor(network.fold_batchnorm(model), device=device, precision=precision,
-                            runtime=runtime)
+    pred = NetworkPredictor(network.fold_batchnorm(model), use_imu=ModelsConfig().use_imu,
+                            device=device, precision=precision, runtime=runtime,
+                            int8_graph=int8)
     pred.prepare()
     return pred, what
 
@@ -332,12 +355,12 @@ def targets(presets: dict[str, Any]) -> list[dict[str, Any]]:
 
 def _variant_pairs(presets: dict[str, Any]) -> list[tuple[str, str]]:
     """(first key, second key) of the runs of one preset that differ in precision
-    alone (float32, bfloat16), in runtime alone (torch, onnxruntime) or in shader
+    alone (float32 against bfloat16 or int8), in runtime alone (torch, onnxruntime) or in shader
     alone (pyrender, one_light)."""
     out = []
     for k in presets:
         parts = k.split("/")
-        for a, b in (("float32", "bfloat16"), ("torch", "onnxruntime"),
+        for a, b in (("float32", "bfloat16"), ("float32", "int8"), ("torch", "onnxruntime"),
                      ("pyrender", "one_light")):
             if a in parts:
                 other = "/".join(b if x == a else x for x in parts)
@@ -360,9 +383,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1, the service's default)")
     p.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
-    p.add_argument("--precision", choices=(*PRECISIONS, "both"),
-                   default=None, help="network precision (default: the service's "
-                   "models.precision); both: float32 then bfloat16, with the ratio")
+    p.add_argument("--precision", choices=(*PRECISIONS, "both"), nargs="+",
+                   default=None, help="network precision(s), alternating per object count "
+                   "(default: the service's models.precision); both: float32 then bfloat16; "
+                   "int8: the shipped weights' int8 graph (python -m vipose.training.quantize)")
     p.add_argument("--runtime", choices=(*RUNTIMES, "both"), default=None,
                    help="inference runtime (default: the service's models.runtime); both: "
                    "torch and onnxruntime, alternating per object count, with the ratio")
@@ -419,8 +443,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from vipose.service.node.config import ModelsConfig
 
     presets = ("lite", "paper") if args.preset == "both" else (args.preset,)
-    precisions = ("float32", "bfloat16") if args.precision == "both" else (
-        args.precision or ModelsConfig().precision,)
+    precisions = tuple(dict.fromkeys(
+        q for v in (args.precision or [ModelsConfig().precision])
+        for q in (("float32", "bfloat16") if v == "both" else (v,))))
     runtimes = RUNTIMES if args.runtime == "both" else (args.runtime or ModelsConfig().runtime,)
     shaders = SHADERS if args.shader == "both" else (args.shader,)
     try:
@@ -437,9 +462,14 @@ def main(argv: Sequence[str] | None = None) -> int:
                     if pred.runtime != runtime and len(runtimes) > 1:
                         print(f"[{key}] skipped: runs on {pred.runtime}", file=sys.stderr)
                         continue
+                    if precision == "int8" and pred.precision != "int8":
+                        print(f"[{key}] skipped: no int8 graph of {what} runs here",
+                              file=sys.stderr)
+                        continue
                     preds[key] = pred, precision, runtime, shader
                     res["presets"][key] = {"model": what, "precision": pred.precision,
                                            "runtime": pred.runtime, "shader": shader,
+                                           "use_imu": pred.use_imu,
                                            "offline": []}
             settle(f"bench {preset}")
             for n in args.objects:

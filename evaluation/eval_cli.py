@@ -25,7 +25,7 @@ from vipose.service.vision.imu_propagation import (
     DEFAULT_VISIBILITY_GATE,
 )
 from vipose.service.vision.precision import PRECISIONS
-from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES
+from vipose.service.vision.runtime import DEFAULT_RUNTIME, RUNTIMES, Int8GraphError, read_int8_graph
 from vipose.service.vision.tracker import DEFAULT_LOSS_MIN_FRAMES, TrackerConfig
 from vipose.service.vision.translation_filter import DEFAULT_FILTER, TranslationFilter
 
@@ -80,7 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--precision", choices=PRECISIONS, default="float32",
                    help="network precision, as the service's models.precision (default "
-                   "float32, the service's default); auto = bfloat16 where native (AMX)")
+                   "float32, the service's default); auto = bfloat16 where native (AMX); "
+                   "int8 = the visual head's int8 graph beside the checkpoint "
+                   "(python -m vipose.training.quantize makes it)")
     p.add_argument("--runtime", choices=RUNTIMES, default=DEFAULT_RUNTIME,
                    help=f"inference runtime, as the service's models.runtime (default "
                    f"{DEFAULT_RUNTIME}, the service's default)")
@@ -240,10 +242,19 @@ def main(argv: list[str] | None = None) -> int:
                 print("vipose-eval: error: --visual-model has another input size",
                       file=sys.stderr)
                 return 2
+        int8 = {}
+        if args.precision == "int8":  # the int8 graphs of the checkpoints' visual heads
+            try:
+                int8 = {p: read_int8_graph(p) for p in {args.model, vpath or args.model}}
+            except Int8GraphError as e:
+                print(f"vipose-eval: error: --precision int8: {e}", file=sys.stderr)
+                return 2
         predictors = {"fused": NetworkPredictor(model, use_imu=True, precision=args.precision,
-                                                runtime=args.runtime),
+                                                runtime=args.runtime,
+                                                int8_graph=int8.get(args.model)),
                       "visual": NetworkPredictor(visual, use_imu=False,
-                                                 precision=args.precision, runtime=args.runtime)}
+                                                 precision=args.precision, runtime=args.runtime,
+                                                 int8_graph=int8.get(vpath or args.model))}
     protocols = list(PROTOCOLS) if args.protocol == "both" else [args.protocol]
     for s in seqs:
         if len(s.imu_stamps) == 0:
@@ -274,7 +285,7 @@ def main(argv: list[str] | None = None) -> int:
            "visual_model": (vpath or args.model) if predictors else None,
            "model_meta": {k: model_meta.get(k) for k in ("preset", "object_mesh_hash",
                                                          "training_command", "stage")},
-           "precision": predictors["fused"].precision if predictors else None,
+           "precision": predictors["visual"].precision if predictors else None,
            "runtime": predictors["fused"].runtime if predictors else None,
            "reduced_decode": config.reduced_decode,
            "tracker": {"iterations": config.iterations, "recover_s": config.recover_s,

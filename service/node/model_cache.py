@@ -22,6 +22,7 @@ from typing import Any
 
 from vipose.service.vision.network import CheckpointError, fold_batchnorm, load_checkpoint
 from vipose.service.vision.refiner import NetworkPredictor
+from vipose.service.vision.runtime import Int8GraphError, read_int8_graph
 
 from .config import ModelsConfig
 
@@ -90,6 +91,17 @@ class ModelCache:
         with self._lock:
             return list(self._nets)
 
+    def _int8_graph(self, path: Path) -> bytes | None:
+        """The checkpoint's int8 graph when ``models.precision = "int8"`` (None, logged,
+        when it is missing or made from other weights: the predictor runs float32)."""
+        if self.config.precision != "int8":
+            return None
+        try:
+            return read_int8_graph(path)
+        except Int8GraphError as e:
+            log.warning("models.precision = int8: %s", e)
+            return None
+
     def _load(self, path: str) -> LoadedNet:
         p = Path(path)
         if not p.is_file():
@@ -105,7 +117,8 @@ class ModelCache:
             model = fold_batchnorm(model)
         predictor = NetworkPredictor(model, use_imu=self.config.use_imu,
                                      trace=self.config.trace, precision=self.config.precision,
-                                     runtime=self.config.runtime, onnx_cache=self.onnx_cache)
+                                     runtime=self.config.runtime, onnx_cache=self.onnx_cache,
+                                     int8_graph=self._int8_graph(p))
         t0 = time.perf_counter()
         predictor.prepare()  # here, not on the first frame (it takes ~1 s)
         hw = meta.get("input_hw") or [model.cfg.in_h, model.cfg.in_w]

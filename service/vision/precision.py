@@ -8,8 +8,12 @@ from typing import Any
 __all__ = ["PRECISIONS", "fast_bfloat16", "resolve_precision"]
 
 #: ``float32``; ``bfloat16`` (autocast over the visual branch: its convolutions and
-#: correlation product in bf16); ``auto``: bfloat16 where it is native, else float32.
-PRECISIONS = ("float32", "bfloat16", "auto")
+#: correlation product in bf16); ``int8`` (the visual head as a statically
+#: quantised ONNX Runtime graph, CPU only: int8 convolutions, the rest float32;
+#: made beside the checkpoint by ``python -m vipose.training.quantize``);
+#: ``auto``: bfloat16 where it is native, else float32 (never int8: it moves
+#: the evaluator's figures, docs/performance.md).
+PRECISIONS = ("float32", "bfloat16", "int8", "auto")
 
 
 def fast_bfloat16(device: Any) -> bool:
@@ -31,8 +35,9 @@ def fast_bfloat16(device: Any) -> bool:
 
 
 def resolve_precision(precision: str, device: Any = "cpu") -> str:
-    """``"float32"`` or ``"bfloat16"``: ``"auto"`` picks bfloat16 where it is native
-    (:func:`fast_bfloat16`), else float32. ValueError for an unknown name."""
+    """``"float32"``, ``"bfloat16"`` or ``"int8"``: ``"auto"`` picks bfloat16 where
+    it is native (:func:`fast_bfloat16`), else float32. ValueError for an unknown
+    name."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     if precision == "auto":

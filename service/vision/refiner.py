@@ -63,6 +63,11 @@ class NetworkPredictor:
     ``precision="bfloat16"`` runs the visual branch (convolutions, correlation)
     in bfloat16 under autocast (``"auto"``: where that is native, see
     :func:`.precision.fast_bfloat16`); the weights stay float32.
+    ``precision="int8"`` runs the visual head as ``int8_graph`` (the bytes of
+    :func:`.runtime.read_int8_graph`: int8 convolutions calibrated on training
+    pairs) on ONNX Runtime, whatever ``runtime`` says; the fused head stays
+    float32. Without the graph, off the CPU or without onnxruntime it runs
+    float32, with one log line.
 
     ``runtime="onnxruntime"`` runs each head as an ONNX Runtime session
     (:class:`.runtime.OnnxHead`, exported on :meth:`prepare` or the first call
@@ -80,7 +85,8 @@ class NetworkPredictor:
     def __init__(self, model: VIPoseNet, use_imu: bool = True,
                  device: str | torch.device = "cpu", trace: bool = True,
                  precision: str = "float32", runtime: str | None = None,
-                 onnx_cache: str | os.PathLike | None = None) -> None:
+                 onnx_cache: str | os.PathLike | None = None,
+                 int8_graph: bytes | None = None) -> None:
         # channels-last weights: the camera crops arrive as NHWC arrays (permuted
         # to NCHW views with channels-last strides), and oneDNN's convolutions run
         # channels-last without reordering every layer's input (docs/performance.md).
@@ -89,13 +95,32 @@ class NetworkPredictor:
         self.device = torch.device(device)
         self.trace = trace
         self.precision = resolve_precision(precision, self.device)
+        self._int8 = self._int8_graph(int8_graph) if self.precision == "int8" else None
+        if self.precision == "int8" and self._int8 is None:
+            self.precision = "float32"
         self._run = (_Autocast(self.model, self.device.type).eval()
                      if self.precision == "bfloat16" else self.model)
         self._traced: dict[bool, torch.jit.ScriptModule | None] = {}
-        self.runtime = resolve_runtime(runtime or DEFAULT_RUNTIME, self.precision, self.device)
+        self.runtime = "onnxruntime" if self._int8 is not None else \
+            resolve_runtime(runtime or DEFAULT_RUNTIME, self.precision, self.device)
         self._onnx: dict[bool, OnnxHead] = {}
         self.onnx_cache = onnx_cache
         self._local = threading.local()
+
+    def _int8_graph(self, graph: bytes | None) -> bytes | None:
+        """``graph`` where int8 can run here, else None with one log line."""
+        why = None
+        if self.device.type != "cpu":
+            why = f"it runs on the CPU only (device {self.device})"
+        elif graph is None:
+            why = ("no int8 graph beside the checkpoint "
+                   "(python -m vipose.training.quantize CHECKPOINT makes it)")
+        elif resolve_runtime("onnxruntime", "int8", self.device) != "onnxruntime":
+            why = "it runs on onnxruntime, which is not installed (pip install 'vipose[onnx]')"
+        if why:
+            log.warning("models.precision = int8: %s; using float32", why)
+            return None
+        return graph
 
     @property
     def traced(self) -> bool:
@@ -148,7 +173,7 @@ class NetworkPredictor:
             with torch.inference_mode(False), torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # TracerWarnings about constant sizes
                 traced = torch.jit.freeze(torch.jit.trace(self._run, inputs, check_trace=False))
-                tol = _TRACE_TOL if self.precision == "float32" else _BF16_TOL
+                tol = _BF16_TOL if self.precision == "bfloat16" else _TRACE_TOL
                 checks = [tuple(t[:1].expand(n, *t.shape[1:]).contiguous() for t in inputs)
                           for n in (1, 2, 3)]  # batch sizes other than the traced one too
                 if with_imu:  # and one IMU window shared by a batch
@@ -170,11 +195,12 @@ class NetworkPredictor:
         head = self._onnx.get(with_imu)
         if head is not None:
             return head
+        graph = None if with_imu else self._int8
         try:
             head = OnnxHead(self.model, with_imu, threads=torch.get_num_threads(),
-                            cache_dir=self.onnx_cache)
+                            cache_dir=self.onnx_cache, graph=graph)
             try:
-                self._check_onnx(head, with_imu)
+                self._check_onnx(head, with_imu, exact=graph is None)
             except RuntimeError as e:
                 if not head.cached:
                     raise
@@ -186,14 +212,18 @@ class NetworkPredictor:
                 self._check_onnx(head, with_imu)
         except Exception as e:  # an optimisation: never fatal
             log.warning("models.runtime = onnxruntime: export or check failed (%s); "
-                        "using torch", e)
+                        "using torch%s", e, " in float32" if self._int8 is not None else "")
             self.runtime = "torch"
+            if self._int8 is not None:
+                self.precision, self._int8 = "float32", None
             return None
         self._onnx[with_imu] = head
         return head
 
-    def _check_onnx(self, head: OnnxHead, with_imu: bool) -> None:
-        """RuntimeError unless ``head`` gives the eager forward's output at batch 1 and 3."""
+    def _check_onnx(self, head: OnnxHead, with_imu: bool, exact: bool = True) -> None:
+        """RuntimeError unless ``head`` gives the eager forward's output at batch 1 and 3
+        (not ``exact``, the int8 graph: an output of the eager one's shape, finite;
+        how close it tracks is the evaluator's to say)."""
         cfg = self.model.cfg
         rng = np.random.default_rng(0)
         img = rng.integers(0, 256, (3, cfg.in_h, cfg.in_w, 3), dtype=np.uint8)
@@ -202,7 +232,14 @@ class NetworkPredictor:
         for n in (1, 3):
             m = imu[:n] if with_imu else None
             eager = self._torch_call(img[:n], ren[:n], m, eager=True)
-            err = np.abs(head(img[:n], ren[:n], m) - eager).max()
+            out = head(img[:n], ren[:n], m)
+            if not exact:
+                if out.shape != eager.shape or not np.all(np.isfinite(out)):
+                    raise RuntimeError(f"int8 graph gives {out.shape} (finite: "
+                                       f"{bool(np.all(np.isfinite(out)))}) at batch {n}, "
+                                       f"expected {eager.shape}")
+                continue
+            err = np.abs(out - eager).max()
             if not err <= _TRACE_TOL:
                 raise RuntimeError(f"ONNX Runtime output differs by {err:.3g} at batch {n}")
 

@@ -18,8 +18,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["DEFAULT_RUNTIME", "ONNX_CACHE_ENTRIES", "RUNTIMES", "OnnxHead", "onnx_cache_key",
-           "onnxruntime_version", "resolve_runtime"]
+__all__ = ["DEFAULT_RUNTIME", "INT8_WEIGHTS_KEY", "Int8GraphError", "ONNX_CACHE_ENTRIES",
+           "RUNTIMES", "OnnxHead", "export_onnx", "file_sha256", "int8_graph_path",
+           "onnx_cache_key", "onnxruntime_version", "read_int8_graph", "resolve_runtime"]
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +37,9 @@ DEFAULT_RUNTIME = "onnxruntime"
 ONNX_CACHE_ENTRIES = 8
 
 _OPSET = 17
+
+#: Metadata key of an int8 graph: the sha256 of the checkpoint file it was made from.
+INT8_WEIGHTS_KEY = "vipose.weights_sha256"
 
 _warned: set[str] = set()
 
@@ -66,7 +70,8 @@ def resolve_runtime(runtime: str, precision: str = "float32", device: Any = "cpu
     """The runtime a predictor uses: ``runtime`` where it can run, else ``"torch"``
     with one log line saying why (onnxruntime or onnx not installed, a device other than
     the CPU, or bfloat16, which only the torch path has). ValueError for an
-    unknown name."""
+    unknown name. (int8 runs on onnxruntime only: the predictor falls back to
+    float32 where this returns torch.)"""
     if runtime not in RUNTIMES:
         raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
     if runtime == "torch":
@@ -74,8 +79,8 @@ def resolve_runtime(runtime: str, precision: str = "float32", device: Any = "cpu
     why = None
     if str(device).split(":")[0] != "cpu":
         why = f"it is used on the CPU only (device {device})"
-    elif precision != "float32":
-        why = f"it runs float32 only (precision {precision})"
+    elif precision not in ("float32", "int8"):
+        why = f"it runs float32 and int8 only (precision {precision})"
     elif onnxruntime_version() is None or not _importable("onnx"):
         # onnx: torch's exporter needs it
         why = "onnxruntime or onnx is not installed (pip install 'vipose[onnx]')"
@@ -126,17 +131,21 @@ class OnnxHead:
     back instead of exporting again (the export and the ``onnx`` import take
     seconds); an entry that does not load is exported again. ``cached`` says
     whether this head came from the cache.
+
+    ``graph``: ONNX bytes to run instead of an export of ``model`` (the int8
+    graph of :func:`read_int8_graph`; neither exported nor cached).
     """
 
     def __init__(self, model: Any, with_imu: bool, threads: int = 1,
-                 cache_dir: str | os.PathLike | None = None) -> None:
+                 cache_dir: str | os.PathLike | None = None,
+                 graph: bytes | None = None) -> None:
         import onnxruntime as ort
 
         self.with_imu = with_imu
         self.cached = False
         self.cache_path: Path | None = None
-        data = None
-        if cache_dir is not None:
+        data = graph
+        if graph is None and cache_dir is not None:
             self.cache_path = Path(cache_dir) / f"{onnx_cache_key(model, with_imu)}.onnx"
             data = _read_cached(self.cache_path)
         opts = ort.SessionOptions()
@@ -153,6 +162,8 @@ class OnnxHead:
             except Exception as e:  # a damaged entry: export again
                 log.warning("ONNX cache entry %s does not load (%s); exporting again",
                             self.cache_path, e)
+        if session is None and graph is not None:
+            session = ort.InferenceSession(graph, opts, providers=["CPUExecutionProvider"])
         if session is None:
             data = _export(model, with_imu)
             session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
@@ -191,6 +202,60 @@ def _NhwcUint8(model: Any) -> Any:
             return self.model(a, b, imu)
 
     return NhwcUint8()
+
+
+def export_onnx(model: Any, with_imu: bool) -> bytes:
+    """One head of ``model`` as ONNX bytes: uint8 NHWC crops (and the IMU window)
+    in, batch dynamic; what :class:`OnnxHead` runs (fold the BatchNorm first)."""
+    return _export(model, with_imu)
+
+
+def int8_graph_path(checkpoint: str | os.PathLike) -> Path:
+    """Where the int8 graph of a checkpoint lives: beside it, ``<stem>.int8.onnx``
+    (``lite.pt`` -> ``lite.int8.onnx``)."""
+    p = Path(checkpoint)
+    return p.with_name(f"{p.stem}.int8.onnx")
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 (hex) of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class Int8GraphError(RuntimeError):
+    """A checkpoint's int8 graph is missing, unreadable or made from other weights."""
+
+
+def read_int8_graph(checkpoint: str | os.PathLike) -> bytes:
+    """The bytes of ``checkpoint``'s int8 graph (:func:`int8_graph_path`), checked
+    to be made from this checkpoint file (its :data:`INT8_WEIGHTS_KEY` metadata).
+
+    Raises:
+        Int8GraphError: missing, unreadable, or made from other weights (the
+            message says how to make it), or onnx not installed.
+    """
+    try:
+        import onnx
+    except ImportError:
+        raise Int8GraphError("onnx is not installed (pip install 'vipose[onnx]')") from None
+    path = int8_graph_path(checkpoint)
+    make = f"make it with: python -m vipose.training.quantize {checkpoint}"
+    try:
+        data = path.read_bytes()
+        graph = onnx.load_from_string(data)
+    except FileNotFoundError:
+        raise Int8GraphError(f"no int8 graph {path} for {checkpoint}; {make}") from None
+    except Exception as e:  # OSError, a damaged protobuf
+        raise Int8GraphError(f"int8 graph {path} cannot be read ({e}); {make}") from None
+    meta = {p.key: p.value for p in graph.metadata_props}
+    if meta.get(INT8_WEIGHTS_KEY) != file_sha256(checkpoint):
+        raise Int8GraphError(f"int8 graph {path} was made from other weights than "
+                             f"{checkpoint}; {make}")
+    return data
 
 
 def _export(model: Any, with_imu: bool) -> bytes:

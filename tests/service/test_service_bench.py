@@ -75,6 +75,22 @@ def test_bench_precision_both_measures_each_and_the_ratio(tmp_path, capsys):
     assert "bfloat16 / lite/float32 step time: 1 obj" in capsys.readouterr().out
 
 
+def test_bench_int8_beside_float32_times_the_service_default_head(tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    out = tmp_path / "bench.json"
+    rc = bench_all.main(["--preset", "lite", "--objects", "1", "--frames", "2",
+                         "--precision", "float32", "int8", "--no-service",
+                         "--cache", str(tmp_path / "cache"), "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert sorted(res["presets"]) == ["lite/float32", "lite/int8"]
+    assert [res["presets"][k]["precision"] for k in ("lite/float32", "lite/int8")] == \
+        ["float32", "int8"]
+    # the service's default: the visual head (from the gyro prior), not the fused one
+    assert not any(res["presets"][k]["use_imu"] for k in res["presets"])
+    assert "lite/int8 / lite/float32 step time: 1 obj" in capsys.readouterr().out
+
+
 def test_bench_shader_both_measures_each_and_the_ratio(tmp_path, capsys):
     out = tmp_path / "bench.json"
     rc = bench_all.main(["--preset", "lite", "--objects", "1", "--frames", "2",

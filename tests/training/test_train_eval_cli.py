@@ -112,6 +112,16 @@ def test_eval_refuses_bad_inputs(tmp_path, rec):
     assert e.value.code == 2
 
 
+def test_eval_int8_needs_the_checkpoints_graph(trained, rec, tmp_path, capsys):
+    """--precision int8 without <stem>.int8.onnx beside --model: exit 2, saying how to
+    make it (python -m vipose.training.quantize)."""
+    out, _ = trained
+    assert eval_main([str(rec), "--model", str(out), "--precision", "int8", "--methods",
+                      "vipose", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "no int8 graph" in err and "vipose.training.quantize" in err
+
+
 def test_eval_runs_the_translation_filter_and_records_it(tmp_path, rec):
     """--translation-filter reaches the tracker (the gyro prior's method here, no
     weights) and the JSON report says which filter ran."""
