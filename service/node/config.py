@@ -129,9 +129,11 @@ class ModelsConfig:
         trace: run a frozen TorchScript trace of the network (same outputs; one C++
             call per forward, so Python threads beside it cannot stall it on the GIL).
         precision: ``float32``, ``bfloat16`` (the visual branch's convolutions and
-            correlation in bf16, under autocast) or ``auto`` (bf16 where native: CPUs with
-            AMX, CUDA; else float32). docs/performance.md, "Precision", has its
-            speed and accuracy.
+            correlation in bf16, under autocast), ``int8`` (the visual head's int8
+            graph beside the checkpoint, ``<stem>.int8.onnx``, made by ``python -m
+            vipose.training.quantize``; ONNX Runtime, CPU; float32 without it) or
+            ``auto`` (bf16 where native: CPUs with AMX, CUDA; else float32).
+            docs/performance.md, "Precision" and "int8", has their speed and accuracy.
         runtime: ``torch`` (the traced forward) or ``onnxruntime`` (ONNX Runtime's
             CPU EP, float32; the ``[onnx]`` extra; torch, with a log line, where it
             cannot run). docs/performance.md, "Runtime", has the measurements.
@@ -864,7 +866,7 @@ default = ""               # "" = the shipped weights: <vipose.service>/weights/
 use_imu = false            # inertial branch (fused head); false: visual head from the gyro prior
 fold_batchnorm = true      # fold BatchNorm for inference (same outputs, faster)
 trace = true               # TorchScript trace of the network (same outputs; GIL-proof)
-precision = "float32"      # float32, bfloat16 (autocast) or auto (bf16 where native)
+precision = "float32"      # float32, bfloat16 (autocast), int8 (<stem>.int8.onnx) or auto
 runtime = "onnxruntime"    # or torch; onnxruntime: CPU, float32, the [onnx] extra (else torch)
 
 [models.named]             # ids an InitRequest.model may name -> checkpoint path
