@@ -116,3 +116,24 @@ def test_the_config_accepts_int8():
     assert ModelsConfig(precision="int8").precision == "int8"
     with pytest.raises(ConfigError, match="int8"):
         ModelsConfig(precision="int4").validate()
+
+
+def test_the_service_loads_the_graph_beside_each_checkpoint(tmp_path, caplog):
+    """ModelCache with models.precision = "int8": the shipped weights run their graph;
+    a checkpoint without one runs float32, with a log line saying how to make it."""
+    pytest.importorskip("onnxruntime")
+    import shutil
+
+    from vipose.service.node.config import ModelsConfig
+    from vipose.service.node.model_cache import ModelCache
+
+    shipped = ModelsConfig().default_path
+    other = tmp_path / "copy.pt"  # the same weights, but no graph beside this file
+    shutil.copy(shipped, other)
+    cache = ModelCache(ModelsConfig(precision="int8", named={"copy": str(other)}))
+    assert cache.get(cache.resolve(None)).predict.precision == "int8"
+    with caplog.at_level(logging.WARNING):
+        net = cache.get(cache.resolve("copy"))
+    assert net.predict.precision == "float32"
+    assert any("no int8 graph" in r.getMessage() and "quantize" in r.getMessage()
+               for r in caplog.records)
