@@ -7,9 +7,12 @@
 #
 # Then name the checkpoint in the service's config ([models.named] my_part =
 # "OUT") and init the object with it (vipose-pose init ... --model my_part).
+# Check it first with vipose-eval on a recording of the object: from the shipped
+# weights this recipe has made tracking worse (docs/accuracy.md, "Per-object
+# fine-tuning").
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
-[ $# -ge 1 ] || { sed -n '2,9p' "$0" >&2; exit 2; }
+[ $# -ge 1 ] || { sed -n '2,12p' "$0" >&2; exit 2; }
 MESH=$1
 MINUTES=${2:-20}
 NAME=$(basename "${MESH%.*}")
@@ -22,3 +25,6 @@ mkdir -p "$(dirname "$OUT")"
   --stage1-minutes "$MINUTES" --epoch-samples 2000 --batch 32 --optimizer adam \
   --lr-scale 0.3 --threads 1 --workers 1 --val-pairs 128 --val-every 300 \
   --json "${OUT%.pt}.train.json"
+echo "finetune: wrote $OUT; check it with vipose-eval REC.mcap --model $OUT --protocol tracking" \
+  "before using it: from the shipped weights this recipe has made tracking worse" \
+  "(docs/accuracy.md, \"Per-object fine-tuning\")" >&2
