@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 __all__ = ["DEFAULT_RUNTIME", "INT8_WEIGHTS_KEY", "Int8GraphError", "ONNX_CACHE_ENTRIES",
-           "RUNTIMES", "OnnxHead", "export_onnx", "file_sha256", "int8_graph_path",
+           "RUNTIMES", "OnnxHead", "cpu_has_vnni", "export_onnx", "file_sha256",
+           "int8_graph_path",
            "onnx_cache_key", "onnxruntime_version", "read_int8_graph", "resolve_runtime"]
 
 log = logging.getLogger(__name__)
@@ -224,6 +225,23 @@ def file_sha256(path: str | os.PathLike) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def cpu_has_vnni() -> bool:
+    """Whether this CPU has VNNI (``avx512_vnni``, ``avx_vnni`` or AMX int8) by
+    ``/proc/cpuinfo``; False where that cannot be read. Without it ONNX Runtime's
+    int8 products are no faster than float32 and may saturate (16-bit
+    intermediate sums), so the int8 graph is neither fast nor the measured one."""
+    try:
+        text = Path("/proc/cpuinfo").read_text(errors="replace")
+    except OSError:
+        return False
+    flags = set()
+    for line in text.splitlines():
+        if line.startswith("flags"):
+            flags.update(line.split(":", 1)[-1].split())
+            break
+    return bool(flags & {"avx512_vnni", "avx_vnni", "amx_int8"})
 
 
 class Int8GraphError(RuntimeError):

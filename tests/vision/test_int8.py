@@ -80,9 +80,23 @@ def test_the_shipped_int8_graph_runs_close_to_float32():
     assert (i8.precision, i8.runtime) == ("int8", "onnxruntime")  # whatever runtime says
     a, b = f32(img, ren, None), i8(img, ren, None)
     assert b.shape == (3, 6) and np.all(np.isfinite(b))
-    assert np.abs(a - b).max() < 5e-3  # m / rad: int8 rounding, not another answer
+    # m / rad: int8 rounding, not another answer (1e-3 here on a CPU with VNNI; the
+    # bound leaves room for the saturating products of CPUs without it)
+    assert np.abs(a - b).max() < 5e-2
     assert not np.array_equal(a, b)  # and it is another graph
     assert i8.last_visibility is not None and i8.last_visibility.shape == (3,)
+
+
+def test_cpu_has_vnni_reads_the_flags(monkeypatch, tmp_path):
+    import vipose.service.vision.runtime as rt
+
+    real = Path.read_text
+    for flags, expect in (("fpu avx2 avx512f avx512_vnni", True), ("fpu avx2 avx_vnni", True),
+                          ("fpu avx2 avx512f", False)):
+        text = f"processor\t: 0\nflags\t\t: {flags}\n"
+        monkeypatch.setattr(Path, "read_text", lambda self, *a, _t=text, **k:
+                            _t if str(self) == "/proc/cpuinfo" else real(self, *a, **k))
+        assert rt.cpu_has_vnni() is expect
 
 
 def test_without_a_graph_int8_runs_float32_with_one_log_line(caplog):
@@ -137,3 +151,14 @@ def test_the_service_loads_the_graph_beside_each_checkpoint(tmp_path, caplog):
     assert net.predict.precision == "float32"
     assert any("no int8 graph" in r.getMessage() and "quantize" in r.getMessage()
                for r in caplog.records)
+
+
+def test_without_vnni_int8_still_runs_and_says_why(monkeypatch, caplog):
+    pytest.importorskip("onnxruntime")
+    import vipose.service.vision.refiner as refiner
+
+    monkeypatch.setattr(refiner, "cpu_has_vnni", lambda: False)
+    with caplog.at_level(logging.WARNING, logger="vipose.service.vision.refiner"):
+        p = NetworkPredictor(small_model(), use_imu=False, precision="int8", int8_graph=b"g")
+    assert p.precision == "int8"  # as asked
+    assert any("without VNNI" in r.getMessage() for r in caplog.records)
