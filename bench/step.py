@@ -104,7 +104,9 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
         else {}
     imu = ImuBuffer(capacity_s=2.0)
     # as the service's defaults: the gyro prior where the rig has an IMU
-    gyro_prior = TrackingConfig().gyro_prior and len(seq.imu_stamps) > 0
+    trk = TrackingConfig()
+    gyro_prior = trk.gyro_prior and len(seq.imu_stamps) > 0
+    gap_ns = int(trk.imu_max_gap_s * 1e9)
     reinits = reduced = 0
     with Renderer(lean_shader=lean_shader) as renderer:
         tracker = Tracker(predictor, renderer, seq.intr,
@@ -127,9 +129,9 @@ def offline_run(seq, predictor, n_objects: int, frames: int, session=None,
             window, _ = imu.window(stamp)
             rotation = None
             if gyro_prior:  # the gyro since the last step, as the service's rig worker
-                lo, hi = np.searchsorted(seq.imu_stamps, [prev - 50_000_000, stamp], "right")
+                lo, hi = np.searchsorted(seq.imu_stamps, [prev - gap_ns, stamp], "right")
                 rotation = gyro_camera_rotation(seq.imu_stamps[lo:hi], seq.imu_gyro[lo:hi],
-                                                seq.T_cam_imu)
+                                                seq.T_cam_imu, trk.imu_max_gap_s)
             t2 = time.perf_counter()
             tm = tracker.step(image, stamp, window, image_scale=scale, camera_rotation=rotation)
             t3 = time.perf_counter()
@@ -355,8 +357,8 @@ def targets(presets: dict[str, Any]) -> list[dict[str, Any]]:
 
 def _variant_pairs(presets: dict[str, Any]) -> list[tuple[str, str]]:
     """(first key, second key) of the runs of one preset that differ in precision
-    alone (float32 against bfloat16 or int8), in runtime alone (torch, onnxruntime) or in shader
-    alone (pyrender, one_light)."""
+    alone (float32 against bfloat16 or int8), in runtime alone (torch, onnxruntime) or
+    in shader alone (pyrender, one_light)."""
     out = []
     for k in presets:
         parts = k.split("/")

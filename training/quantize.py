@@ -32,7 +32,8 @@ import numpy as np
 
 from vipose.protocol.cli_args import JSON_STDOUT, add_json_option, write_json
 
-__all__ = ["DEFAULT_CALIBRATION_OBJECTS", "calibration_pairs", "main", "quantize_visual_head"]
+__all__ = ["DEFAULT_CALIBRATION_OBJECTS", "calibration_pairs", "compare_outputs", "main",
+           "quantize_visual_head"]
 
 log = logging.getLogger(__name__)
 
@@ -122,10 +123,12 @@ def compare_outputs(checkpoint: str | Path, graph: bytes, pairs: dict[str, np.nd
     model, _ = load_checkpoint(checkpoint)
     f32 = NetworkPredictor(model, use_imu=False, runtime="onnxruntime")
     i8 = NetworkPredictor(model, use_imu=False, precision="int8", int8_graph=graph)
-    a = np.concatenate([f32(pairs["img_t"][i:i + 8], pairs["img_r"][i:i + 8], None)
-                        for i in range(0, len(pairs["img_t"]), 8)])
-    b = np.concatenate([i8(pairs["img_t"][i:i + 8], pairs["img_r"][i:i + 8], None)
-                        for i in range(0, len(pairs["img_t"]), 8)])
+
+    def run(predict: NetworkPredictor) -> np.ndarray:  # in batches of 8, as calibrated
+        return np.concatenate([predict(pairs["img_t"][i:i + 8], pairs["img_r"][i:i + 8], None)
+                               for i in range(0, len(pairs["img_t"]), 8)])
+
+    a, b = run(f32), run(i8)
     dt = np.linalg.norm(a[:, :3] - b[:, :3], axis=1)
     dw = np.linalg.norm(a[:, 3:] - b[:, 3:], axis=1)
     return {"pairs": len(a), "median_dt_m": float(np.median(dt)), "max_dt_m": float(dt.max()),

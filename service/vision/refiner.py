@@ -12,7 +12,7 @@ import torch
 
 from .network import VIPoseNet, split_visibility
 from .precision import resolve_precision
-from .runtime import DEFAULT_RUNTIME, OnnxHead, cpu_has_vnni, resolve_runtime
+from .runtime import DEFAULT_RUNTIME, OnnxHead, cpu_has_vnni, resolve_runtime, warn_once
 
 __all__ = ["NetworkPredictor"]
 
@@ -121,10 +121,10 @@ class NetworkPredictor:
             log.warning("models.precision = int8: %s; using float32", why)
             return None
         if not cpu_has_vnni():
-            log.warning("models.precision = int8 on a CPU without VNNI: ONNX Runtime's int8 "
-                        "products are no faster than float32 there and may saturate, so its "
-                        "figures are not the measured ones (docs/performance.md, \"int8\"); "
-                        "running it as asked")
+            warn_once("models.precision = int8 on a CPU without VNNI: ONNX Runtime's int8 "
+                      "products are no faster than float32 there and may saturate, so its "
+                      "figures are not the measured ones (docs/performance.md, \"int8\"); "
+                      "running it as asked")
         return graph
 
     @property

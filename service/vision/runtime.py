@@ -20,8 +20,8 @@ import numpy as np
 
 __all__ = ["DEFAULT_RUNTIME", "INT8_WEIGHTS_KEY", "Int8GraphError", "ONNX_CACHE_ENTRIES",
            "RUNTIMES", "OnnxHead", "cpu_has_vnni", "export_onnx", "file_sha256",
-           "int8_graph_path",
-           "onnx_cache_key", "onnxruntime_version", "read_int8_graph", "resolve_runtime"]
+           "int8_graph_path", "onnx_cache_key", "onnxruntime_version", "read_int8_graph",
+           "resolve_runtime", "warn_once"]
 
 log = logging.getLogger(__name__)
 
@@ -45,7 +45,8 @@ INT8_WEIGHTS_KEY = "vipose.weights_sha256"
 _warned: set[str] = set()
 
 
-def _warn_once(msg: str) -> None:
+def warn_once(msg: str) -> None:
+    """Log ``msg`` as a warning the first time this process says it."""
     if msg not in _warned:
         _warned.add(msg)
         log.warning(msg)
@@ -86,7 +87,7 @@ def resolve_runtime(runtime: str, precision: str = "float32", device: Any = "cpu
         # onnx: torch's exporter needs it
         why = "onnxruntime or onnx is not installed (pip install 'vipose[onnx]')"
     if why:
-        _warn_once(f"models.runtime = onnxruntime: {why}; using torch")
+        warn_once(f"models.runtime = onnxruntime: {why}; using torch")
         return "torch"
     return runtime
 
@@ -166,7 +167,7 @@ class OnnxHead:
         if session is None and graph is not None:
             session = ort.InferenceSession(graph, opts, providers=["CPUExecutionProvider"])
         if session is None:
-            data = _export(model, with_imu)
+            data = export_onnx(model, with_imu)
             session = ort.InferenceSession(data, opts, providers=["CPUExecutionProvider"])
             if self.cache_path is not None:
                 _write_cached(self.cache_path, data)
@@ -203,12 +204,6 @@ def _NhwcUint8(model: Any) -> Any:
             return self.model(a, b, imu)
 
     return NhwcUint8()
-
-
-def export_onnx(model: Any, with_imu: bool) -> bytes:
-    """One head of ``model`` as ONNX bytes: uint8 NHWC crops (and the IMU window)
-    in, batch dynamic; what :class:`OnnxHead` runs (fold the BatchNorm first)."""
-    return _export(model, with_imu)
 
 
 def int8_graph_path(checkpoint: str | os.PathLike) -> Path:
@@ -276,8 +271,9 @@ def read_int8_graph(checkpoint: str | os.PathLike) -> bytes:
     return data
 
 
-def _export(model: Any, with_imu: bool) -> bytes:
-    """One head of ``model`` as ONNX bytes (uint8 NHWC crops in, batch dynamic)."""
+def export_onnx(model: Any, with_imu: bool) -> bytes:
+    """One head of ``model`` as ONNX bytes: uint8 NHWC crops (and the IMU window)
+    in, batch dynamic; what :class:`OnnxHead` runs (fold the BatchNorm first)."""
     import torch
 
     cfg = model.cfg

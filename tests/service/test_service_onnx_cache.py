@@ -25,13 +25,13 @@ def exports(monkeypatch) -> list[bool]:
     pytest.importorskip("onnxruntime")
     pytest.importorskip("onnx")
     made: list[bool] = []
-    real = runtime._export
+    real = runtime.export_onnx
 
     def counted(model, with_imu):
         made.append(with_imu)
         return real(model, with_imu)
 
-    monkeypatch.setattr(runtime, "_export", counted)
+    monkeypatch.setattr(runtime, "export_onnx", counted)
     return made
 
 

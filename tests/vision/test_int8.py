@@ -158,7 +158,8 @@ def test_without_vnni_int8_still_runs_and_says_why(monkeypatch, caplog):
     import vipose.service.vision.refiner as refiner
 
     monkeypatch.setattr(refiner, "cpu_has_vnni", lambda: False)
-    with caplog.at_level(logging.WARNING, logger="vipose.service.vision.refiner"):
+    monkeypatch.setattr(runtime, "_warned", set())  # said once per process
+    with caplog.at_level(logging.WARNING, logger="vipose.service.vision.runtime"):
         p = NetworkPredictor(small_model(), use_imu=False, precision="int8", int8_graph=b"g")
     assert p.precision == "int8"  # as asked
     assert any("without VNNI" in r.getMessage() for r in caplog.records)
